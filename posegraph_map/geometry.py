@@ -1,0 +1,241 @@
+"""Frames and conventions: SE(3) on 4x4 float64 numpy arrays.
+
+Naming: ``T_a_b`` is the pose of frame ``b`` in frame ``a``; it maps a point from ``b``
+coordinates into ``a`` coordinates, ``p_a = T_a_b @ p_b``. Compose so that neighbouring
+frames cancel: ``T_world_camera = T_world_base @ T_base_hand @ T_hand_camera``.
+
+Rotation conventions handled here (angles in radians):
+
+* quaternion in **(x, y, z, w)** order (the spec's order, also scipy's), unit norm, w >= 0
+  on output;
+* rotation vector (axis * angle, radians), the SO(3) log map;
+* ``kinova-euler-xyz``: ``R = Rx(rx) @ Ry(ry) @ Rz(rz)`` (Kinova SDK ThetaX/Y/Z; scipy
+  intrinsic ``'XYZ'``);
+* ``rpy-zyx``: ``R = Rz(rz) @ Ry(ry) @ Rx(rx)`` (roll rx, pitch ry, yaw rz; the seed
+  paper's eq. 5; scipy extrinsic ``'xyz'``).
+
+Tangent-space order everywhere is GTSAM's Pose3 order: rotation first, then translation.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from posegraph_map.errors import RotationError
+
+EulerConvention = Literal["kinova-euler-xyz", "rpy-zyx"]
+EULER_CONVENTIONS: tuple[str, ...] = ("kinova-euler-xyz", "rpy-zyx")
+ROTATION_TOLERANCE = 1e-6
+
+
+# --------------------------------------------------------------------------- rotations
+
+
+def Rx(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def Ry(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def Rz(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_problem(R: np.ndarray, tol: float = ROTATION_TOLERANCE) -> str | None:
+    """Return why ``R`` is not a proper rotation matrix, or None when it is one."""
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3):
+        return f"rotation must be 3x3, got shape {R.shape}"
+    if not np.all(np.isfinite(R)):
+        return "rotation has NaN or infinite entries"
+    orth = float(np.max(np.abs(R @ R.T - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if orth > tol:
+        return f"rotation is not orthonormal (max |R R^T - I| = {orth:.3g} > {tol:g})"
+    if abs(det - 1.0) > tol:
+        return f"rotation has determinant {det:.6g}, not +1 (a reflection is not a rotation)"
+    return None
+
+
+def check_rotation(R: np.ndarray, tol: float = ROTATION_TOLERANCE) -> np.ndarray:
+    """Return ``R`` as a float64 array; raise RotationError if it is not a proper rotation."""
+    problem = rotation_problem(R, tol)
+    if problem is not None:
+        raise RotationError(problem)
+    return np.asarray(R, dtype=float)
+
+
+def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) with w >= 0 from a rotation matrix."""
+    q = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()  # scipy: (x, y, z, w)
+    return q if q[3] >= 0 else -q
+
+
+def matrix_from_quat_xyzw(q_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrix from a quaternion in (x, y, z, w) order (normalised first)."""
+    q = np.asarray(q_xyzw, dtype=float)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-12:
+        raise RotationError(f"quaternion {q.tolist()} has no direction")
+    return Rotation.from_quat(q / n).as_matrix()
+
+
+def rotvec_from_matrix(R: np.ndarray) -> np.ndarray:
+    """SO(3) log: rotation vector (axis * angle in radians)."""
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+
+
+def matrix_from_rotvec(rotvec_rad: np.ndarray) -> np.ndarray:
+    """SO(3) exp of a rotation vector (axis * angle in radians)."""
+    return Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=float)).as_matrix()
+
+
+def matrix_from_euler(angles_rad: np.ndarray, convention: EulerConvention) -> np.ndarray:
+    """Rotation from three angles (rx, ry, rz) in radians read as ``convention``."""
+    rx, ry, rz = (float(a) for a in angles_rad)
+    if convention == "kinova-euler-xyz":
+        return Rx(rx) @ Ry(ry) @ Rz(rz)
+    if convention == "rpy-zyx":
+        return Rz(rz) @ Ry(ry) @ Rx(rx)
+    raise ValueError(f"unknown orientation convention {convention!r}; use one of {EULER_CONVENTIONS}")
+
+
+def euler_from_matrix(R: np.ndarray, convention: EulerConvention) -> np.ndarray:
+    """Angles (rx, ry, rz) in radians with ``matrix_from_euler(angles, convention) == R``.
+
+    Near gimbal lock (middle angle at +-90 deg) the split between the first and third
+    angle is arbitrary; the returned angles still reproduce ``R``.
+    """
+    R = np.asarray(R, dtype=float)
+    if convention == "kinova-euler-xyz":
+        # R = Rx(a) Ry(b) Rz(c): r13 = sin b, r23 = -sin a cos b, r33 = cos a cos b,
+        # r12 = -cos b sin c, r11 = cos b cos c (FACTS.md: the Kinova inverse).
+        sb = np.clip(R[0, 2], -1.0, 1.0)
+        b = np.arcsin(sb)
+        if abs(sb) < 1.0 - 1e-9:
+            a = np.arctan2(-R[1, 2], R[2, 2])
+            c = np.arctan2(-R[0, 1], R[0, 0])
+        else:  # gimbal lock: put everything in a, c = 0
+            c = 0.0
+            a = np.arctan2(R[2, 1], R[1, 1])
+        return np.array([a, b, c])
+    if convention == "rpy-zyx":
+        # R = Rz(c) Ry(b) Rx(a): r31 = -sin b, r32 = cos b sin a, r33 = cos b cos a,
+        # r21 = sin c cos b, r11 = cos c cos b.
+        sb = np.clip(-R[2, 0], -1.0, 1.0)
+        b = np.arcsin(sb)
+        if abs(sb) < 1.0 - 1e-9:
+            a = np.arctan2(R[2, 1], R[2, 2])
+            c = np.arctan2(R[1, 0], R[0, 0])
+        else:
+            a = 0.0
+            c = np.arctan2(-R[0, 1], R[1, 1])
+        return np.array([a, b, c])
+    raise ValueError(f"unknown orientation convention {convention!r}; use one of {EULER_CONVENTIONS}")
+
+
+def angle_between_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Geodesic angle in radians between two rotations."""
+    R = np.asarray(R_a).T @ np.asarray(R_b)
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = (float(a) for a in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+# --------------------------------------------------------------------------- SE(3)
+
+
+def make_T(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
+    """4x4 homogeneous transform from a rotation matrix and a translation (metres)."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = np.asarray(t, dtype=float).reshape(3)
+    return T
+
+
+def invert(T_a_b: np.ndarray) -> np.ndarray:
+    """T_b_a from T_a_b, exactly (no general matrix inverse)."""
+    T = np.eye(4)
+    R = T_a_b[:3, :3]
+    T[:3, :3] = R.T
+    T[:3, 3] = -R.T @ T_a_b[:3, 3]
+    return T
+
+
+def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
+    """Map Nx3 points (or one 3-vector) from frame b into frame a."""
+    p = np.asarray(p_b, dtype=float)
+    return p @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def T_from_xyz_quat(xyz_m: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
+    return make_T(matrix_from_quat_xyzw(q_xyzw), xyz_m)
+
+
+def xyz_quat_from_T(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(translation in metres, quaternion x, y, z, w) of a 4x4 transform."""
+    return T[:3, 3].copy(), quat_xyzw_from_matrix(T[:3, :3])
+
+
+def T_from_xyz_euler(xyz_m: np.ndarray, angles_rad: np.ndarray, convention: EulerConvention) -> np.ndarray:
+    return make_T(matrix_from_euler(angles_rad, convention), xyz_m)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Pose3 tangent vector (omega, v) of T, GTSAM's Pose3.Logmap (rotation first)."""
+    omega = rotvec_from_matrix(T[:3, :3])
+    theta = np.linalg.norm(omega)
+    W = skew(omega)
+    if theta < 1e-9:
+        V_inv = np.eye(3) - 0.5 * W
+    else:
+        half = 0.5 * theta
+        V_inv = np.eye(3) - 0.5 * W + (1.0 - half / np.tan(half)) / theta**2 * (W @ W)
+    return np.concatenate([omega, V_inv @ T[:3, 3]])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Pose3 exponential of a tangent vector (omega, v), GTSAM's Pose3.Expmap."""
+    xi = np.asarray(xi, dtype=float)
+    omega, v = xi[:3], xi[3:]
+    theta = np.linalg.norm(omega)
+    W = skew(omega)
+    if theta < 1e-9:
+        V = np.eye(3) + 0.5 * W
+    else:
+        V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * (W @ W)
+    return make_T(matrix_from_rotvec(omega), V @ v)
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of T in GTSAM's (rotation, translation) tangent order."""
+    R, t = T[:3, :3], T[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[3:, 3:] = R
+    Ad[3:, :3] = skew(t) @ R
+    return Ad
+
+
+def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation error in metres, rotation error in radians) between two poses."""
+    return float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])), angle_between_rad(T_est[:3, :3], T_true[:3, :3])
+
+
+def perturb(T: np.ndarray, sigma_translation_m: float, sigma_rotation_rad: float, rng: np.random.Generator) -> np.ndarray:
+    """T composed on the right with a random tangent perturbation of the given sigmas."""
+    xi = np.concatenate([rng.normal(0, sigma_rotation_rad, 3), rng.normal(0, sigma_translation_m, 3)])
+    return T @ se3_exp(xi)
