@@ -1,0 +1,19 @@
+# Kinova JACO2 6-DoF curved wrist (j2n6s300): classic DH parameters.
+# Source: Kinovarobotics/kinova-ros, kinova_driver/src/kinova_arm_kinematics.cpp
+# ("parameters stored in DSP chip"); the same values in RIVeR-Lab/wpi_jaco. See ../shared/FACTS.md.
+# Link lengths (m): D1 0.2755, D2 0.41, D3 0.2073, D4 0.0741, D5 0.0741, D6 0.160, e2 0.0098;
+# wrist bend 60 deg, aa = 30 deg, k = sin(aa)/sin(2aa) = 0.577350.
+# Each joint: T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), theta_i = sign * q_i + offset.
+# Swap in your arm's calibrated values by copying this file and naming it in session.yaml
+# (arm.model: path/to/file.yaml) or with --arm-model.
+format: posegraph-map/arm-dh@1
+model: kinova-j2n6s300
+joint_units: radians          # q columns in captures.csv are radians (the SDK reports degrees)
+joints:
+  - {a_m: 0.0,  d_m: 0.2755,    alpha_rad: 1.5707963267948966, theta_sign: -1.0, theta_offset_rad: 0.0}
+  - {a_m: 0.41, d_m: 0.0,       alpha_rad: 3.141592653589793,  theta_sign: 1.0,  theta_offset_rad: -1.5707963267948966}
+  - {a_m: 0.0,  d_m: -0.0098,   alpha_rad: 1.5707963267948966, theta_sign: 1.0,  theta_offset_rad: 1.5707963267948966}
+  - {a_m: 0.0,  d_m: -0.250082, alpha_rad: 1.0471975511965976, theta_sign: 1.0,  theta_offset_rad: 0.0}
+  - {a_m: 0.0,  d_m: -0.085563, alpha_rad: 1.0471975511965976, theta_sign: 1.0,  theta_offset_rad: -3.141592653589793}
+  - {a_m: 0.0,  d_m: -0.202782, alpha_rad: 3.141592653589793,  theta_sign: 1.0,  theta_offset_rad: 1.5707963267948966}
+# d4 = -(D3 + k D4), d5 = -(k D4 + k D5), d6 = -(k D5 + D6).

@@ -1,0 +1,128 @@
+"""Arm forward kinematics from a classic DH table (Kinova JACO2 j2n6s300 by default).
+
+Each joint ``i`` contributes ``T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`` with
+``theta_i = sign_i * q_i + offset_i``; ``T_base_hand = T_1 ... T_6`` (hand = DH frame 6).
+Joint angles are radians. The parameters live in YAML under ``calib/`` so a user can swap
+in their arm's calibrated values.
+
+The Jacobian is the derivative of the hand pose in its own tangent space (GTSAM's
+right-perturbation convention, rotation first): ``T(q + dq) ~= T(q) @ Exp(J @ dq)``, so a
+joint-noise covariance ``S_q`` becomes the hand-pose covariance ``J S_q J^T``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from posegraph_map.errors import InputError
+from posegraph_map.geometry import invert, se3_log
+
+CALIB_DIR = Path(__file__).resolve().parents[1] / "calib"
+ARM_MODELS = {"kinova-j2n6s300": "jaco2_j2n6s300.yaml"}
+
+
+@dataclass(frozen=True)
+class DHJoint:
+    a_m: float
+    d_m: float
+    alpha_rad: float
+    theta_sign: float = 1.0
+    theta_offset_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class DHArm:
+    """A serial arm of revolute joints in classic DH form."""
+
+    name: str
+    joints: tuple[DHJoint, ...]
+
+    @property
+    def dof(self) -> int:
+        return len(self.joints)
+
+    def joint_transforms(self, q_rad: np.ndarray) -> list[np.ndarray]:
+        q = np.asarray(q_rad, dtype=float).reshape(-1)
+        if q.shape[0] != self.dof:
+            raise ValueError(f"{self.name}: expected {self.dof} joint angles, got {q.shape[0]}")
+        out = []
+        for joint, qi in zip(self.joints, q):
+            theta = joint.theta_sign * qi + joint.theta_offset_rad
+            ct, st = np.cos(theta), np.sin(theta)
+            ca, sa = np.cos(joint.alpha_rad), np.sin(joint.alpha_rad)
+            out.append(
+                np.array(
+                    [
+                        [ct, -st * ca, st * sa, joint.a_m * ct],
+                        [st, ct * ca, -ct * sa, joint.a_m * st],
+                        [0.0, sa, ca, joint.d_m],
+                        [0.0, 0.0, 0.0, 1.0],
+                    ]
+                )
+            )
+        return out
+
+    def forward(self, q_rad: np.ndarray) -> np.ndarray:
+        """T_base_hand for joint angles in radians."""
+        T = np.eye(4)
+        for Ti in self.joint_transforms(q_rad):
+            T = T @ Ti
+        return T
+
+    def jacobian(self, q_rad: np.ndarray, step_rad: float = 1e-6) -> np.ndarray:
+        """6 x dof body Jacobian (rotation rows first) by central differences."""
+        q = np.asarray(q_rad, dtype=float).reshape(-1)
+        J = np.zeros((6, self.dof))
+        for k in range(self.dof):
+            dq = np.zeros(self.dof)
+            dq[k] = step_rad
+            T_plus, T_minus = self.forward(q + dq), self.forward(q - dq)
+            J[:, k] = se3_log(invert(T_minus) @ T_plus) / (2 * step_rad)
+        return J
+
+    def hand_covariance(self, q_rad: np.ndarray, sigma_joint_rad: float | np.ndarray) -> np.ndarray:
+        """6x6 hand-pose covariance (rotation first, hand tangent space) from joint noise."""
+        J = self.jacobian(q_rad)
+        s = np.broadcast_to(np.asarray(sigma_joint_rad, dtype=float), (self.dof,))
+        return J @ np.diag(s**2) @ J.T
+
+    def with_errors(self, d_a_m=None, d_d_m=None, d_offset_rad=None) -> "DHArm":
+        """A copy with per-joint additive errors in a, d and the joint offset."""
+        zeros = np.zeros(self.dof)
+        da = zeros if d_a_m is None else np.asarray(d_a_m, float)
+        dd = zeros if d_d_m is None else np.asarray(d_d_m, float)
+        do = zeros if d_offset_rad is None else np.asarray(d_offset_rad, float)
+        joints = tuple(
+            replace(j, a_m=j.a_m + da[k], d_m=j.d_m + dd[k], theta_offset_rad=j.theta_offset_rad + do[k])
+            for k, j in enumerate(self.joints)
+        )
+        return DHArm(self.name + "+errors", joints)
+
+
+def load_arm(model: str | Path) -> DHArm:
+    """Load a DH arm by model name (``kinova-j2n6s300``) or from a YAML file path."""
+    path = CALIB_DIR / ARM_MODELS[str(model)] if str(model) in ARM_MODELS else Path(model)
+    if not path.is_file():
+        known = ", ".join(ARM_MODELS)
+        raise InputError(path, f"unknown arm model {str(model)!r} (known: {known}, or a path to a DH YAML file)")
+    try:
+        data = yaml.safe_load(path.read_text())
+        joints = tuple(
+            DHJoint(
+                a_m=float(j["a_m"]),
+                d_m=float(j["d_m"]),
+                alpha_rad=float(j["alpha_rad"]),
+                theta_sign=float(j.get("theta_sign", 1.0)),
+                theta_offset_rad=float(j.get("theta_offset_rad", 0.0)),
+            )
+            for j in data["joints"]
+        )
+    except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
+        raise InputError(path, f"not a DH arm file ({err})") from err
+    if not joints:
+        raise InputError(path, "no joints")
+    return DHArm(str(data.get("model", path.stem)), joints)
