@@ -1,0 +1,99 @@
+"""``posegraph-map run SESSION --out OUT`` and ``posegraph-map calibrate SESSION --out FILE``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+CONFIG_HELP = "YAML file with config sections (see OUT/config.yaml of any run for every key)."
+SET_HELP = "Override one setting, e.g. --set backend.robust_kernel=cauchy (repeatable; value read as YAML)."
+
+
+def _sink(spawn: bool, connect: Optional[str], serve: bool) -> tuple[str, Optional[str]]:
+    chosen = [name for name, on in (("spawn", spawn), ("connect", connect is not None), ("serve", serve)) if on]
+    if len(chosen) > 1:
+        raise typer.BadParameter("choose at most one of --spawn, --connect, --serve")
+    if not chosen:
+        return "save", None
+    return chosen[0], connect
+
+
+def run_command(
+    session: Path = typer.Argument(..., help="Session folder (session.yaml, captures.csv, color/, depth/)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder; written whole or not at all."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT when it holds an earlier run's output."),
+    spawn: bool = typer.Option(False, "--spawn", help="Send the recording to a newly spawned rerun viewer instead of OUT/recording.rrd."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="Send the recording to a running viewer at this URL."),
+    serve: bool = typer.Option(False, "--serve", help="Serve the recording to a web viewer."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars and no summary table."),
+) -> None:
+    """Refine a scan session and write the map, QR map, cameras, hand-eye, report, recording and wall map.
+
+    Examples:
+
+      posegraph-map run /tmp/paper --out /tmp/paper-map
+
+      posegraph-map run SESSION --out OUT --set arm.sigma_translation_m=0.01 --set use_icp_edges=false
+    """
+    from posegraph_map.config import load_config
+    from posegraph_map.pipeline import run
+    from posegraph_map.progress import make_progress
+
+    cfg = load_config(config, set_)
+    mode, url = _sink(spawn, connect, serve)
+    result = run(session, out, cfg, make_progress(quiet), recorder_mode=mode, recorder_url=url, overwrite=overwrite)
+    if not quiet:
+        from rich.console import Console
+
+        from posegraph_map.viz.summary import print_run_summary
+
+        console = Console()
+        print_run_summary(result.report, console)
+        if mode == "save" and cfg.output.recording:
+            console.print(f"Open the recording with:  rerun {out / 'recording.rrd'}")
+
+
+def calibrate_command(
+    session: Path = typer.Argument(..., help="Session folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="hand_eye.yaml to write (refuses to overwrite an existing file)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+) -> None:
+    """Hand-eye calibration from a wall scan: run the graph, write only T_hand_camera with its covariance.
+
+    Example:
+
+      posegraph-map calibrate /tmp/paper --out hand_eye.yaml
+    """
+    import numpy as np
+
+    from posegraph_map.config import load_config
+    from posegraph_map.errors import InputError
+    from posegraph_map.geometry import angle_between_rad, invert
+    from posegraph_map.pipeline import calibrate
+    from posegraph_map.progress import make_progress
+
+    if out.exists():
+        raise InputError(out, "already exists; refusing to overwrite it")
+    cfg = load_config(config, set_)
+    result = calibrate(session, out, cfg, make_progress(quiet))
+    g = result.graph
+    d = invert(result.session.T_hand_camera) @ g.T_hand_camera
+    sig = np.sqrt(np.clip(np.diag(g.cov_hand_eye), 0, None))
+    typer.echo(
+        f"wrote {out}: change from nominal {np.linalg.norm(d[:3, 3]) * 1e3:.2f} mm, "
+        f"{np.degrees(angle_between_rad(np.eye(3), d[:3, :3])):.3f} deg; 1-sigma "
+        f"{np.linalg.norm(sig[3:]) * 1e3:.2f} mm, {np.degrees(np.linalg.norm(sig[:3])):.3f} deg"
+    )
+    for w in g.warnings:
+        typer.echo(f"warning: {w}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run")(run_command)
+    app.command("calibrate")(calibrate_command)

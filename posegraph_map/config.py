@@ -1,0 +1,112 @@
+"""The whole pipeline's configuration: one pydantic root with a section per stage.
+
+Defaults live in the section models; a YAML file (``--config FILE``) and dotted command-line
+overrides (``--set backend.hand_eye_sigma_translation_m=0.01``) change them; the resolved
+config is written next to every output as ``OUT/config.yaml``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from posegraph_map.backend.config import BackendConfig, FusionConfig
+from posegraph_map.clouds.config import CloudConfig
+from posegraph_map.errors import InputError
+from posegraph_map.qr.config import QRConfig
+
+
+class ArmPriorConfig(BaseModel):
+    """How the arm's hand pose becomes a prior on each camera pose."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: Literal["auto", "reported", "fk"] = Field(
+        "reported",
+        description="Hand pose used as the prior: 'reported' (x, y, z, rx, ry, rz columns), 'fk' (forward kinematics "
+        "of q1..q6 with calib/'s DH table), 'auto' (fk when joint columns exist, else reported).",
+    )
+    sigma_translation_m: float = Field(
+        0.006, gt=0, description="1-sigma per axis of the reported hand position, metres (JACO2: ~5 mm accuracy)."
+    )
+    sigma_rotation_rad: float = Field(
+        0.006, gt=0, description="1-sigma per axis of the reported hand orientation, radians (~0.35 deg)."
+    )
+    sigma_joint_rad: float = Field(
+        0.004, gt=0, description="1-sigma of each joint angle (encoder + model error) for the 'fk' source, radians."
+    )
+
+
+class OutputConfig(BaseModel):
+    """What the run writes besides the spec's tables."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    recording: bool = Field(True, description="Write OUT/recording.rrd (the rerun recording).")
+    wall_map: bool = Field(True, description="Write OUT/wall_map.png (the unrolled wall with every QR code).")
+    mesh: bool = Field(False, description="Also write OUT/mesh.ply (the TSDF surface mesh).")
+    display_points: int = Field(200_000, ge=1000, description="Points at most in each map shown in the recording.")
+    evaluate_truth: bool = Field(True, description="When SESSION/truth/ exists, report accuracy against it (never used to solve).")
+
+
+class PipelineConfig(BaseModel):
+    """Every setting of ``posegraph-map run``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    workers: int = Field(2, ge=1, description="Processes for the per-capture front-end and for ICP (the machine has 2 cores).")
+    use_qr_factors: bool = Field(True, description="Add QR landmark factors (ablation switch).")
+    use_icp_edges: bool = Field(True, description="Add ICP edges between overlapping captures (ablation switch).")
+    cache_dir: Path | None = Field(
+        None, description="Folder for the per-capture cloud cache (keyed by image content); None = no cache."
+    )
+    arm: ArmPriorConfig = Field(default_factory=ArmPriorConfig)
+    qr: QRConfig = Field(default_factory=QRConfig)
+    clouds: CloudConfig = Field(default_factory=CloudConfig)
+    backend: BackendConfig = Field(default_factory=BackendConfig)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+
+def _set_dotted(data: dict, dotted: str, value: Any, source: str) -> None:
+    keys = dotted.split(".")
+    node = data
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise InputError(None, f"cannot set '{dotted}': '{k}' is not a section", source)
+    node[keys[-1]] = value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> PipelineConfig:
+    """Defaults, then the YAML file, then ``key.sub=value`` overrides (values read as YAML)."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(path, "config file is missing")
+        try:
+            loaded = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as err:
+            raise InputError(path, f"is not valid YAML ({err})") from err
+        if not isinstance(loaded, dict):
+            raise InputError(path, "must be a mapping of sections")
+        data = loaded
+    for item in overrides or []:
+        if "=" not in item:
+            raise InputError(None, f"override {item!r} must look like section.key=value", "--set")
+        key, raw = item.split("=", 1)
+        _set_dotted(data, key.strip(), yaml.safe_load(raw), "--set")
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(path if path is not None else None, f"{first['msg']}", f"config key '{where}'") from err
+
+
+def config_yaml(config: PipelineConfig) -> str:
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,115 @@
+"""Accuracy against a simulator's ``truth/`` folder (the pipeline never reads truth to solve).
+
+All figures are returned in millimetres and degrees, the units people compare.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from posegraph_map.geometry import angle_between_rad, invert
+from posegraph_map.session import QRTruth
+
+
+@dataclass
+class MappedCode:
+    """A QR code as a method puts it in the world: what evaluation needs."""
+
+    text: str
+    p_world: np.ndarray
+    cov_world: np.ndarray | None = None
+
+
+def match_codes(estimated: list[MappedCode], truth: list[QRTruth]) -> list[tuple[MappedCode, QRTruth]]:
+    """Pair each estimated code with the true code of the same text nearest to it.
+
+    Texts can repeat on a wall; each true code is used at most once (greedy by distance).
+    """
+    candidates = []
+    for e in estimated:
+        for k, t in enumerate(truth):
+            if t.text == e.text:
+                candidates.append((float(np.linalg.norm(e.p_world - t.center_world)), id(e), k, e, t))
+    candidates.sort(key=lambda c: c[0])
+    used_e, used_t, pairs = set(), set(), []
+    for _, eid, k, e, t in candidates:
+        if eid in used_e or k in used_t:
+            continue
+        used_e.add(eid)
+        used_t.add(k)
+        pairs.append((e, t))
+    return pairs
+
+
+def qr_accuracy(estimated: list[MappedCode], truth: list[QRTruth]) -> dict:
+    """RMSE / median / max centre error (mm), codes found, and the covariance honesty."""
+    pairs = match_codes(estimated, truth)
+    out: dict = {"codes_true": len(truth), "codes_found": len(pairs), "codes_reported": len(estimated)}
+    if not pairs:
+        return out
+    err = np.array([e.p_world - t.center_world for e, t in pairs])
+    norm_mm = np.linalg.norm(err, axis=1) * 1e3
+    out.update(
+        rmse_mm=float(np.sqrt(np.mean(norm_mm**2))),
+        median_mm=float(np.median(norm_mm)),
+        max_mm=float(np.max(norm_mm)),
+        worst_code=pairs[int(np.argmax(norm_mm))][1].text,
+    )
+    sig = [np.sqrt(np.diag(e.cov_world)) for e, _ in pairs if e.cov_world is not None]
+    if len(sig) == len(pairs):
+        z2 = (err / np.maximum(np.array(sig), 1e-9)) ** 2
+        out["mean_normalised_sq_error_xyz"] = [float(v) for v in z2.mean(axis=0)]
+    return out
+
+
+def pose_accuracy(T_est: np.ndarray, T_true: np.ndarray) -> dict:
+    return {
+        "translation_mm": float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1e3),
+        "rotation_deg": float(np.degrees(angle_between_rad(T_est[:3, :3], T_true[:3, :3]))),
+    }
+
+
+def camera_accuracy(T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray]) -> dict:
+    ids = sorted(set(T_est) & set(T_true))
+    if not ids:
+        return {"cameras": 0}
+    pos = np.array([np.linalg.norm(T_est[i][:3, 3] - T_true[i][:3, 3]) for i in ids]) * 1e3
+    rot = np.degrees([angle_between_rad(T_est[i][:3, :3], T_true[i][:3, :3]) for i in ids])
+    return {
+        "cameras": len(ids),
+        "position_median_mm": float(np.median(pos)),
+        "position_max_mm": float(np.max(pos)),
+        "rotation_median_deg": float(np.median(rot)),
+        "rotation_max_deg": float(np.max(rot)),
+    }
+
+
+def map_accuracy(points_world: np.ndarray, wall_ply: Path, max_points: int = 200_000, seed: int = 0) -> dict:
+    """Distance (mm) from the fused points to the true wall mesh: median and 95th percentile."""
+    import open3d as o3d
+
+    if len(points_world) == 0:
+        return {"points": 0}
+    mesh = o3d.io.read_triangle_mesh(str(wall_ply))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    pts = np.asarray(points_world, dtype=np.float32)
+    if len(pts) > max_points:
+        pts = pts[np.random.default_rng(seed).choice(len(pts), max_points, replace=False)]
+    d = scene.compute_distance(o3d.core.Tensor(pts)).numpy() * 1e3
+    return {
+        "points": int(len(points_world)),
+        "median_mm": float(np.median(d)),
+        "p95_mm": float(np.percentile(d, 95)),
+        "max_mm": float(np.max(d)),
+    }
+
+
+def relative_pose_error(T_est_i_j: np.ndarray, T_true_i_j: np.ndarray) -> np.ndarray:
+    """Tangent-space error of a relative pose (rotation first), GTSAM convention."""
+    from posegraph_map.geometry import se3_log
+
+    return se3_log(invert(T_true_i_j) @ T_est_i_j)

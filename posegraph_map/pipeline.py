@@ -1,0 +1,560 @@
+"""The pipeline: session -> front-ends -> factor graph -> fusion -> outputs.
+
+``refine(session, config)`` is the algorithm end to end and writes nothing (a Recorder may
+be passed to watch it); ``run(session_dir, out_dir, config)`` reads, times, evaluates and
+writes every output of the spec atomically (a temporary folder beside OUT, then a rename).
+
+Stages (each timed, each with a progress bar):
+1. front-end, per capture on ``workers`` processes: decode and locate QR codes, prepare a
+   small camera-frame cloud (the full-resolution images are not kept);
+2. ICP edges between overlapping captures (pairs predicted from the arm-prior poses);
+3. the factor graph (arm priors, station priors, hand-eye prior, QR landmarks, ICP edges);
+4. fusion: the depth images streamed again with the refined poses into a TSDF.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from posegraph_map.config import PipelineConfig, config_yaml
+from posegraph_map.datatypes import IcpEdge, QRObservation
+from posegraph_map.errors import InputError
+from posegraph_map.geometry import angle_between_rad, invert, se3_log, transform_points
+from posegraph_map.progress import Progress
+from posegraph_map.session import (
+    Session,
+    Truth,
+    cameras_csv_text,
+    load_session,
+    load_truth,
+    write_hand_eye_yaml,
+)
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass
+class CaptureFrontEnd:
+    """What the front-end keeps of one capture (small: no full-resolution image)."""
+
+    capture_id: int
+    observations: list[QRObservation]
+    cloud: object | None  # clouds.PreparedCloud, None when the depth image is empty
+    valid_depth_fraction: float
+    timings: dict[str, float]
+    qr_rejected: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    """Everything ``refine`` computed; ``report`` is what report.json holds."""
+
+    session: Session
+    config: PipelineConfig
+    graph: object  # backend.GraphResult
+    front_end: dict[int, CaptureFrontEnd]
+    edges: list[IcpEdge]
+    map_points: np.ndarray
+    map_colors: np.ndarray
+    seed_T_world_camera: dict[int, np.ndarray]
+    seed_qr: dict[str, np.ndarray]
+    timings: dict[str, float]
+    warnings: list[str]
+    report: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- stage 1: front-end
+
+_FRONT: dict = {}
+
+
+def _front_init(session: Session, config: PipelineConfig) -> None:
+    _FRONT["session"] = session
+    _FRONT["config"] = config
+
+
+def _front_one(capture_index: int) -> CaptureFrontEnd:
+    from posegraph_map.clouds.prepare import CloudCache, prepare_cloud
+    from posegraph_map.qr.detect import detect_codes
+
+    session: Session = _FRONT["session"]
+    cfg: PipelineConfig = _FRONT["config"]
+    capture = session.captures[capture_index]
+    t0 = time.perf_counter()
+    color = session.read_color(capture)
+    depth = session.read_depth(capture)
+    t_read = time.perf_counter() - t0
+    valid = float(np.count_nonzero(depth)) / depth.size
+    detection = detect_codes(color, session.camera, depth if valid > 0 else None, capture.id, cfg.qr)
+    t1 = time.perf_counter()
+    cloud = None
+    if valid > 0:
+        if cfg.cache_dir is not None:
+            cache = CloudCache(cfg.cache_dir)
+            cloud = cache.get_or_compute(
+                [session.root / capture.color, session.root / capture.depth],
+                lambda: prepare_cloud(depth, session.camera, color, cfg.clouds),
+                extra=cfg.clouds.model_dump_json(),
+            )
+        else:
+            cloud = prepare_cloud(depth, session.camera, color, cfg.clouds)
+        if len(cloud) == 0:
+            cloud = None
+    timings = {"read_s": t_read, "qr_s": detection.timings.get("total", 0.0), "cloud_s": time.perf_counter() - t1}
+    rejected = [f"{r.text!r} ({r.reason})" for r in detection.rejected]
+    return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected)
+
+
+def run_front_end(session: Session, config: PipelineConfig, progress: Progress) -> dict[int, CaptureFrontEnd]:
+    n = len(session.captures)
+    out: dict[int, CaptureFrontEnd] = {}
+    with progress.stage("front-end: QR codes and clouds", total=n) as advance:
+        if config.workers <= 1 or n < 4:
+            _front_init(session, config)
+            try:
+                for k in range(n):
+                    r = _front_one(k)
+                    out[r.capture_id] = r
+                    advance(1)
+            finally:
+                _FRONT.clear()
+        else:
+            ctx = multiprocessing.get_context("fork")
+            with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_front_init, initargs=(session, config)) as pool:
+                for r in pool.map(_front_one, range(n), chunksize=max(1, min(8, n // (4 * config.workers)))):
+                    out[r.capture_id] = r
+                    advance(1)
+    return out
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def hand_poses(session: Session, config: PipelineConfig) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], str]:
+    """T_base_hand prior and its 6x6 covariance (hand tangent, rotation first) per capture."""
+    source = config.arm.source
+    if source == "auto":
+        source = "fk" if session.has_joints else "reported"
+    if source == "fk" and not session.has_joints:
+        raise InputError(session.root / "captures.csv", "arm.source is 'fk' but the session has no joint columns q1..q6")
+    poses, covs = {}, {}
+    arm = None
+    if source == "fk":
+        from posegraph_map.kinematics import load_arm
+
+        arm = load_arm(session.arm_model)
+    base_cov = np.diag([config.arm.sigma_rotation_rad**2] * 3 + [config.arm.sigma_translation_m**2] * 3)
+    for c in session.captures:
+        if arm is not None:
+            poses[c.id] = arm.forward(c.joints_rad)
+            covs[c.id] = arm.hand_covariance(c.joints_rad, config.arm.sigma_joint_rad) + 1e-8 * np.eye(6)
+        else:
+            poses[c.id] = c.T_base_hand
+            covs[c.id] = base_cov
+    return poses, covs, source
+
+
+def seed_method(
+    session: Session, front: dict[int, CaptureFrontEnd], T_base_hand: dict[int, np.ndarray]
+) -> tuple[dict[int, np.ndarray], dict[str, np.ndarray]]:
+    """The seed paper's answer: reported poses, nominal hand-eye, QR centres from depth."""
+    T = {
+        c.id: session.stations[c.station].T_world_base @ T_base_hand[c.id] @ session.T_hand_camera for c in session.captures
+    }
+    sums: dict[str, list[np.ndarray]] = {}
+    for fe in front.values():
+        for o in fe.observations:
+            if o.p_camera is not None:
+                sums.setdefault(o.text, []).append(transform_points(T[fe.capture_id], o.p_camera))
+    return T, {text: np.mean(ps, axis=0) for text, ps in sums.items()}
+
+
+def merged_cloud(
+    front: dict[int, CaptureFrontEnd], T_world_camera: dict[int, np.ndarray], max_points: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The prepared clouds moved into the world and concatenated (the seed's pcmerge)."""
+    pts, cols = [], []
+    for cid, fe in front.items():
+        if fe.cloud is None or cid not in T_world_camera:
+            continue
+        pts.append(transform_points(T_world_camera[cid], fe.cloud.points.astype(np.float64)))
+        c = fe.cloud.colors
+        cols.append(c if c is not None else np.full((len(fe.cloud), 3), 180, np.uint8))
+    if not pts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    P, C = np.concatenate(pts), np.concatenate(cols)
+    if len(P) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(P), max_points, replace=False))
+        P, C = P[keep], C[keep]
+    return P, C
+
+
+# --------------------------------------------------------------------------- the algorithm
+
+
+def refine(
+    session: Session, config: PipelineConfig | None = None, progress: Progress | None = None, recorder=None, fuse_map: bool = True
+) -> RunResult:
+    """Refine a loaded session end to end; returns the result and writes nothing.
+
+    ``recorder`` (a ``viz.recorder.Recorder``) watches the captures stream by during fusion;
+    ``fuse_map=False`` stops after the graph (hand-eye calibration only).
+    """
+    from posegraph_map.backend.fusion import fuse
+    from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
+    from posegraph_map.clouds.pairs import candidate_pairs
+    from posegraph_map.clouds.registration import register_pairs
+
+    cfg = config or PipelineConfig()
+    progress = progress or Progress()
+    if recorder is None:
+        from posegraph_map.viz.recorder import NullRecorder
+
+        recorder = NullRecorder()
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+
+    t = time.perf_counter()
+    front = run_front_end(session, cfg, progress)
+    timings["front_end_s"] = time.perf_counter() - t
+    empty = [cid for cid, fe in front.items() if fe.valid_depth_fraction == 0.0]
+    if empty:
+        warnings.append(f"captures with empty depth (QR bearings and arm prior only, no cloud): {empty}")
+    if len(empty) == len(front):
+        raise InputError(session.root / "captures.csv", "every depth image of the session is empty (all zeros)")
+
+    T_base_hand, cov_hand, source = hand_poses(session, cfg)
+    seed_T, seed_qr = seed_method(session, front, T_base_hand)
+
+    t = time.perf_counter()
+    edges: list[IcpEdge] = []
+    if cfg.use_icp_edges:
+        clouds = {cid: fe.cloud for cid, fe in front.items() if fe.cloud is not None}
+        poses = {cid: seed_T[cid] for cid in clouds}
+        depths = {cid: clouds[cid].median_depth_m for cid in clouds}
+        pairs = candidate_pairs(poses, session.camera, cfg.clouds, median_depth_m=depths)
+        with progress.stage("ICP edges", total=len(pairs)) as advance:
+            last = [0]
+
+            def on_progress(done: int, total: int) -> None:
+                advance(done - last[0])
+                last[0] = done
+
+            edges = register_pairs(clouds, pairs, poses, cfg.clouds, workers=cfg.workers, progress=on_progress)
+        timings["icp_pairs_tried"] = len(pairs)
+    timings["icp_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    captures_in = [CaptureInput(c.id, c.station, T_base_hand[c.id], cov_hand[c.id]) for c in session.captures]
+    stations_in = [StationInput(s.id, s.T_world_base, s.sigma_translation_m, s.sigma_rotation_rad) for s in session.stations.values()]
+    observations = [o for fe in front.values() for o in fe.observations] if cfg.use_qr_factors else []
+    with progress.stage("factor graph", total=None):
+        graph = refine_graph(captures_in, stations_in, session.T_hand_camera, observations, edges, cfg.backend)
+    timings["graph_s"] = time.perf_counter() - t
+    warnings.extend(graph.warnings)
+
+    points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    if fuse_map:
+        t = time.perf_counter()
+        recorder.log_setup(session.name, session.camera, graph.T_world_base)
+
+        def frames(advance):
+            for c in session.captures:
+                color, depth = session.read_color(c), session.read_depth(c)
+                T = graph.T_world_camera[c.id]
+                quads = [(o.text, o.corners_px) for o in front[c.id].observations]
+                recorder.log_capture(c.id, T, T @ invert(graph.T_hand_camera), color, depth, session.camera.depth_scale, quads)
+                yield color, depth, T
+                advance(1)
+
+        with progress.stage("fusion (TSDF)", total=len(session.captures)) as advance:
+            fused = fuse(frames(advance), session.camera, cfg.fusion)
+        points, colors = np.asarray(fused.points, dtype=np.float64), _as_uint8(fused.colors)
+        timings["fusion_s"] = time.perf_counter() - t
+
+    return RunResult(
+        session=session, config=cfg, graph=graph, front_end=front, edges=edges,
+        map_points=points, map_colors=colors,
+        seed_T_world_camera=seed_T, seed_qr=seed_qr, timings=timings, warnings=warnings,
+        report={"hand_pose_source": source},
+    )
+
+
+def _as_uint8(colors) -> np.ndarray:
+    c = np.asarray(colors)
+    if c.size and c.dtype != np.uint8:
+        c = np.clip(c * (255.0 if c.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    return c
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _stats(values) -> dict:
+    v = np.asarray(list(values), dtype=float)
+    if v.size == 0:
+        return {"count": 0}
+    return {"count": int(v.size), "median": float(np.median(v)), "max": float(np.max(v))}
+
+
+def build_report(result: RunResult, truth: Truth | None) -> dict:
+    """report.json: counts, stage timings, residuals, warnings, accuracy against truth."""
+    from posegraph_map import evaluation as ev
+
+    g = result.graph
+    s = result.session
+    nominal = s.T_hand_camera
+    d_he = invert(nominal) @ g.T_hand_camera
+    sig = np.sqrt(np.clip(np.diag(g.cov_hand_eye), 0, None))
+    obs_count = sum(len(fe.observations) for fe in result.front_end.values())
+    report = {
+        "session": s.name,
+        "captures": len(s.captures),
+        "stations": len(s.stations),
+        **result.report,
+        "qr": {
+            "observations": obs_count,
+            "bearing_only": sum(o.bearing_only for fe in result.front_end.values() for o in fe.observations),
+            "codes": len(g.landmarks),
+            "rejected": {str(cid): fe.qr_rejected for cid, fe in result.front_end.items() if fe.qr_rejected},
+        },
+        "icp": {"pairs_tried": int(result.timings.get("icp_pairs_tried", 0)), "edges_kept": len(result.edges),
+                "rank_histogram": _rank_histogram(result.edges)},
+        "hand_eye": {
+            "change_translation_mm": float(np.linalg.norm(d_he[:3, 3]) * 1e3),
+            "change_rotation_deg": float(np.degrees(angle_between_rad(np.eye(3), d_he[:3, :3]))),
+            "sigma_rotation_deg": [float(v) for v in np.degrees(sig[:3])],
+            "sigma_translation_mm": [float(v) for v in sig[3:] * 1e3],
+            "observability": g.hand_eye_observability,
+        },
+        "residuals": g.residuals,
+        "outliers": g.outliers,
+        "flagged_captures": g.flagged_captures,
+        "optimizer": {"cost_per_iteration": [float(c) for c in g.cost_per_iteration]},
+        "map_points": int(len(result.map_points)),
+        "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s")},
+        "front_end_per_capture_s": {
+            k: _stats(fe.timings[k] for fe in result.front_end.values()) for k in ("read_s", "qr_s", "cloud_s")
+        },
+        "warnings": result.warnings,
+    }
+    if truth is not None and result.config.output.evaluate_truth:
+        ours_codes = [ev.MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
+        seed_codes = [ev.MappedCode(text, p) for text, p in result.seed_qr.items()]
+        seed_pts, _ = merged_cloud(result.front_end, result.seed_T_world_camera, 200_000)
+        report["accuracy"] = {
+            "posegraph_map": {
+                "qr": ev.qr_accuracy(ours_codes, truth.qr_codes),
+                "hand_eye": ev.pose_accuracy(g.T_hand_camera, truth.T_hand_camera),
+                "cameras": ev.camera_accuracy(g.T_world_camera, truth.T_world_camera),
+                "map": ev.map_accuracy(result.map_points, truth.wall_ply) if truth.wall_ply.is_file() else {},
+            },
+            "seed_method": {
+                "qr": ev.qr_accuracy(seed_codes, truth.qr_codes),
+                "hand_eye": ev.pose_accuracy(s.T_hand_camera, truth.T_hand_camera),
+                "cameras": ev.camera_accuracy(result.seed_T_world_camera, truth.T_world_camera),
+                "map": ev.map_accuracy(seed_pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
+            },
+        }
+    return report
+
+
+def _rank_histogram(edges: list[IcpEdge]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for e in edges:
+        out[str(e.rank)] = out.get(str(e.rank), 0) + 1
+    return out
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def qr_map_csv_text(landmarks) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["text", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z", "views", "size"])
+    for l in landmarks:
+        sig = np.sqrt(np.clip(np.diag(l.cov_world), 0, None))
+        size = "" if l.size_m is None or not np.isfinite(l.size_m) else f"{l.size_m:.5f}"
+        w.writerow([l.text, *(f"{v:.6f}" for v in l.p_world), *(f"{v:.6f}" for v in sig), l.views, size])
+    return buf.getvalue()
+
+
+def prepare_out_dir(out: Path, overwrite: bool) -> Path:
+    """A fresh temporary folder beside OUT; checks that OUT may be written."""
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise InputError(out, "exists and is not a folder")
+        if any(out.iterdir()):
+            if not overwrite:
+                raise InputError(out, "already exists and is not empty; pass --overwrite to replace an earlier run's output")
+            if not (out / "report.json").is_file():
+                raise InputError(out, "is not an earlier posegraph-map output (no report.json); refusing to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    return tmp
+
+
+def commit_out_dir(tmp: Path, out: Path) -> None:
+    out = Path(out)
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def write_outputs(result: RunResult, folder: Path) -> None:
+    import open3d as o3d
+
+    g = result.graph
+    (folder / "qr_map.csv").write_text(qr_map_csv_text(g.landmarks))
+    used = {cid: T for cid, T in g.T_world_camera.items()}
+    (folder / "cameras.csv").write_text(cameras_csv_text(used))
+    write_hand_eye_yaml(
+        folder / "hand_eye.yaml", g.T_hand_camera, g.cov_hand_eye,
+        comment="refined T_hand_camera (camera optical frame in the hand frame), metres;\n"
+        "covariance: 6x6, rotation first (rad^2, m^2), tangent space of this estimate (GTSAM Pose3).",
+    )
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(result.map_points))
+    if len(result.map_colors) == len(result.map_points):
+        pcd.colors = o3d.utility.Vector3dVector(result.map_colors.astype(np.float64) / 255.0)
+    if not o3d.io.write_point_cloud(str(folder / "map.ply"), pcd, write_ascii=False):
+        raise OSError(f"could not write {folder / 'map.ply'}")
+    (folder / "config.yaml").write_text(config_yaml(result.config))
+
+
+def run(
+    session_dir: str | Path,
+    out: str | Path,
+    config: PipelineConfig | None = None,
+    progress: Progress | None = None,
+    recorder_mode: str = "save",
+    recorder_url: str | None = None,
+    overwrite: bool = False,
+) -> RunResult:
+    """``posegraph-map run``: refine and write every output of the spec into OUT."""
+    from posegraph_map.viz.recorder import make_recorder
+
+    cfg = config or PipelineConfig()
+    progress = progress or Progress()
+    out = Path(out)
+    t_all = time.perf_counter()
+    t = time.perf_counter()
+    session = load_session(session_dir)
+    truth = load_truth(session_dir) if cfg.output.evaluate_truth else None
+    load_s = time.perf_counter() - t
+    tmp = prepare_out_dir(out, overwrite)
+    try:
+        mode = recorder_mode if cfg.output.recording else "none"
+        recorder = make_recorder(mode, tmp / "recording.rrd", recorder_url)
+        result = refine(session, cfg, progress, recorder)
+        result.timings["load_s"] = load_s
+        t = time.perf_counter()
+        write_outputs(result, tmp)
+        result.timings["write_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        _record_results(result, recorder, truth, cfg)
+        recorder.close()
+        result.timings["recording_s"] = time.perf_counter() - t + result.timings.get("recording_s", 0.0)
+        if cfg.output.wall_map:
+            t = time.perf_counter()
+            _write_wall_map(result, tmp / "wall_map.png")
+            result.timings["wall_map_s"] = time.perf_counter() - t
+        result.timings["total_s"] = time.perf_counter() - t_all
+        result.report = build_report(result, truth)
+        (tmp / "report.json").write_text(json.dumps(result.report, indent=2, default=_json_default))
+        commit_out_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return result
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _record_results(result: RunResult, recorder, truth: Truth | None, cfg: PipelineConfig) -> None:
+    g = result.graph
+    if g.landmarks:
+        truth_p = None
+        if truth is not None:
+            from posegraph_map.evaluation import MappedCode, match_codes
+
+            codes = [MappedCode(l.text, l.p_world) for l in g.landmarks]
+            matched = {id(c): t for c, t in match_codes(codes, truth.qr_codes)}
+            truth_p = np.array([matched[id(c)].center_world if id(c) in matched else np.full(3, np.nan) for c in codes])
+        recorder.log_landmarks(
+            [l.key for l in g.landmarks], np.array([l.p_world for l in g.landmarks]),
+            np.array([l.cov_world for l in g.landmarks]), truth_p,
+        )
+    before = merged_cloud(result.front_end, result.seed_T_world_camera, cfg.output.display_points)
+    recorder.log_map("before", *before)
+    n = len(result.map_points)
+    if n > cfg.output.display_points:
+        keep = np.sort(np.random.default_rng(0).choice(n, cfg.output.display_points, replace=False))
+        recorder.log_map("after", result.map_points[keep], result.map_colors[keep])
+    else:
+        recorder.log_map("after", result.map_points, result.map_colors)
+    if result.edges:
+        segs = [(g.T_world_camera[e.i][:3, 3], g.T_world_camera[e.j][:3, 3]) for e in result.edges]
+        res = np.array([_edge_whitened(e, g.T_world_camera) for e in result.edges])
+        outl = {(o.get("i"), o.get("j")) for o in g.outliers if o.get("type") == "icp"}
+        recorder.log_edges("icp", segs, res, np.array([(e.i, e.j) in outl for e in result.edges]))
+    recorder.log_optimizer(list(g.cost_per_iteration), None)
+
+
+def _edge_whitened(edge: IcpEdge, T: dict[int, np.ndarray]) -> float:
+    r = se3_log(invert(edge.T_i_j) @ invert(T[edge.i]) @ T[edge.j])
+    return float(np.sqrt(max(r @ edge.information @ r, 0.0)))
+
+
+def _write_wall_map(result: RunResult, path: Path) -> None:
+    from posegraph_map.viz.wall_map import WallCode, render_wall_map
+
+    codes = [WallCode(l.text, l.p_world, l.size_m or 0.02) for l in result.graph.landmarks]
+    render_wall_map(result.map_points, result.map_colors, codes, path)
+
+
+def calibrate(session_dir: str | Path, out_file: str | Path, config: PipelineConfig | None = None, progress: Progress | None = None) -> RunResult:
+    """``posegraph-map calibrate``: the same graph, no fusion; writes only the hand-eye YAML."""
+    cfg = (config or PipelineConfig()).model_copy(deep=True)
+    session = load_session(session_dir)
+    result = refine(session, cfg, progress, fuse_map=False)
+    out_file = Path(out_file)
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    write_hand_eye_yaml(
+        out_file, result.graph.T_hand_camera, result.graph.cov_hand_eye,
+        comment=f"T_hand_camera refined by posegraph-map calibrate from {Path(session_dir).name};\n"
+        "covariance: 6x6, rotation first (rad^2, m^2), tangent space of this estimate.",
+    )
+    return result
