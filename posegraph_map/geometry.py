@@ -29,6 +29,8 @@ from posegraph_map.errors import RotationError
 EulerConvention = Literal["kinova-euler-xyz", "rpy-zyx"]
 EULER_CONVENTIONS: tuple[str, ...] = ("kinova-euler-xyz", "rpy-zyx")
 ROTATION_TOLERANCE = 1e-6
+_GIMBAL_COS = 1e-12  # |cos(middle angle)| below this is treated as exact gimbal lock
+_SMALL_ANGLE_RAD = 1e-2  # below this the SE(3) series are evaluated by Taylor expansion
 
 
 # --------------------------------------------------------------------------- rotations
@@ -69,7 +71,7 @@ def check_rotation(R: np.ndarray, tol: float = ROTATION_TOLERANCE) -> np.ndarray
     """Return ``R`` as a float64 array; raise RotationError if it is not a proper rotation."""
     problem = rotation_problem(R, tol)
     if problem is not None:
-        raise RotationError(problem)
+        raise RotationError(f"{problem}: {np.asarray(R).tolist()}")
     return np.asarray(R, dtype=float)
 
 
@@ -112,32 +114,28 @@ def euler_from_matrix(R: np.ndarray, convention: EulerConvention) -> np.ndarray:
     """Angles (rx, ry, rz) in radians with ``matrix_from_euler(angles, convention) == R``.
 
     Near gimbal lock (middle angle at +-90 deg) the split between the first and third
-    angle is arbitrary; the returned angles still reproduce ``R``.
+    angle is arbitrary (at the lock itself the free angle is set to 0); the returned angles
+    still reproduce ``R`` to rounding error. The middle angle comes from ``atan2`` (not
+    ``asin``), and the last angle is solved from what the other two leave, so no
+    ill-conditioned step is taken near the lock.
     """
     R = np.asarray(R, dtype=float)
     if convention == "kinova-euler-xyz":
-        # R = Rx(a) Ry(b) Rz(c): r13 = sin b, r23 = -sin a cos b, r33 = cos a cos b,
-        # r12 = -cos b sin c, r11 = cos b cos c (FACTS.md: the Kinova inverse).
-        sb = np.clip(R[0, 2], -1.0, 1.0)
-        b = np.arcsin(sb)
-        if abs(sb) < 1.0 - 1e-9:
-            a = np.arctan2(-R[1, 2], R[2, 2])
-            c = np.arctan2(-R[0, 1], R[0, 0])
-        else:  # gimbal lock: put everything in a, c = 0
-            c = 0.0
-            a = np.arctan2(R[2, 1], R[1, 1])
+        # R = Rx(a) Ry(b) Rz(c): r13 = sin b, r11 = cos b cos c, r12 = -cos b sin c
+        # (FACTS.md: the Kinova inverse a = atan2(-r23, r33), b = asin(r13), c = atan2(-r12, r11)).
+        cb = float(np.hypot(R[0, 0], R[0, 1]))
+        b = float(np.arctan2(R[0, 2], cb))
+        c = float(np.arctan2(-R[0, 1], R[0, 0])) if cb > _GIMBAL_COS else 0.0
+        M = R @ Rz(c).T @ Ry(b).T  # = Rx(a)
+        a = float(np.arctan2(M[2, 1], M[1, 1]))
         return np.array([a, b, c])
     if convention == "rpy-zyx":
-        # R = Rz(c) Ry(b) Rx(a): r31 = -sin b, r32 = cos b sin a, r33 = cos b cos a,
-        # r21 = sin c cos b, r11 = cos c cos b.
-        sb = np.clip(-R[2, 0], -1.0, 1.0)
-        b = np.arcsin(sb)
-        if abs(sb) < 1.0 - 1e-9:
-            a = np.arctan2(R[2, 1], R[2, 2])
-            c = np.arctan2(R[1, 0], R[0, 0])
-        else:
-            a = 0.0
-            c = np.arctan2(-R[0, 1], R[1, 1])
+        # R = Rz(c) Ry(b) Rx(a): r31 = -sin b, r32 = cos b sin a, r33 = cos b cos a.
+        cb = float(np.hypot(R[2, 1], R[2, 2]))
+        b = float(np.arctan2(-R[2, 0], cb))
+        a = float(np.arctan2(R[2, 1], R[2, 2])) if cb > _GIMBAL_COS else 0.0
+        M = R @ Rx(a).T @ Ry(b).T  # = Rz(c)
+        c = float(np.arctan2(M[1, 0], M[0, 0]))
         return np.array([a, b, c])
     raise ValueError(f"unknown orientation convention {convention!r}; use one of {EULER_CONVENTIONS}")
 
@@ -199,11 +197,12 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     omega = rotvec_from_matrix(T[:3, :3])
     theta = np.linalg.norm(omega)
     W = skew(omega)
-    if theta < 1e-9:
-        V_inv = np.eye(3) - 0.5 * W
+    if theta < _SMALL_ANGLE_RAD:  # (1 - (t/2) cot(t/2)) / t^2 cancels badly for small t
+        coeff = 1.0 / 12.0 + theta**2 / 720.0 + theta**4 / 30240.0
     else:
         half = 0.5 * theta
-        V_inv = np.eye(3) - 0.5 * W + (1.0 - half / np.tan(half)) / theta**2 * (W @ W)
+        coeff = (1.0 - half / np.tan(half)) / theta**2
+    V_inv = np.eye(3) - 0.5 * W + coeff * (W @ W)
     return np.concatenate([omega, V_inv @ T[:3, 3]])
 
 
@@ -213,10 +212,13 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     omega, v = xi[:3], xi[3:]
     theta = np.linalg.norm(omega)
     W = skew(omega)
-    if theta < 1e-9:
-        V = np.eye(3) + 0.5 * W
+    if theta < _SMALL_ANGLE_RAD:  # (1 - cos t) / t^2 and (t - sin t) / t^3 cancel badly
+        B = 0.5 - theta**2 / 24.0 + theta**4 / 720.0
+        C = 1.0 / 6.0 - theta**2 / 120.0 + theta**4 / 5040.0
     else:
-        V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * (W @ W)
+        B = (1.0 - np.cos(theta)) / theta**2
+        C = (theta - np.sin(theta)) / theta**3
+    V = np.eye(3) + B * W + C * (W @ W)
     return make_T(matrix_from_rotvec(omega), V @ v)
 
 
