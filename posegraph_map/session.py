@@ -131,44 +131,44 @@ class Session:
     # -- images -----------------------------------------------------------------------
     def read_color(self, capture: Capture) -> np.ndarray:
         """HxWx3 uint8 RGB colour image of a capture."""
-        return read_color_image(self.root / capture.color, self.camera)
+        return read_color_image(self.root / capture.color, self.camera, f"capture {capture.id}")
 
     def read_depth(self, capture: Capture) -> np.ndarray:
         """HxW uint16 depth image of a capture (0 = no depth)."""
-        return read_depth_image(self.root / capture.depth, self.camera)
+        return read_depth_image(self.root / capture.depth, self.camera, f"capture {capture.id}")
 
 
 # --------------------------------------------------------------------------- images
 
 
-def read_color_image(path: Path, camera: CameraIntrinsics | None = None) -> np.ndarray:
+def read_color_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
     import cv2
 
     if not path.is_file():
-        raise InputError(path, "colour image file is missing")
+        raise InputError(path, "colour image file is missing", where)
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise InputError(path, "cannot be read as an image")
+        raise InputError(path, "cannot be read as an image", where)
     if camera is not None and bgr.shape[:2] != (camera.height, camera.width):
         raise InputError(
-            path, f"colour image is {bgr.shape[1]}x{bgr.shape[0]}, session.yaml camera says {camera.width}x{camera.height}"
+            path, f"colour image is {bgr.shape[1]}x{bgr.shape[0]}, session.yaml camera says {camera.width}x{camera.height}", where
         )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def read_depth_image(path: Path, camera: CameraIntrinsics | None = None) -> np.ndarray:
+def read_depth_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
     import cv2
 
     if not path.is_file():
-        raise InputError(path, "depth image file is missing")
+        raise InputError(path, "depth image file is missing", where)
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None:
-        raise InputError(path, "cannot be read as an image")
+        raise InputError(path, "cannot be read as an image", where)
     if depth.ndim != 2 or depth.dtype != np.uint16:
-        raise InputError(path, f"depth must be a single-channel 16-bit PNG, got dtype {depth.dtype} with shape {depth.shape}")
+        raise InputError(path, f"depth must be a single-channel 16-bit PNG, got dtype {depth.dtype} with shape {depth.shape}", where)
     if camera is not None and depth.shape != (camera.height, camera.width):
         raise InputError(
-            path, f"depth image is {depth.shape[1]}x{depth.shape[0]}, session.yaml camera says {camera.width}x{camera.height}"
+            path, f"depth image is {depth.shape[1]}x{depth.shape[0]}, session.yaml camera says {camera.width}x{camera.height}", where
         )
     return depth
 
@@ -180,9 +180,7 @@ def _check_keys(path: Path, where: str, mapping: Any, allowed: Iterable[str], re
     if not isinstance(mapping, dict):
         raise InputError(path, f"must be a mapping, got {type(mapping).__name__}", where or None)
     allowed = tuple(allowed)
-    for key in required:
-        if key not in mapping:
-            raise InputError(path, f"missing key '{key}'", where or None)
+    # misspellings first, so 'camra' says "did you mean 'camera'" rather than "missing 'camera'"
     for key in mapping:
         if key in allowed:
             continue
@@ -190,6 +188,9 @@ def _check_keys(path: Path, where: str, mapping: Any, allowed: Iterable[str], re
         if close:
             raise InputError(path, f"unknown key '{key}' (did you mean '{close[0]}'?)", where or None)
         log.warning("%s: %s: ignoring unknown key '%s'", path, where or "top level", key)
+    for key in required:
+        if key not in mapping:
+            raise InputError(path, f"missing key '{key}'", where or None)
     return mapping
 
 
@@ -453,6 +454,30 @@ def validate_session(session: Session, progress=None) -> dict:
 # --------------------------------------------------------------------------- writing
 
 
+class _ReadableDumper(yaml.SafeDumper):
+    """Safe YAML with vectors and matrix rows on one line each: ``translation: [0.0, 0.055, -0.065]``."""
+
+    def increase_indent(self, flow: bool = False, indentless: bool = False):  # noqa: D102
+        return super().increase_indent(flow, False)  # indent lists under their key
+
+
+def _represent_list(dumper: yaml.SafeDumper, data: list) -> yaml.Node:
+    flat = all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=bool(data) and flat)
+
+
+_ReadableDumper.add_representer(list, _represent_list)
+_ReadableDumper.add_representer(tuple, _represent_list)
+_ReadableDumper.add_multi_representer(np.floating, lambda d, v: d.represent_float(float(v)))
+_ReadableDumper.add_multi_representer(np.integer, lambda d, v: d.represent_int(int(v)))
+_ReadableDumper.add_representer(np.ndarray, lambda d, v: _represent_list(d, v.tolist()))
+
+
+def dump_yaml(data: Any) -> str:
+    """YAML text the way this package writes it (loadable by any safe loader)."""
+    return yaml.dump(data, Dumper=_ReadableDumper, sort_keys=False, allow_unicode=True, width=120)
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(text)
@@ -502,7 +527,7 @@ def write_session(session: Session, root: str | Path, overwrite: bool = False) -
     if not overwrite and (root / SESSION_YAML).exists():
         raise InputError(root / SESSION_YAML, "already exists; refusing to overwrite a session")
     _atomic_write_text(root / CAPTURES_CSV, captures_csv_text(session.captures))
-    _atomic_write_text(root / SESSION_YAML, yaml.safe_dump(session_yaml_dict(session), sort_keys=False))
+    _atomic_write_text(root / SESSION_YAML, dump_yaml(session_yaml_dict(session)))
 
 
 def write_hand_eye_yaml(path: Path, T_hand_camera: np.ndarray, covariance: np.ndarray | None = None, comment: str = "") -> None:
@@ -510,7 +535,7 @@ def write_hand_eye_yaml(path: Path, T_hand_camera: np.ndarray, covariance: np.nd
     if covariance is not None:
         data["covariance"] = [[float(v) for v in row] for row in covariance]
     head = "".join(f"# {line}\n" for line in comment.splitlines()) if comment else ""
-    _atomic_write_text(Path(path), head + yaml.safe_dump(data, sort_keys=False))
+    _atomic_write_text(Path(path), head + dump_yaml(data))
 
 
 def read_hand_eye_yaml(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -518,9 +543,14 @@ def read_hand_eye_yaml(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     T = parse_pose(path, "", data, extra_keys=("covariance",))
     cov = None
     if "covariance" in data:
-        cov = np.array(data["covariance"], dtype=float)
+        try:
+            cov = np.array(data["covariance"], dtype=float)
+        except (TypeError, ValueError) as err:
+            raise InputError(path, f"covariance must be a 6x6 matrix of numbers ({err})", "covariance") from err
         if cov.shape != (6, 6):
             raise InputError(path, f"covariance must be 6x6, got {cov.shape}", "covariance")
+        if not np.all(np.isfinite(cov)):
+            raise InputError(path, "covariance has NaN or infinite entries", "covariance")
     return T, cov
 
 
@@ -548,8 +578,8 @@ def read_cameras_csv(path: Path) -> dict[int, np.ndarray]:
     for line_no, r in rows:
         try:
             out[int(r["id"])] = T_from_xyz_quat([float(r[c]) for c in "xyz"], [float(r[c]) for c in ("qx", "qy", "qz", "qw")])
-        except ValueError as err:
-            raise InputError(path, str(err), f"line {line_no}") from err
+        except (TypeError, ValueError) as err:
+            raise InputError(path, f"malformed row ({err})", f"line {line_no}") from err
     return out
 
 
@@ -587,15 +617,20 @@ def qr_truth_csv_text(codes: list[QRTruth]) -> str:
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(QR_TRUTH_COLUMNS)
     for q in codes:
-        writer.writerow([q.text, repr(q.size_m), *(repr(float(v)) for v in q.center_world), *(repr(float(v)) for v in q.normal_world)])
+        writer.writerow([q.text, repr(float(q.size_m)), *(repr(float(v)) for v in q.center_world), *(repr(float(v)) for v in q.normal_world)])
     return out.getvalue()
 
 
 def read_qr_truth(path: Path) -> list[QRTruth]:
-    return [
-        QRTruth(r["text"], float(r["size"]), np.array([float(r[c]) for c in "xyz"]), np.array([float(r[c]) for c in ("nx", "ny", "nz")]))
-        for _, r in _read_table(path, QR_TRUTH_COLUMNS)
-    ]
+    codes = []
+    for line_no, r in _read_table(path, QR_TRUTH_COLUMNS):
+        try:
+            codes.append(
+                QRTruth(r["text"], float(r["size"]), np.array([float(r[c]) for c in "xyz"]), np.array([float(r[c]) for c in ("nx", "ny", "nz")]))
+            )
+        except (TypeError, ValueError) as err:
+            raise InputError(path, f"malformed row ({err})", f"line {line_no}") from err
+    return codes
 
 
 def load_truth(root: str | Path) -> Truth | None:
@@ -617,6 +652,6 @@ def write_truth(root: str | Path, truth: Truth) -> None:
     folder = Path(root) / "truth"
     folder.mkdir(parents=True, exist_ok=True)
     write_hand_eye_yaml(folder / "hand_eye.yaml", truth.T_hand_camera, comment="true T_hand_camera (simulator)")
-    _atomic_write_text(folder / "stations.yaml", yaml.safe_dump({"stations": _stations_to_yaml(truth.stations)}, sort_keys=False))
+    _atomic_write_text(folder / "stations.yaml", dump_yaml({"stations": _stations_to_yaml(truth.stations)}))
     _atomic_write_text(folder / "cameras.csv", cameras_csv_text(truth.T_world_camera))
     _atomic_write_text(folder / "qr_codes.csv", qr_truth_csv_text(truth.qr_codes))
