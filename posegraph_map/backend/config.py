@@ -1,0 +1,138 @@
+"""Configuration of the back-end: the factor graph (BackendConfig) and TSDF fusion (FusionConfig).
+
+Every length is in metres, every angle in radians; the unit is in the field name.
+Defaults live here and only here.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+RobustKernel = Literal["huber", "cauchy", "none"]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BackendConfig(_Section):
+    """The factor graph: priors, robust kernels, association, solver, reporting."""
+
+    # --- hand-eye prior
+    hand_eye_sigma_translation_m: float = Field(
+        0.02, gt=0, description="1-sigma (metres, per axis) of the nominal T_hand_camera's translation (CAD drawing)."
+    )
+    hand_eye_sigma_rotation_rad: float = Field(
+        0.052, gt=0, description="1-sigma (radians, per axis) of the nominal T_hand_camera's rotation (about 3 deg)."
+    )
+    # --- robust kernels (thresholds in whitened units: multiples of the factor's own sigma)
+    robust_kernel: RobustKernel = Field(
+        "huber", description="M-estimator on arm-prior, QR and ICP factors: 'huber', 'cauchy' or 'none'."
+    )
+    arm_robust_k: float = Field(
+        4.0, gt=0, description="Kernel threshold (whitened norm of the 6-vector) of the arm-prior factors; about sqrt of "
+        "the 99% chi-square quantile of 6 dof so that ordinary residuals keep full weight."
+    )
+    qr_robust_k: float = Field(3.5, gt=0, description="Kernel threshold (whitened norm) of the QR factors.")
+    icp_robust_k: float = Field(3.5, gt=0, description="Kernel threshold (whitened norm) of the ICP factors.")
+    # --- measurement models
+    qr_default_sigma_m: float = Field(
+        0.003, gt=0, description="1-sigma (metres, per axis) of a QR centre whose observation carries no covariance."
+    )
+    qr_min_sigma_m: float = Field(
+        0.0002, gt=0, description="Floor (metres) added in quadrature to every QR centre covariance (guards against "
+        "over-confident front-end covariances)."
+    )
+    icp_information_epsilon: float = Field(
+        1e-6, gt=0, description="Added to the diagonal of every ICP information matrix (1/rad^2, 1/m^2) so the noise "
+        "model is invertible; it makes unconstrained directions cost about nothing (sigma about 1000 m)."
+    )
+    station_min_sigma: float = Field(
+        1e-6, gt=0, description="Sigma (metres or radians) used when a station gives 0 for only one of its two sigmas."
+    )
+    # --- data association
+    association_split_distance_m: float = Field(
+        0.10, gt=0, description="Observations of one QR text whose world positions (nominal poses) are farther apart "
+        "than this (metres) plus their uncertainty are split into separate landmarks."
+    )
+    association_arm_error_m: float = Field(
+        0.02, ge=0, description="Expected error (metres, 1-sigma) of a nominal world position from arm and station "
+        "error, added to each observation's own sigma during association."
+    )
+    association_n_sigma: float = Field(
+        3.0, gt=0, description="Multiple of the combined sigma added to association_split_distance_m."
+    )
+    bearing_association_distance_m: float = Field(
+        0.10, gt=0, description="A bearing-only observation joins the landmark of its text whose centre lies within "
+        "this distance (metres) of its ray; otherwise it is left out with a warning."
+    )
+    bearing_default_depth_m: float = Field(
+        0.5, gt=0, description="Initial depth (metres) along the ray of a landmark seen only bearing-only without "
+        "enough parallax to triangulate."
+    )
+    bearing_min_parallax_rad: float = Field(
+        0.03, gt=0, description="Below this largest angle (radians) between its rays a bearing-only landmark is "
+        "weakly determined along the rays."
+    )
+    bearing_landmark_prior_sigma_m: float = Field(
+        1.0, gt=0, description="Weak prior (metres, per axis) on a landmark seen only bearing-only, at its initial "
+        "guess, so that the system stays solvable; reported as weakly determined when the data do not beat it."
+    )
+    weak_landmark_sigma_m: float = Field(
+        0.02, gt=0, description="A landmark whose largest posterior 1-sigma exceeds this (metres) is reported as "
+        "weakly determined."
+    )
+    # --- solver
+    max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations (count) at most.")
+    relative_error_tol: float = Field(
+        1e-7, gt=0, description="Stop when an iteration lowers the cost by less than this fraction."
+    )
+    absolute_error_tol: float = Field(1e-9, ge=0, description="Stop when an iteration lowers the cost by less than this.")
+    # --- reporting
+    outlier_probability: float = Field(
+        0.999, gt=0, lt=1, description="A factor whose squared whitened error exceeds the chi-square quantile of this "
+        "probability (its own degrees of freedom) is reported as an outlier."
+    )
+    compute_marginals: bool = Field(True, description="Compute marginal covariances of hand-eye and landmarks.")
+    # --- hand-eye observability
+    observability_ratio: float = Field(
+        0.5, gt=0, lt=1, description="A hand-eye direction whose posterior sigma exceeds this fraction of its prior "
+        "sigma is unobservable from the data: warned about, named, and kept at the nominal."
+    )
+    lock_unobservable: bool = Field(
+        True, description="Re-solve with a tight prior on the unobservable hand-eye directions (keep the nominal)."
+    )
+    lock_sigma_fraction: float = Field(
+        1e-3, gt=0, lt=1, description="Sigma of the lock prior as a fraction of the hand-eye prior sigma."
+    )
+
+
+class FusionConfig(_Section):
+    """TSDF fusion of depth images with refined poses (open3d VoxelBlockGrid, CPU)."""
+
+    voxel_size_m: float = Field(0.005, gt=0, description="TSDF voxel edge (metres).")
+    block_resolution: int = Field(8, ge=4, le=32, description="Voxels per block edge (count).")
+    trunc_voxels: float = Field(4.0, gt=0, description="Truncation distance in voxels (count).")
+    depth_min_m: float = Field(0.15, ge=0, description="Depth below this (metres) is dropped before integration.")
+    depth_max_m: float = Field(1.5, gt=0, description="Depth beyond this (metres) is dropped: D435 noise grows as Z^2.")
+    weighting: Literal["none", "near-repeat"] = Field(
+        "near-repeat", description="'near-repeat': a frame of median depth Z is integrated round((Z_ref/Z)^2) times "
+        "(1 to max_repeats), approximating weights proportional to 1/Z^2; 'none': every frame once."
+    )
+    weight_reference_depth_m: float = Field(
+        1.0, gt=0, description="Z_ref (metres): a frame at this median depth or farther is integrated once."
+    )
+    max_repeats: int = Field(4, ge=1, description="Most integrations (count) of one frame under 'near-repeat'.")
+    weight_threshold: float = Field(
+        1.0, gt=0, description="Voxels with less accumulated weight (integrations) are not extracted."
+    )
+    block_count: int | None = Field(
+        None, ge=16, description="Initial hash-map capacity (blocks); None = estimated from the first frame."
+    )
+    max_block_count: int = Field(
+        60000, ge=16, description="Memory bound (blocks, about 80 KB each at 8^3): beyond it no new blocks are "
+        "allocated and a warning is given."
+    )
+    extract_mesh: bool = Field(False, description="Also extract a triangle mesh (marching cubes).")

@@ -1,0 +1,120 @@
+"""The one CustomFactor of the graph: the arm prior, and the noise-model helpers.
+
+Variables (all GTSAM Pose3, right perturbation ``T * Exp(xi)``, rotation first):
+
+* ``W_i = T_world_camera[i]`` one per capture,
+* ``S_s = T_world_base[s]``   one per moving station (fixed stations are constants),
+* ``Y   = T_hand_camera``     the hand-eye transform.
+
+The arm reports ``M_i = T_base_hand[i]``; the graph predicts ``S^-1 W Y^-1``. The error is
+
+    e = Log(M^-1 S^-1 W Y^-1)            (6, in the tangent of the hand pose)
+
+so ``cov_hand`` (hand tangent space) is exactly its covariance. With ``Ad(.)`` the adjoint and
+``Jr^-1`` the inverse right Jacobian of SE(3) (``Pose3.LogmapDerivative``):
+
+    de/dW =  Jr^-1(e) Ad(Y)
+    de/dY = -Jr^-1(e) Ad(Y)
+    de/dS = -Jr^-1(e) Ad(Y W^-1 S)
+
+(from ``A Exp(v) = Exp(Ad_A v) A``). GTSAM has no built-in factor for ``S^-1 W Y^-1`` with
+``W`` and ``Y`` in this parameterisation, hence the CustomFactor; the QR and ICP factors are
+built-in (C++) because ``W`` is the camera pose itself (FACTS.md: few CustomFactors = fast).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gtsam
+import numpy as np
+
+
+def _fill(H, index: int, J: np.ndarray) -> None:
+    H[index] = np.asfortranarray(J)
+
+
+def _arm_error_fixed(T_hand_world: gtsam.Pose3, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    """Arm prior at a fixed station: keys (W, Y); ``T_hand_world = (S M)^-1`` bound first."""
+    W = values.atPose3(this.keys()[0])
+    Y = values.atPose3(this.keys()[1])
+    Y_inv = Y.inverse()
+    e = gtsam.Pose3.Logmap(T_hand_world.compose(W).compose(Y_inv))
+    if H is not None:
+        J = gtsam.Pose3.LogmapDerivative(e) @ Y.AdjointMap()
+        _fill(H, 0, J)
+        _fill(H, 1, -J)
+    return e
+
+
+def _arm_error_moving(T_hand_base: gtsam.Pose3, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    """Arm prior at a moving station: keys (S, W, Y); ``T_hand_base = M^-1`` bound first."""
+    S = values.atPose3(this.keys()[0])
+    W = values.atPose3(this.keys()[1])
+    Y = values.atPose3(this.keys()[2])
+    e = gtsam.Pose3.Logmap(T_hand_base.compose(S.inverse()).compose(W).compose(Y.inverse()))
+    if H is not None:
+        Jr_inv = gtsam.Pose3.LogmapDerivative(e)
+        J = Jr_inv @ Y.AdjointMap()
+        _fill(H, 0, -Jr_inv @ Y.compose(W.inverse()).compose(S).AdjointMap())
+        _fill(H, 1, J)
+        _fill(H, 2, -J)
+    return e
+
+
+def arm_prior_factor(
+    noise: gtsam.noiseModel.Base,
+    camera_key: int,
+    hand_eye_key: int,
+    T_base_hand: np.ndarray,
+    station_key: int | None = None,
+    T_world_base_fixed: np.ndarray | None = None,
+) -> gtsam.CustomFactor:
+    """Arm prior of one capture: a 2-key factor at a fixed station, a 3-key one at a moving station."""
+    M = gtsam.Pose3(np.asarray(T_base_hand, dtype=float))
+    if station_key is None:
+        if T_world_base_fixed is None:
+            raise ValueError("a fixed-station arm prior needs T_world_base_fixed")
+        T_world_hand = gtsam.Pose3(np.asarray(T_world_base_fixed, dtype=float)).compose(M)
+        return gtsam.CustomFactor(noise, [camera_key, hand_eye_key], partial(_arm_error_fixed, T_world_hand.inverse()))
+    return gtsam.CustomFactor(noise, [station_key, camera_key, hand_eye_key], partial(_arm_error_moving, M.inverse()))
+
+
+# --------------------------------------------------------------------------- noise models
+
+
+def robust(noise: gtsam.noiseModel.Base, kernel: str, k: float) -> gtsam.noiseModel.Base:
+    """Wrap ``noise`` in an M-estimator ('huber', 'cauchy') or return it ('none')."""
+    if kernel == "none":
+        return noise
+    if kernel == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), noise)
+    if kernel == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), noise)
+    raise ValueError(f"unknown robust kernel {kernel!r}")
+
+
+def pose_sigmas(sigma_rotation_rad: float, sigma_translation_m: float) -> gtsam.noiseModel.Diagonal:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rotation_rad] * 3 + [sigma_translation_m] * 3))
+
+
+def point_as_bearing_range(p_camera: np.ndarray, cov_p_camera: np.ndarray) -> tuple[gtsam.Unit3, float, np.ndarray]:
+    """A 3D point measurement as (bearing, range) with the first-order covariance of BearingRangeFactor3D.
+
+    The factor's bearing error lives in the 2D tangent of the measured Unit3 (its ``basis()``
+    B, 3x2); to first order d(bearing)/dp = B^T / r and d(range)/dp = u^T, so the 3x3 point
+    covariance maps to J cov J^T. Exact to first order: the squared whitened error equals the
+    point's Mahalanobis distance for small errors (tested).
+    """
+    p = np.asarray(p_camera, dtype=float)
+    r = float(np.linalg.norm(p))
+    u = gtsam.Unit3(p / r)
+    B = u.basis()
+    J = np.vstack([B.T / r, (p / r)[None, :]])
+    return u, r, J @ cov_p_camera @ J.T
+
+
+def icp_noise(information: np.ndarray, epsilon: float) -> gtsam.noiseModel.Gaussian:
+    """Noise model that carries the edge's (rank-deficient) information and ~nothing elsewhere."""
+    info = 0.5 * (information + information.T) + epsilon * np.eye(6)
+    return gtsam.noiseModel.Gaussian.Information(info)

@@ -1,0 +1,461 @@
+"""The factor graph that jointly refines camera poses, crawler stations, hand-eye and QR landmarks.
+
+This module owns GTSAM (with ``factors.py``); numpy arrays and the dataclasses below cross
+its boundary. The steps, as in GTSAM's examples:
+
+1. Variables (Pose3 right perturbation ``T * Exp(xi)``, rotation first): ``c(i)`` =
+   T_world_camera of capture i, ``s(k)`` = T_world_base of each moving station (fixed stations
+   are constants: the gauge), ``h(0)`` = T_hand_camera, ``l(j)`` = landmark j's centre (Point3,
+   world). Cameras are parameterised directly so that the QR and ICP factors are GTSAM's
+   built-in C++ factors; only the arm priors are CustomFactors (FACTS.md: that is the fast mix).
+2. Factors: arm prior per capture (robust), station priors, hand-eye prior, QR centre
+   (BearingRangeFactor3D with the point covariance mapped to bearing/range, robust),
+   bearing-only QR (BearingFactor3D, robust), ICP edges (BetweenFactorPose3 whose noise model
+   carries information only in the constrained directions, robust).
+3. Levenberg-Marquardt from the nominal poses, one ``iterate()`` at a time (cost recorded).
+4. Marginals of the hand-eye and the landmarks; hand-eye observability check (directions the
+   data do not improve over the prior are named, and kept at the nominal by a re-solve with
+   a tight prior there); residual statistics and outliers per factor type.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from posegraph_map.backend.association import LandmarkGroup, associate
+from posegraph_map.backend.config import BackendConfig
+from posegraph_map.backend.factors import arm_prior_factor, icp_noise, point_as_bearing_range, pose_sigmas, robust
+from posegraph_map.datatypes import IcpEdge, QRObservation
+from posegraph_map.errors import InputError
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, float], None]
+
+TANGENT_NAMES = (
+    "rotation about camera x",
+    "rotation about camera y",
+    "rotation about camera z",
+    "translation along camera x",
+    "translation along camera y",
+    "translation along camera z",
+)
+
+
+@dataclass
+class CaptureInput:
+    """One capture: its station, the arm's hand pose and that pose's 6x6 covariance (hand tangent)."""
+
+    id: int
+    station: int
+    T_base_hand: np.ndarray  # 4x4, reported or forward kinematics
+    cov_hand: np.ndarray  # 6x6, hand tangent space, rotation first
+
+
+@dataclass
+class StationInput:
+    """One crawler stop: nominal T_world_base and its per-axis sigmas (both 0 = fixed, the gauge)."""
+
+    id: int
+    T_world_base: np.ndarray
+    sigma_translation_m: float
+    sigma_rotation_rad: float
+
+    @property
+    def fixed(self) -> bool:
+        return self.sigma_translation_m == 0 and self.sigma_rotation_rad == 0
+
+
+@dataclass
+class Landmark:
+    """A refined QR landmark (one per distinct code; a repeated text gets ``text#2`` ...)."""
+
+    key: str
+    text: str
+    p_world: np.ndarray  # 3
+    cov_world: np.ndarray  # 3x3, m^2 (NaN when marginals were not computed)
+    views: int  # distinct captures that saw it
+    size_m: float | None
+    capture_ids: list[int]
+    bearing_only: bool = False
+    weakly_determined: bool = False
+
+
+@dataclass
+class GraphResult:
+    T_world_camera: dict[int, np.ndarray]
+    T_world_base: dict[int, np.ndarray]
+    T_hand_camera: np.ndarray
+    cov_hand_eye: np.ndarray  # 6x6, rotation first, tangent of T_hand_camera
+    landmarks: list[Landmark]
+    residuals: dict[str, dict[str, float]]
+    outliers: list[dict]
+    flagged_captures: list[int]
+    hand_eye_observability: dict
+    cost_per_iteration: list[float]
+    warnings: list[str]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Record:
+    """A factor plus what the report needs: its type, ids, un-robust noise model, degrees of freedom."""
+
+    type: str
+    factor: gtsam.NonlinearFactor
+    noise: gtsam.noiseModel.Base
+    dof: int
+    ids: dict
+
+
+def C(capture_id: int) -> int:
+    return gtsam.symbol("c", capture_id)
+
+
+def S(station_id: int) -> int:
+    return gtsam.symbol("s", station_id)
+
+
+def L(landmark_index: int) -> int:
+    return gtsam.symbol("l", landmark_index)
+
+
+H = gtsam.symbol("h", 0)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_inputs(captures: list[CaptureInput], stations: list[StationInput]) -> dict[int, StationInput]:
+    by_id = {}
+    for st in stations:
+        if st.id in by_id:
+            raise InputError(None, f"station id {st.id} appears twice", "stations")
+        if st.id < 0 or st.sigma_translation_m < 0 or st.sigma_rotation_rad < 0:
+            raise InputError(None, "station ids and sigmas must be non-negative", f"station {st.id}")
+        by_id[st.id] = st
+    if not any(st.fixed for st in stations):
+        raise InputError(None, "no station has both sigmas 0: nothing fixes the map frame", "stations")
+    seen = set()
+    for cap in captures:
+        if cap.id in seen or cap.id < 0:
+            raise InputError(None, f"capture id {cap.id} is negative or repeated", "captures")
+        seen.add(cap.id)
+        if cap.station not in by_id:
+            raise InputError(None, f"unknown station {cap.station}", f"capture {cap.id}")
+        if np.asarray(cap.cov_hand).shape != (6, 6) or not np.all(np.linalg.eigvalsh(cap.cov_hand) > 0):
+            raise InputError(None, "cov_hand must be a 6x6 positive definite matrix", f"capture {cap.id}")
+    return by_id
+
+
+# --------------------------------------------------------------------------- graph
+
+
+def _build(
+    captures, stations, T_hand_camera_nominal, qr, groups: list[LandmarkGroup], edges, config: BackendConfig, warnings
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[_Record], int]:
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    records: list[_Record] = []
+
+    def add(record: _Record) -> int:
+        graph.add(record.factor)
+        records.append(record)
+        return graph.size() - 1
+
+    # hand-eye
+    values.insert(H, gtsam.Pose3(T_hand_camera_nominal))
+    he_noise = pose_sigmas(config.hand_eye_sigma_rotation_rad, config.hand_eye_sigma_translation_m)
+    he_index = add(_Record("hand_eye", gtsam.PriorFactorPose3(H, gtsam.Pose3(T_hand_camera_nominal), he_noise), he_noise, 6, {}))
+
+    # stations
+    for st in stations.values():
+        if st.fixed:
+            continue
+        values.insert(S(st.id), gtsam.Pose3(st.T_world_base))
+        noise = pose_sigmas(max(st.sigma_rotation_rad, config.station_min_sigma), max(st.sigma_translation_m, config.station_min_sigma))
+        factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
+        add(_Record("station", factor, noise, 6, {"station": st.id}))
+
+    # cameras and arm priors
+    for cap in captures:
+        st = stations[cap.station]
+        T_world_camera = st.T_world_base @ cap.T_base_hand @ T_hand_camera_nominal
+        values.insert(C(cap.id), gtsam.Pose3(T_world_camera))
+        base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cap.cov_hand, dtype=float))
+        noise = robust(base, config.robust_kernel, config.arm_robust_k)
+        if st.fixed:
+            factor = arm_prior_factor(noise, C(cap.id), H, cap.T_base_hand, T_world_base_fixed=st.T_world_base)
+        else:
+            factor = arm_prior_factor(noise, C(cap.id), H, cap.T_base_hand, station_key=S(st.id))
+        add(_Record("arm", factor, base, 6, {"capture": cap.id, "station": st.id}))
+
+    # landmarks
+    floor = config.qr_min_sigma_m**2 * np.eye(3)
+    for j, group in enumerate(groups):
+        values.insert(L(j), group.p_world_init)
+        if group.bearing_only:
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, config.bearing_landmark_prior_sigma_m)
+            add(_Record("landmark_prior", gtsam.PriorFactorPoint3(L(j), group.p_world_init, noise), noise, 3, {"landmark": group.key}))
+        for index in group.observation_indices:
+            obs = qr[index]
+            ids = {"capture": obs.capture_id, "observation": index, "landmark": group.key}
+            if obs.bearing_only or obs.p_camera is None:
+                base = gtsam.noiseModel.Isotropic.Sigma(2, float(obs.bearing_sigma_rad))
+                factor = gtsam.BearingFactor3D(
+                    C(obs.capture_id), L(j), gtsam.Unit3(np.asarray(obs.ray_camera, float)),
+                    robust(base, config.robust_kernel, config.qr_robust_k),
+                )
+                add(_Record("qr_bearing", factor, base, 2, ids))
+            else:
+                cov = floor + (config.qr_default_sigma_m**2 * np.eye(3) if obs.cov_p_camera is None else np.asarray(obs.cov_p_camera, float))
+                u, r, cov_br = point_as_bearing_range(obs.p_camera, cov)
+                base = gtsam.noiseModel.Gaussian.Covariance(cov_br)
+                factor = gtsam.BearingRangeFactor3D(C(obs.capture_id), L(j), u, r, robust(base, config.robust_kernel, config.qr_robust_k))
+                add(_Record("qr_point", factor, base, 3, ids))
+
+    # ICP edges
+    known = {cap.id for cap in captures}
+    for k, edge in enumerate(edges):
+        if edge.i not in known or edge.j not in known:
+            warnings.append(f"ICP edge {edge.i}-{edge.j} names an unknown capture: ignored")
+            continue
+        if edge.rank <= 0 or not np.any(edge.information):
+            continue
+        base = icp_noise(np.asarray(edge.information, float), config.icp_information_epsilon)
+        factor = gtsam.BetweenFactorPose3(
+            C(edge.i), C(edge.j), gtsam.Pose3(np.asarray(edge.T_i_j, float)), robust(base, config.robust_kernel, config.icp_robust_k)
+        )
+        add(_Record("icp", factor, base, int(edge.rank), {"edge": k, "i": edge.i, "j": edge.j}))
+    return graph, values, records, he_index
+
+
+def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig, progress, stage: str):
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.max_iterations)
+    params.setRelativeErrorTol(config.relative_error_tol)
+    params.setAbsoluteErrorTol(config.absolute_error_tol)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    costs = [float(optimizer.error())]
+    for iteration in range(config.max_iterations):
+        optimizer.iterate()
+        costs.append(float(optimizer.error()))
+        if progress is not None:
+            progress(stage, (iteration + 1) / config.max_iterations)
+        decrease = costs[-2] - costs[-1]
+        if decrease <= config.absolute_error_tol or decrease <= config.relative_error_tol * costs[-2]:
+            break
+    if progress is not None:
+        progress(stage, 1.0)
+    return optimizer.values(), costs
+
+
+# --------------------------------------------------------------------------- observability
+
+
+def _observability(cov_prior: np.ndarray, cov_post: np.ndarray, config: BackendConfig) -> tuple[dict, list[np.ndarray]]:
+    """Compare the hand-eye posterior with its prior; return the report and unobservable directions.
+
+    In prior-whitened coordinates (z = P^-1/2 xi) the posterior covariance has eigenvalues
+    lambda; sqrt(lambda) is posterior/prior sigma of that direction. Directions with a ratio
+    above the threshold are unobservable; each returned vector is unit in whitened coordinates.
+    """
+    prior_sigma = np.sqrt(np.diag(cov_prior))
+    post_sigma = np.sqrt(np.clip(np.diag(cov_post), 0, None))
+    Pm = np.diag(1.0 / prior_sigma)
+    M = Pm @ cov_post @ Pm
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    ratios = np.sqrt(np.clip(lam, 0, None))
+    unobservable, names = [], []
+    for ratio, v in zip(ratios, V.T):
+        if ratio > config.observability_ratio:
+            unobservable.append(v)
+            names.append(_direction_name(v))
+    report = {
+        "directions": {
+            name: {"prior_sigma": float(p), "posterior_sigma": float(q), "ratio": float(q / p)}
+            for name, p, q in zip(TANGENT_NAMES, prior_sigma, post_sigma)
+        },
+        "eigen_ratios": [float(r) for r in ratios],
+        "unobservable": names,
+        "threshold_ratio": config.observability_ratio,
+        "locked_to_nominal": False,
+    }
+    return report, unobservable
+
+
+def _direction_name(v: np.ndarray) -> str:
+    v = v / np.linalg.norm(v)
+    order = np.argsort(-np.abs(v))
+    if abs(v[order[0]]) > 0.9:
+        return TANGENT_NAMES[order[0]]
+    parts = [f"{v[k]:+.2f} {TANGENT_NAMES[k]}" for k in order if abs(v[k]) > 0.2]
+    return "combination: " + ", ".join(parts)
+
+
+def _lock_prior(T_hand_camera_nominal, cov_prior, directions, config) -> gtsam.PriorFactorPose3:
+    Pm = np.diag(1.0 / np.sqrt(np.diag(cov_prior)))
+    info = np.linalg.inv(cov_prior)
+    for v in directions:
+        a = Pm @ v
+        info = info + np.outer(a, a) / config.lock_sigma_fraction**2
+    return gtsam.PriorFactorPose3(H, gtsam.Pose3(T_hand_camera_nominal), gtsam.noiseModel.Gaussian.Information(info))
+
+
+# --------------------------------------------------------------------------- residuals
+
+
+def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConfig):
+    by_type: dict[str, list[tuple[float, int]]] = defaultdict(list)
+    outliers = []
+    for rec in records:
+        w = rec.noise.whiten(rec.factor.unwhitenedError(values))
+        sq = float(w @ w)
+        by_type[rec.type].append((sq, rec.dof))
+        if sq > chi2.ppf(config.outlier_probability, rec.dof):
+            outliers.append({"type": rec.type, **rec.ids, "whitened_error": float(np.sqrt(sq)), "dof": rec.dof})
+    stats = {}
+    for kind, rows in by_type.items():
+        sq = np.array([r[0] for r in rows])
+        dof = np.array([r[1] for r in rows])
+        norms = np.sqrt(sq)
+        stats[kind] = {
+            "count": int(len(rows)),
+            "rms_whitened": float(np.sqrt(np.mean(sq))),
+            "median_whitened": float(np.median(norms)),
+            "max_whitened": float(np.max(norms)),
+            "chi2_per_dof": float(np.sum(sq) / max(int(np.sum(dof)), 1)),
+        }
+    outliers.sort(key=lambda o: -o["whitened_error"])
+    return stats, outliers
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def refine_graph(
+    captures: list[CaptureInput],
+    stations: list[StationInput],
+    T_hand_camera_nominal: np.ndarray,
+    qr: list[QRObservation],
+    edges: list[IcpEdge],
+    config: BackendConfig | None = None,
+    progress: Progress | None = None,
+) -> GraphResult:
+    """Jointly refine camera poses, stations, hand-eye and QR landmarks; see the module docstring."""
+    config = config or BackendConfig()
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    t0 = time.perf_counter()
+    by_station = _check_inputs(captures, stations)
+    T_hand_camera_nominal = np.asarray(T_hand_camera_nominal, dtype=float)
+    T_wc_nominal = {
+        cap.id: by_station[cap.station].T_world_base @ cap.T_base_hand @ T_hand_camera_nominal for cap in captures
+    }
+    groups, assoc_warnings = associate(qr, T_wc_nominal, config)
+    warnings += assoc_warnings
+    timings["association"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    graph, initial, records, he_index = _build(
+        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings
+    )
+    timings["build"] = time.perf_counter() - t0
+    log.info("graph: %d factors, %d variables", graph.size(), initial.size())
+
+    t0 = time.perf_counter()
+    values, costs = _solve(graph, initial, config, progress, "solve")
+    timings["solve"] = time.perf_counter() - t0
+
+    cov_prior = np.diag([config.hand_eye_sigma_rotation_rad**2] * 3 + [config.hand_eye_sigma_translation_m**2] * 3)
+    marginals = None
+    t0 = time.perf_counter()
+    if config.compute_marginals:
+        try:
+            marginals = gtsam.Marginals(graph, values)
+        except RuntimeError as err:  # indeterminant system: report, do not crash
+            warnings.append(f"marginal covariances unavailable: {err}")
+    timings["marginals"] = time.perf_counter() - t0
+
+    cov_hand_eye = np.full((6, 6), np.nan)
+    observability: dict = {"unobservable": [], "locked_to_nominal": False}
+    if marginals is not None:
+        cov_hand_eye = marginals.marginalCovariance(H)
+        observability, unobservable = _observability(cov_prior, cov_hand_eye, config)
+        if unobservable:
+            warnings.append(
+                "hand-eye not observable from this motion in: " + "; ".join(observability["unobservable"])
+                + (" (kept at the nominal)" if config.lock_unobservable else " (estimate there is prior + noise)")
+            )
+            if config.lock_unobservable:
+                t0 = time.perf_counter()
+                locked = gtsam.NonlinearFactorGraph(graph)
+                locked.replace(he_index, _lock_prior(T_hand_camera_nominal, cov_prior, unobservable, config))
+                values, costs_locked = _solve(locked, values, config, progress, "solve (hand-eye locked)")
+                costs += costs_locked[1:]
+                observability["locked_to_nominal"] = True
+                timings["solve_locked"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
+    residuals, outliers = _residuals(records, values, config)
+    flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
+    if flagged:
+        warnings.append(f"arm pose of capture(s) {flagged} disagrees with the other data beyond its covariance")
+    n_qr = sum(1 for o in outliers if o["type"].startswith("qr"))
+    if n_qr:
+        warnings.append(f"{n_qr} QR observation(s) are outliers")
+    timings["report"] = time.perf_counter() - t0
+
+    return GraphResult(
+        T_world_camera={cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures},
+        T_world_base={
+            st.id: (st.T_world_base.copy() if st.fixed else values.atPose3(S(st.id)).matrix()) for st in stations
+        },
+        T_hand_camera=values.atPose3(H).matrix(),
+        cov_hand_eye=cov_hand_eye,
+        landmarks=landmarks,
+        residuals=residuals,
+        outliers=outliers,
+        flagged_captures=flagged,
+        hand_eye_observability=observability,
+        cost_per_iteration=costs,
+        warnings=warnings,
+        timings=timings,
+    )
+
+
+def _landmarks(groups, qr, values, marginals, config, warnings) -> list[Landmark]:
+    landmarks = []
+    for j, group in enumerate(groups):
+        cov = np.full((3, 3), np.nan) if marginals is None else marginals.marginalCovariance(L(j))
+        capture_ids = sorted({qr[i].capture_id for i in group.observation_indices})
+        sizes = [qr[i].size_m for i in group.observation_indices if qr[i].size_m is not None]
+        weak = bool(np.isfinite(cov).all() and np.sqrt(np.max(np.linalg.eigvalsh(cov))) > config.weak_landmark_sigma_m)
+        if weak and not group.notes:
+            warnings.append(
+                f"landmark {group.key!r} is weakly determined: largest 1-sigma "
+                f"{np.sqrt(np.max(np.linalg.eigvalsh(cov))):.3f} m"
+            )
+        landmarks.append(
+            Landmark(
+                key=group.key,
+                text=group.text,
+                p_world=np.asarray(values.atPoint3(L(j)), dtype=float),
+                cov_world=cov,
+                views=len(capture_ids),
+                size_m=float(np.median(sizes)) if sizes else None,
+                capture_ids=capture_ids,
+                bearing_only=group.bearing_only,
+                weakly_determined=weak or bool(group.notes),
+            )
+        )
+    return landmarks
