@@ -146,3 +146,64 @@ def test_opencv_park_reproduces_visp_on_real_franka_data():
         limit_m = 0.06 if m == "rw-li" else 0.01
         assert np.linalg.norm(Xm[:3, 3] - visp_eMc[:3, 3]) < limit_m, m
         assert np.degrees(angle_between_rad(Xm[:3, :3], visp_eMc[:3, :3])) < 0.5, m
+
+
+# --------------------------------------------------------------------------- Open3D multiway
+
+
+def _corner_scene(rng: np.random.Generator, n: int = 60000) -> tuple[np.ndarray, np.ndarray]:
+    """Points and normals of a room corner (three planes) with a box on it: ICP is fully constrained."""
+    pts, nrm = [], []
+    for axis in range(3):
+        p = rng.uniform(0, 1.2, (n // 4, 3))
+        p[:, axis] = 0
+        nv = np.zeros(3)
+        nv[axis] = 1
+        pts.append(p)
+        nrm.append(np.tile(nv, (len(p), 1)))
+    box = rng.uniform(0, 1, (n // 4, 3)) * 0.2 + np.array([0.4, 0.4, 0.0])
+    face = rng.integers(0, 3, len(box))
+    box[np.arange(len(box)), face] = np.array([0.6, 0.6, 0.2])[face]
+    nb = np.zeros((len(box), 3))
+    nb[np.arange(len(box)), face] = 1
+    pts.append(box)
+    nrm.append(nb)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    return make_T(np.column_stack([x, np.cross(z, x), z]), eye)
+
+
+def test_multiway_registration_pulls_perturbed_cameras_back_together():
+    from posegraph_map.baselines.multiway import multiway_registration
+
+    rng = np.random.default_rng(2)
+    P, N = _corner_scene(rng)
+    truth, init, clouds = {}, {}, {}
+    for k in range(8):
+        a = np.radians(20 + 7 * k)
+        eye = np.array([0.3 + 1.4 * np.cos(a), 0.3 + 1.4 * np.sin(a), 0.9 + 0.05 * k])
+        T = _look_at(eye, np.array([0.45, 0.45, 0.2]))
+        truth[k] = T
+        init[k] = T if k == 0 else T @ _random_pose(rng, np.radians(1.0), 0.01)
+        p_cam = (P - T[:3, 3]) @ T[:3, :3]
+        n_cam = N @ T[:3, :3]
+        keep = (p_cam[:, 2] > 0.2) & (np.abs(p_cam[:, 0] / p_cam[:, 2]) < 0.6) & (np.abs(p_cam[:, 1] / p_cam[:, 2]) < 0.45)
+        keep &= np.einsum("ij,ij->i", n_cam, p_cam) < 0  # faces seen from the front
+        p_cam = p_cam[keep][rng.choice(int(keep.sum()), 4000, replace=False)]
+        clouds[k] = (p_cam + rng.normal(0, 0.001, p_cam.shape), None)
+    pairs = [(i, j) for i in range(8) for j in range(i + 1, min(8, i + 3))]
+    res = multiway_registration(clouds, init, pairs, reference_id=0)
+    assert res.reference_id == 0 and res.pairs_tried == len(pairs)
+    assert res.odometry_edges == 7 and res.loop_edges == 6
+    assert np.allclose(res.T_world_camera[0], truth[0])
+
+    def worst(T):
+        return max(np.linalg.norm(T[k][:3, 3] - truth[k][:3, 3]) for k in truth)
+
+    assert worst(init) > 0.01
+    assert worst(res.T_world_camera) < 0.004
