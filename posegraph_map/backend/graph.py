@@ -274,11 +274,8 @@ def _observability(cov_prior: np.ndarray, cov_post: np.ndarray, config: BackendC
     M = Pm @ cov_post @ Pm
     lam, V = np.linalg.eigh(0.5 * (M + M.T))
     ratios = np.sqrt(np.clip(lam, 0, None))
-    unobservable, names = [], []
-    for ratio, v in zip(ratios, V.T):
-        if ratio > config.observability_ratio:
-            unobservable.append(v)
-            names.append(_direction_name(v))
+    unobservable = [v for ratio, v in zip(ratios, V.T) if ratio > config.observability_ratio]
+    names = _subspace_names(np.array(unobservable).T) if unobservable else []
     report = {
         "directions": {
             name: {"prior_sigma": float(p), "posterior_sigma": float(q), "ratio": float(q / p)}
@@ -292,8 +289,26 @@ def _observability(cov_prior: np.ndarray, cov_post: np.ndarray, config: BackendC
     return report, unobservable
 
 
+def _subspace_names(U: np.ndarray) -> list[str]:
+    """Readable names of the span of U's orthonormal columns (prior-whitened tangent coordinates).
+
+    A tangent axis that lies (almost) inside the span is named by itself; what is left of the
+    span is named as a signed combination of axes.
+    """
+    inside = [k for k in range(6) if np.linalg.norm(U.T @ np.eye(6)[k]) > 0.9]
+    names = [TANGENT_NAMES[k] for k in inside]
+    if len(inside) < U.shape[1]:
+        E = np.eye(6)[:, inside]
+        rest = U - E @ (E.T @ U)  # the part of the span orthogonal to the named axes
+        u_, s_, _ = np.linalg.svd(rest, full_matrices=False)
+        for v in u_[:, : U.shape[1] - len(inside)].T:
+            names.append(_direction_name(v))
+    return names
+
+
 def _direction_name(v: np.ndarray) -> str:
     v = v / np.linalg.norm(v)
+    v = v if v[np.argmax(np.abs(v))] > 0 else -v
     order = np.argsort(-np.abs(v))
     if abs(v[order[0]]) > 0.9:
         return TANGENT_NAMES[order[0]]

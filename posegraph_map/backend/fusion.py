@@ -1,0 +1,214 @@
+"""TSDF fusion of depth images with refined camera poses (owns open3d's VoxelBlockGrid).
+
+``fuse`` streams frames (colour, depth, T_world_camera) into an open3d
+``t.geometry.VoxelBlockGrid`` on the CPU (FACTS.md: the legacy ScalableTSDFVolume returns an
+empty volume in this wheel) and extracts the zero crossing as a coloured point cloud (and
+optionally a mesh). VoxelBlockGrid integrates every frame with weight 1; D435 depth noise grows
+as Z^2, so under ``weighting='near-repeat'`` a frame of median depth Z is integrated
+round((Z_ref / Z)^2) times (capped), which approximates a 1/Z^2 weight per frame. Memory is
+bounded: once the hash map holds ``max_block_count`` blocks, later frames only update blocks
+that already exist.
+
+``merge_clouds`` is the seed paper's method for comparison: back-project every depth image,
+move it to the world, concatenate and voxel-downsample.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from posegraph_map.backend.config import FusionConfig
+from posegraph_map.datatypes import CameraIntrinsics
+from posegraph_map.geometry import invert, transform_points
+
+log = logging.getLogger(__name__)
+
+Frame = tuple[np.ndarray | None, np.ndarray, np.ndarray]  # (colour RGB uint8 HxWx3 or None, depth uint16 HxW, T_world_camera)
+
+
+@dataclass
+class FusionResult:
+    points: np.ndarray  # Nx3 float64, world frame, metres
+    colors: np.ndarray  # Nx3 uint8
+    mesh_vertices: np.ndarray | None = None  # Vx3
+    mesh_triangles: np.ndarray | None = None  # Tx3 int
+    mesh_colors: np.ndarray | None = None  # Vx3 uint8
+    stats: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _to_uint8(colors: np.ndarray) -> np.ndarray:
+    colors = np.asarray(colors, dtype=float)
+    if colors.size and colors.max() <= 1.0 + 1e-6:
+        colors = colors * 255.0
+    return np.clip(np.round(colors), 0, 255).astype(np.uint8)
+
+
+def _masked_depth(depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig) -> tuple[np.ndarray, float]:
+    """Depth with out-of-range pixels set to 0, and the median valid depth in metres (nan if none)."""
+    z = depth.astype(np.float64) * intrinsics.depth_scale
+    bad = (depth == 0) | (z < config.depth_min_m) | (z > config.depth_max_m)
+    out = depth.copy()
+    out[bad] = 0
+    valid = z[~bad]
+    return out, float(np.median(valid)) if valid.size else float("nan")
+
+
+def repeats_for_depth(median_depth_m: float, config: FusionConfig) -> int:
+    """How many times a frame is integrated (the 'near-repeat' weighting)."""
+    if config.weighting == "none" or not np.isfinite(median_depth_m):
+        return 1
+    return int(np.clip(round((config.weight_reference_depth_m / median_depth_m) ** 2), 1, config.max_repeats))
+
+
+def fuse(
+    frames: Iterable[Frame],
+    intrinsics: CameraIntrinsics,
+    config: FusionConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> FusionResult:
+    """Integrate frames into a TSDF and extract the surface; see the module docstring."""
+    config = config or FusionConfig()
+    t_start = time.perf_counter()
+    if intrinsics.has_distortion:
+        log.warning("fusion ignores lens distortion %s", intrinsics.distortion)
+    iterator = iter(frames)
+    first = next(iterator, None)
+    if first is None:
+        return FusionResult(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), stats={"frames": 0})
+    K = o3c.Tensor(intrinsics.K, o3c.float64)
+    depth_scale = 1.0 / intrinsics.depth_scale
+    trunc = float(config.trunc_voxels)
+
+    def images(frame: Frame):
+        color, depth, T_world_camera = frame
+        depth_masked, median_z = _masked_depth(np.asarray(depth), intrinsics, config)
+        depth_img = o3d.t.geometry.Image(np.ascontiguousarray(depth_masked.astype(np.uint16)))
+        color_img = None if color is None else o3d.t.geometry.Image(np.ascontiguousarray(np.asarray(color, np.uint8)))
+        extrinsic = o3c.Tensor(invert(np.asarray(T_world_camera, float)), o3c.float64)  # world -> camera
+        return depth_img, color_img, extrinsic, median_z
+
+    depth0, color0, ext0, _ = images(first)
+    with_color = color0 is not None
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        ("tsdf", "weight", "color") if with_color else ("tsdf", "weight"),
+        (o3c.float32, o3c.float32, o3c.float32) if with_color else (o3c.float32, o3c.float32),
+        ((1), (1), (3)) if with_color else ((1), (1)),
+        config.voxel_size_m,
+        config.block_resolution,
+        config.block_count or _initial_block_count(vbg_probe_blocks(depth0, K, ext0, depth_scale, config, trunc), config),
+        o3c.Device("CPU:0"),
+    )
+    warnings: list[str] = []
+    n_frames = n_integrations = 0
+    capped = False
+    for frame in itertools.chain([first], iterator):
+        depth_img, color_img, extrinsic, median_z = images(frame)
+        n_frames += 1
+        if not np.isfinite(median_z):
+            continue
+        coords = vbg.compute_unique_block_coordinates(depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc)
+        if vbg.hashmap().size() + coords.shape[0] > config.max_block_count:
+            _, found = vbg.hashmap().find(coords)
+            coords = coords[found]
+            if not capped:
+                capped = True
+                warnings.append(
+                    f"TSDF reached max_block_count={config.max_block_count} blocks at frame {n_frames}: later frames "
+                    "only refine the volume already allocated"
+                )
+            if coords.shape[0] == 0:
+                continue
+        for _ in range(repeats_for_depth(median_z, config)):
+            if with_color and color_img is not None:
+                vbg.integrate(coords, depth_img, color_img, K, K, extrinsic, depth_scale, config.depth_max_m, trunc)
+            else:
+                vbg.integrate(coords, depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc)
+            n_integrations += 1
+        if progress is not None:
+            progress(n_frames)
+
+    pcd = vbg.extract_point_cloud(config.weight_threshold)
+    points = pcd.point.positions.numpy().astype(np.float64) if "positions" in pcd.point else np.zeros((0, 3))
+    colors = _to_uint8(pcd.point.colors.numpy()) if with_color and "colors" in pcd.point else np.zeros((len(points), 3), np.uint8)
+    result = FusionResult(points, colors, warnings=warnings)
+    if config.extract_mesh and len(points):
+        mesh = vbg.extract_triangle_mesh(config.weight_threshold)
+        result.mesh_vertices = mesh.vertex.positions.numpy().astype(np.float64)
+        result.mesh_triangles = mesh.triangle.indices.numpy().astype(np.int64)
+        if with_color and "colors" in mesh.vertex:
+            result.mesh_colors = _to_uint8(mesh.vertex.colors.numpy())
+    blocks = int(vbg.hashmap().size())
+    result.stats = {
+        "frames": n_frames,
+        "integrations": n_integrations,
+        "blocks": blocks,
+        "memory_mb_estimate": blocks * config.block_resolution**3 * (20 if with_color else 8) / 1e6,
+        "points": int(len(points)),
+        "seconds": time.perf_counter() - t_start,
+    }
+    log.info("TSDF: %d frames, %d blocks, %d points", n_frames, blocks, len(points))
+    return result
+
+
+def vbg_probe_blocks(depth_img, K, extrinsic, depth_scale: float, config: FusionConfig, trunc: float) -> int:
+    """Number of blocks the first frame touches (sizes the initial hash map)."""
+    probe = o3d.t.geometry.VoxelBlockGrid(
+        ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1)), config.voxel_size_m, config.block_resolution, 1024,
+        o3c.Device("CPU:0"),
+    )
+    return int(probe.compute_unique_block_coordinates(depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc).shape[0])
+
+
+def _initial_block_count(first_frame_blocks: int, config: FusionConfig) -> int:
+    # A scan covers many frames' worth of wall; start at 8 frames and let the hash map grow.
+    return int(np.clip(8 * max(first_frame_blocks, 1), 1024, config.max_block_count))
+
+
+# --------------------------------------------------------------------------- the seed paper's merge
+
+
+def backproject(depth: np.ndarray, intrinsics: CameraIntrinsics, depth_min_m: float, depth_max_m: float,
+                stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (Nx3) of a depth image and the flat pixel indices they came from."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    z = depth[::stride, ::stride].astype(np.float64) * intrinsics.depth_scale
+    ok = (z > max(depth_min_m, 0.0)) & (z <= depth_max_m)
+    u, v, z = u[ok], v[ok], z[ok]
+    p = np.column_stack([(u - intrinsics.cx) / intrinsics.fx * z, (v - intrinsics.cy) / intrinsics.fy * z, z])
+    return p, v * w + u
+
+
+def merge_clouds(
+    frames: Iterable[Frame],
+    intrinsics: CameraIntrinsics,
+    voxel_m: float = 0.005,
+    depth_min_m: float = 0.15,
+    depth_max_m: float = 3.0,
+    stride: int = 1,
+) -> FusionResult:
+    """Back-project each depth image, move it to the world, concatenate, voxel-downsample (the seed paper)."""
+    t_start = time.perf_counter()
+    merged = o3d.geometry.PointCloud()
+    n_frames = 0
+    for color, depth, T_world_camera in frames:
+        p_cam, flat = backproject(np.asarray(depth), intrinsics, depth_min_m, depth_max_m, stride)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(transform_points(np.asarray(T_world_camera, float), p_cam)))
+        if color is not None:
+            rgb = np.asarray(color, np.uint8).reshape(-1, 3)[flat] / 255.0
+            cloud.colors = o3d.utility.Vector3dVector(rgb)
+        merged += cloud.voxel_down_sample(voxel_m)  # per frame first: bounded memory
+        n_frames += 1
+    merged = merged.voxel_down_sample(voxel_m)
+    points = np.asarray(merged.points)
+    colors = _to_uint8(np.asarray(merged.colors)) if merged.has_colors() else np.zeros((len(points), 3), np.uint8)
+    return FusionResult(points, colors, stats={"frames": n_frames, "points": len(points), "seconds": time.perf_counter() - t_start})

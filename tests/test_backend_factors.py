@@ -1,0 +1,173 @@
+"""Each factor type of the back-end graph, one at a time, on tiny hand-made values."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative31, numericalDerivative32, numericalDerivative33
+from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
+
+from posegraph_map.backend.config import BackendConfig
+from posegraph_map.backend.factors import arm_prior_factor, icp_noise, point_as_bearing_range
+from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
+from posegraph_map.backend.synthetic import PAPER_T_HAND_CAMERA, plane_information
+from posegraph_map.datatypes import IcpEdge, QRObservation
+from posegraph_map.geometry import invert, make_T, matrix_from_rotvec, se3_exp, se3_log
+
+UNIT6 = gtsam.noiseModel.Unit.Create(6)
+
+
+def _random_pose(rng: np.random.Generator) -> np.ndarray:
+    return se3_exp(np.concatenate([rng.normal(0, 1.0, 3), rng.normal(0, 0.5, 3)]))
+
+
+def _values(**poses: tuple[int, np.ndarray]) -> gtsam.Values:
+    values = gtsam.Values()
+    for key, T in poses.values():
+        values.insert(key, gtsam.Pose3(T))
+    return values
+
+
+def test_arm_prior_moving_station_jacobians_match_numerical():
+    rng = np.random.default_rng(1)
+    S, W, Y, M = (_random_pose(rng) for _ in range(4))
+    factor = arm_prior_factor(UNIT6, camera_key=1, hand_eye_key=2, T_base_hand=M, station_key=0)
+    values = _values(s=(0, S), w=(1, W), y=(2, Y))
+    A, _ = factor.linearize(values).jacobian()
+
+    def error(s: gtsam.Pose3, w: gtsam.Pose3, y: gtsam.Pose3) -> np.ndarray:
+        v = gtsam.Values()
+        v.insert(0, s), v.insert(1, w), v.insert(2, y)
+        return factor.unwhitenedError(v)
+
+    args = (gtsam.Pose3(S), gtsam.Pose3(W), gtsam.Pose3(Y))
+    numerical = np.hstack([numericalDerivative31(error, *args), numericalDerivative32(error, *args), numericalDerivative33(error, *args)])
+    np.testing.assert_allclose(A, numerical, atol=1e-6)
+    # The error is the hand-pose discrepancy: zero when the arm reading is consistent.
+    M_consistent = invert(S) @ W @ invert(Y)
+    exact = arm_prior_factor(UNIT6, 1, 2, M_consistent, station_key=0)
+    assert np.linalg.norm(exact.unwhitenedError(values)) < 1e-12
+    # ...and the hand-tangent perturbation of the reading (M Exp(xi)) comes back as -xi.
+    xi = np.array([0.01, -0.02, 0.005, 0.003, 0.001, -0.004])
+    shifted = arm_prior_factor(UNIT6, 1, 2, M_consistent @ se3_exp(xi), station_key=0)
+    np.testing.assert_allclose(shifted.unwhitenedError(values), -xi, atol=1e-9)
+
+
+def test_arm_prior_fixed_station_jacobians_and_equivalence():
+    rng = np.random.default_rng(2)
+    S, W, Y, M = (_random_pose(rng) for _ in range(4))
+    fixed = arm_prior_factor(UNIT6, 1, 2, M, T_world_base_fixed=S)
+    moving = arm_prior_factor(UNIT6, 1, 2, M, station_key=0)
+    values = _values(s=(0, S), w=(1, W), y=(2, Y))
+    np.testing.assert_allclose(fixed.unwhitenedError(values), moving.unwhitenedError(values), atol=1e-12)
+    A, _ = fixed.linearize(values).jacobian()
+
+    def error(w: gtsam.Pose3, y: gtsam.Pose3) -> np.ndarray:
+        v = gtsam.Values()
+        v.insert(1, w), v.insert(2, y)
+        return fixed.unwhitenedError(v)
+
+    numerical = np.hstack([numericalDerivative21(error, gtsam.Pose3(W), gtsam.Pose3(Y)), numericalDerivative22(error, gtsam.Pose3(W), gtsam.Pose3(Y))])
+    np.testing.assert_allclose(A, numerical, atol=1e-6)
+
+
+def test_qr_point_factor_whitened_error_equals_point_mahalanobis():
+    rng = np.random.default_rng(3)
+    p_camera = np.array([0.08, -0.05, 0.45])
+    A = rng.normal(size=(3, 3))
+    cov = A @ A.T * 1e-6 + 1e-7 * np.eye(3)
+    u, r, cov_br = point_as_bearing_range(p_camera, cov)
+    noise = gtsam.noiseModel.Gaussian.Covariance(cov_br)
+    T_world_camera = _random_pose(rng)
+    factor = gtsam.BearingRangeFactor3D(1, 2, u, r, noise)
+    for _ in range(5):
+        d_camera = rng.normal(size=3) * 1e-3
+        values = _values(w=(1, T_world_camera))
+        values.insert(2, T_world_camera[:3, :3] @ (p_camera + d_camera) + T_world_camera[:3, 3])
+        w = noise.whiten(factor.unwhitenedError(values))
+        mahalanobis = d_camera @ np.linalg.solve(cov, d_camera)
+        assert w @ w == pytest.approx(mahalanobis, rel=0.02)
+
+
+def test_bearing_factor_penalises_angle_not_range():
+    T_world_camera = make_T(matrix_from_rotvec([0.1, -0.2, 0.3]), [0.2, 0.1, -0.3])
+    ray = np.array([0.1, 0.0, 1.0]) / np.linalg.norm([0.1, 0.0, 1.0])
+    sigma = 0.002
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, sigma)
+    factor = gtsam.BearingFactor3D(1, 2, gtsam.Unit3(ray), noise)
+
+    def whitened(p_camera):
+        values = _values(w=(1, T_world_camera))
+        values.insert(2, T_world_camera[:3, :3] @ p_camera + T_world_camera[:3, 3])
+        return np.linalg.norm(noise.whiten(factor.unwhitenedError(values)))
+
+    assert whitened(0.5 * ray) < 1e-9 and whitened(1.7 * ray) < 1e-9  # any range along the ray
+    off = 0.5 * ray + np.array([0.0, 0.5 * 0.004, 0.0])  # 4 mrad sideways (ray has no y component)
+    assert whitened(off) == pytest.approx(0.004 / sigma, rel=0.02)
+
+
+def test_icp_edge_sliding_along_wall_costs_nothing():
+    rng = np.random.default_rng(4)
+    # Camera j looks straight at the wall y = 0.8 from 0.4 m: wall normal = camera z.
+    R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    W_i = make_T(R, [0.0, 0.4, 0.3])
+    W_j = make_T(R, [0.05, 0.4, 0.3])
+    info = plane_information(R, W_j[:3, 3], 0.8, 0.001, 200, rng)
+    assert np.linalg.matrix_rank(info, tol=1e-6 * np.abs(info).max()) == 3
+    noise = icp_noise(info, BackendConfig().icp_information_epsilon)
+    factor = gtsam.BetweenFactorPose3(1, 2, gtsam.Pose3(invert(W_i) @ W_j), noise)
+
+    def cost(W_j_moved):
+        return factor.error(_values(i=(1, W_i), j=(2, W_j_moved)))
+
+    slide = cost(W_j @ make_T(None, [0.10, -0.07, 0.0]))  # 12 cm in the wall plane (camera x, y)
+    spin = cost(W_j @ make_T(matrix_from_rotvec([0.0, 0.0, 0.3]), None))  # about the wall normal
+    push = cost(W_j @ make_T(None, [0.0, 0.0, 0.002]))  # 2 mm along the normal
+    tilt = cost(W_j @ make_T(matrix_from_rotvec([0.01, 0.0, 0.0]), None))
+    assert slide < 1e-6 and spin < 1e-4
+    assert push > 10.0 and tilt > 10.0
+
+
+def _one_capture(T_hand_camera, station=0):
+    return CaptureInput(0, station, make_T(None, [0.3, 0.1, 0.4]), np.diag([1e-6] * 3 + [4e-6] * 3))
+
+
+def test_priors_alone_return_nominal_and_prior_covariance():
+    """Only arm, station and hand-eye priors: the solution is the nominal; marginals equal the priors."""
+    config = BackendConfig()
+    T_hc = PAPER_T_HAND_CAMERA
+    stations = [StationInput(0, np.eye(4), 0.0, 0.0), StationInput(1, make_T(None, [1.0, 0, 0]), 0.05, 0.02)]
+    captures = [_one_capture(T_hc), CaptureInput(1, 1, make_T(None, [0.2, 0.0, 0.5]), np.diag([1e-6] * 3 + [4e-6] * 3))]
+    result = refine_graph(captures, stations, T_hc, [], [], config)
+    np.testing.assert_allclose(result.T_hand_camera, T_hc, atol=1e-9)
+    np.testing.assert_allclose(result.T_world_base[1], stations[1].T_world_base, atol=1e-9)
+    np.testing.assert_array_equal(result.T_world_base[0], np.eye(4))  # the gauge: exactly fixed
+    np.testing.assert_allclose(result.T_world_camera[0], captures[0].T_base_hand @ T_hc, atol=1e-9)
+    prior_sigmas = [config.hand_eye_sigma_rotation_rad] * 3 + [config.hand_eye_sigma_translation_m] * 3
+    np.testing.assert_allclose(np.sqrt(np.diag(result.cov_hand_eye)), prior_sigmas, rtol=1e-6)
+    # No data at all: every direction is reported unobservable and named.
+    assert len(result.hand_eye_observability["unobservable"]) == 6
+
+
+def test_station_prior_pulls_against_its_sigma():
+    """A moving station with two ICP-free, QR-only constraints: its update weighs data vs prior."""
+    rng = np.random.default_rng(5)
+    T_hc = PAPER_T_HAND_CAMERA
+    true_base1 = make_T(matrix_from_rotvec([0.0, 0.0, 0.01]), [1.02, 0.0, 0.0])
+    stations = [StationInput(0, np.eye(4), 0.0, 0.0), StationInput(1, make_T(None, [1.0, 0, 0]), 0.05, 0.02)]
+    cov = np.diag([1e-8] * 3 + [1e-8] * 3)
+    captures, qr = [], []
+    landmarks = [np.array([0.5 + 0.1 * k, 0.8, 0.2 + 0.05 * (k % 3)]) for k in range(6)]
+    for cid, (station, T_wb) in enumerate([(0, np.eye(4)), (1, true_base1)]):
+        W = make_T(np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]), [0.75, 0.3, 0.25])
+        captures.append(CaptureInput(cid, station, invert(T_wb) @ W @ invert(T_hc), cov))
+        for k, L in enumerate(landmarks):
+            p = invert(W)[:3, :3] @ L + invert(W)[:3, 3]
+            qr.append(QRObservation(cid, f"T{k}", np.zeros((4, 2)), np.zeros(2), p / np.linalg.norm(p), False, p, 1e-8 * np.eye(3)))
+    result = refine_graph(captures, stations, T_hc, qr, [], BackendConfig())
+    t_err = np.linalg.norm(result.T_world_base[1][:3, 3] - true_base1[:3, 3])
+    assert t_err < 1e-3  # data are far stronger than the 5 cm prior
+    assert result.residuals["station"]["count"] == 1
+    assert result.residuals["station"]["max_whitened"] > 0.3  # the station moved ~2 cm / 0.6 deg off its nominal
+    del rng
