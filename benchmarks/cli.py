@@ -1,0 +1,39 @@
+"""``python -m benchmarks [--quick] [--out BENCHMARKS.md]``: regenerate BENCHMARKS.md and its plots."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from benchmarks.harness import DEFAULT_CACHE, REPO, BenchOptions, run_benchmark
+
+
+def options_from(quick: bool, out: Path | None, cache: Path | None, plots: Path | None, seed: int, workers: int,
+                 scaling: str | None) -> BenchOptions:
+    kw: dict = {"seed": seed, "workers": workers, "cache": cache or DEFAULT_CACHE}
+    if out is not None:
+        kw["out"] = out
+    kw["plots_dir"] = plots if plots is not None else Path(kw.get("out", REPO / "BENCHMARKS.md")).resolve().parent / "docs" / "benchmarks"
+    if scaling is not None:
+        kw["scaling_captures"] = tuple(int(x) for x in scaling.split(",") if x)
+    return BenchOptions.quick_options(**kw) if quick else BenchOptions(**kw)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks",
+        description="Run the posegraph-map benchmark (accuracy vs seed / OpenCV / Open3D, ablations, scaling) "
+        "and write BENCHMARKS.md with plots in docs/benchmarks/.",
+    )
+    ap.add_argument("--quick", action="store_true", help="paper scenario only, scaling at 25 and 100 captures (minutes)")
+    ap.add_argument("--out", type=Path, default=None, help="markdown file to write (default: BENCHMARKS.md in the repo)")
+    ap.add_argument("--plots", type=Path, default=None, help="folder for the PNG plots (default: docs/benchmarks beside --out)")
+    ap.add_argument("--cache", type=Path, default=None, help=f"simulated sessions and raw results (default {DEFAULT_CACHE})")
+    ap.add_argument("--seed", type=int, default=0, help="simulator seed")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes of the pipeline")
+    ap.add_argument("--scaling", default=None, help="comma-separated capture counts of the scaling points, e.g. 25,100")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    run_benchmark(options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling))
+    return 0

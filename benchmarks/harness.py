@@ -1,0 +1,241 @@
+"""The benchmark end to end: simulate, measure in subprocesses, write BENCHMARKS.md and plots.
+
+``run_accuracy(session_dir)`` runs every method side by side in one process on one session
+(posegraph-map's front-end shared by all) and scores them with ``metrics.evaluate``;
+``run_benchmark(options)`` does that per scenario in a fresh subprocess, adds the scaling
+points (``point.py run`` and ``point.py floor``, one subprocess each), and writes the report.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.sessions import capture_count, ensure_session
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_CACHE = Path(os.environ.get("POSEGRAPH_BENCH_CACHE", "/tmp/posegraph-map-bench"))
+
+
+@dataclass
+class BenchOptions:
+    """What one benchmark run covers (``quick`` trims it to a few minutes)."""
+
+    out: Path = REPO / "BENCHMARKS.md"
+    plots_dir: Path = REPO / "docs" / "benchmarks"
+    cache: Path = DEFAULT_CACHE
+    quick: bool = False
+    seed: int = 0
+    workers: int = 2
+    accuracy_scenarios: tuple[str, ...] = ("paper", "faults", "degenerate")
+    scenario_scale: float = 1.0
+    scenario_overrides: dict = field(default_factory=dict)
+    end_to_end_scenario: str | None = "paper"
+    scaling_scenario: str = "large"
+    scaling_captures: tuple[int, ...] = (25, 100, 400, 1000)
+    scaling_overrides: dict = field(default_factory=dict)
+    methods: tuple[str, ...] | None = None  # None = every method
+    ablations: tuple[str, ...] | None = None  # None = every ablation
+    in_process: bool = False  # run accuracy in this process (tests); scaling always in subprocesses
+    timeout_s: float = 3600.0
+
+    @classmethod
+    def quick_options(cls, **kw) -> "BenchOptions":
+        return cls(quick=True, accuracy_scenarios=("paper",), scaling_captures=(25, 100), **kw)
+
+
+# --------------------------------------------------------------------------- accuracy, one process
+
+
+def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] | None = None,
+                 ablations: tuple[str, ...] | None = None) -> dict:
+    """Every method on one session, side by side; rows of ``metrics.evaluate``."""
+    from benchmarks import baselines as bl
+    from benchmarks.metrics import evaluate
+    from posegraph_map.baselines.opencv_handeye import ALL_METHODS
+    from posegraph_map.config import PipelineConfig
+    from posegraph_map.pipeline import hand_poses, refine
+    from posegraph_map.session import load_session, load_truth
+
+    session = load_session(session_dir)
+    truth = load_truth(session_dir)
+    if truth is None:
+        raise FileNotFoundError(f"{session_dir}/truth/ is missing: the benchmark needs a simulated session")
+    cfg = PipelineConfig(workers=workers)
+    t = time.perf_counter()
+    full = refine(session, cfg)
+    total_s = time.perf_counter() - t
+    front_s = float(full.timings.get("front_end_s", 0.0))
+    T_base_hand, _, _ = hand_poses(session, cfg)
+    outcomes = [bl.posegraph_outcome(full, "posegraph-map", "posegraph-map", total_s), bl.seed_outcome(full, front_s)]
+    want = set(methods) if methods is not None else None
+
+    def wanted(name: str) -> bool:
+        return want is None or name in want
+
+    cv_methods = tuple(m for m in ALL_METHODS if wanted(f"opencv-{m}"))
+    if cv_methods:
+        outcomes += bl.opencv_outcomes(full, T_base_hand, front_s, methods=cv_methods)
+    if wanted("open3d-multiway"):
+        outcomes.append(bl.multiway_outcome(full, front_s))
+    for ab in ablations if ablations is not None else tuple(bl.ABLATIONS):
+        outcomes.append(bl.ablation_outcome(full, ab, front_s))
+    rows = [evaluate(o, truth) for o in outcomes]
+    return {
+        "session": str(session_dir), "name": session.name, "captures": len(session.captures),
+        "stations": len(session.stations), "codes_true": len(truth.qr_codes),
+        "qr_observations": sum(len(fe.observations) for fe in full.front_end.values()),
+        "icp_edges": len(full.edges), "refine_timings_s": {k: float(v) for k, v in full.timings.items() if k.endswith("_s")},
+        "warnings": list(full.warnings), "rows": rows,
+    }
+
+
+# --------------------------------------------------------------------------- subprocesses
+
+
+def _subprocess(args: list[str], json_path: Path, timeout_s: float) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", *args, "--json", str(json_path)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout_s)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
+        raise RuntimeError(f"{' '.join(args)} failed (exit {proc.returncode}):\n{tail}")
+    data = json.loads(json_path.read_text())
+    data["process_wall_s"] = wall
+    return data
+
+
+def accuracy_point(session_dir: Path, json_path: Path, opts: BenchOptions) -> dict:
+    if opts.in_process:
+        return run_accuracy(session_dir, opts.workers, opts.methods, opts.ablations)
+    args = ["benchmarks.point", "accuracy", str(session_dir), "--workers", str(opts.workers)]
+    if opts.methods is not None:
+        args += ["--methods", ",".join(opts.methods)]
+    if opts.ablations is not None:
+        args += ["--ablations", ",".join(opts.ablations)]
+    return _subprocess(args, json_path, opts.timeout_s)
+
+
+def run_point(session_dir: Path, json_path: Path, opts: BenchOptions) -> dict:
+    return _subprocess(["benchmarks.point", "run", str(session_dir), "--workers", str(opts.workers)], json_path, opts.timeout_s)
+
+
+def floor_point(session_dir: Path, json_path: Path, opts: BenchOptions) -> dict:
+    return _subprocess(["benchmarks.point", "floor", str(session_dir), "--workers", str(opts.workers)], json_path, opts.timeout_s)
+
+
+# --------------------------------------------------------------------------- scaling sessions
+
+
+def scale_for_captures(scenario: str, captures: int, seed: int, overrides: dict) -> float:
+    """The simulator's scale that gives about ``captures`` captures (planned, nothing rendered)."""
+    from posegraph_map import simulator as sim
+    from posegraph_map.simulator.config import load_scenario
+
+    config = load_scenario(scenario).with_overrides(**overrides) if overrides else load_scenario(scenario)
+    counter = getattr(sim, "count_captures", None)
+    if counter is None:
+        raise RuntimeError("posegraph_map.simulator has no count_captures(config, seed, scale)")
+    lo, hi = 0.01, 1.0
+    while counter(config, seed=seed, scale=hi) < captures and hi < 1e4:
+        hi *= 2
+    for _ in range(30):  # counts are integers, monotone in scale: bisect on the scale
+        mid = math.sqrt(lo * hi)
+        if counter(config, seed=seed, scale=mid) < captures:
+            lo = mid
+        else:
+            hi = mid
+        if hi / lo < 1.002:
+            break
+    return round(hi, 4)
+
+
+# --------------------------------------------------------------------------- the whole benchmark
+
+
+def _say(msg: str) -> None:
+    log.info(msg)
+    print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def run_benchmark(opts: BenchOptions) -> dict:
+    """Simulate, measure, and write BENCHMARKS.md and the plots; returns every figure."""
+    from benchmarks.report import write_report
+
+    work = Path(opts.cache) / ("results-quick" if opts.quick else "results")
+    work.mkdir(parents=True, exist_ok=True)
+    results: dict = {"meta": _meta(opts), "accuracy": {}, "end_to_end": None, "scaling": []}
+    t_all = time.perf_counter()
+    for scenario in opts.accuracy_scenarios:
+        _say(f"simulating {scenario}")
+        folder = ensure_session(scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
+        _say(f"accuracy on {scenario} ({capture_count(folder)} captures)")
+        results["accuracy"][scenario] = accuracy_point(folder, work / f"accuracy-{scenario}.json", opts)
+    if opts.end_to_end_scenario:
+        folder = ensure_session(opts.end_to_end_scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
+        _say(f"end to end on {opts.end_to_end_scenario}")
+        e2e = run_point(folder, work / "e2e-run.json", opts)
+        e2e["floor"] = floor_point(folder, work / "e2e-floor.json", opts)
+        e2e["scenario"] = opts.end_to_end_scenario
+        results["end_to_end"] = e2e
+    for n in opts.scaling_captures:
+        scale = scale_for_captures(opts.scaling_scenario, n, opts.seed, opts.scaling_overrides)
+        _say(f"simulating {opts.scaling_scenario} at scale {scale} (~{n} captures)")
+        folder = ensure_session(opts.scaling_scenario, opts.cache, opts.seed, scale, opts.scaling_overrides)
+        _say(f"scaling point {n}: {capture_count(folder)} captures")
+        point = run_point(folder, work / f"scaling-{n}-run.json", opts)
+        point["floor"] = floor_point(folder, work / f"scaling-{n}-floor.json", opts)
+        point.update(target_captures=n, scale=scale, scenario=opts.scaling_scenario)
+        results["scaling"].append(point)
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    results["meta"]["benchmark_wall_s"] = time.perf_counter() - t_all
+    (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    write_report(results, opts.out, opts.plots_dir)
+    _say(f"wrote {opts.out} and plots in {opts.plots_dir}")
+    return results
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _meta(opts: BenchOptions) -> dict:
+    import cv2
+    import open3d
+
+    try:
+        import gtsam
+
+        gtsam_version = getattr(gtsam, "__version__", "?")
+    except ImportError:  # pragma: no cover
+        gtsam_version = "missing"
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    return {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "commit": commit or "?",
+        "python": platform.python_version(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "opencv": cv2.__version__, "open3d": open3d.__version__, "gtsam": gtsam_version,
+        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()},
+    }

@@ -1,0 +1,49 @@
+"""One scoring function for every method: the project's evaluation module, nothing else."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from posegraph_map import evaluation as ev
+from posegraph_map.session import Truth
+
+from benchmarks.baselines import MethodOutcome
+
+
+def evaluate(outcome: MethodOutcome, truth: Truth) -> dict:
+    """Flat row of figures (mm, deg, s) for one method; NaN where a method has no answer."""
+    nan = float("nan")
+    row: dict = {"method": outcome.name, "family": outcome.family, "seconds": outcome.seconds, "error": outcome.error}
+    qr = ev.qr_accuracy(outcome.codes, truth.qr_codes)
+    row.update(
+        qr_rmse_mm=qr.get("rmse_mm", nan), qr_median_mm=qr.get("median_mm", nan), qr_max_mm=qr.get("max_mm", nan),
+        codes_found=qr.get("codes_found", 0), codes_true=qr.get("codes_true", len(truth.qr_codes)),
+        codes_reported=qr.get("codes_reported", 0),
+    )
+    if outcome.T_hand_camera is not None:
+        he = ev.pose_accuracy(outcome.T_hand_camera, truth.T_hand_camera)
+        row.update(hand_eye_mm=he["translation_mm"], hand_eye_deg=he["rotation_deg"])
+    else:
+        row.update(hand_eye_mm=nan, hand_eye_deg=nan)
+    cams = ev.camera_accuracy(outcome.T_world_camera, truth.T_world_camera) if outcome.T_world_camera else {}
+    row.update(
+        camera_position_median_mm=cams.get("position_median_mm", nan), camera_position_max_mm=cams.get("position_max_mm", nan),
+        camera_rotation_median_deg=cams.get("rotation_median_deg", nan), camera_rotation_max_deg=cams.get("rotation_max_deg", nan),
+    )
+    has_wall = truth.wall_ply.is_file()
+    m = ev.map_accuracy(outcome.map_points, truth.wall_ply) if has_wall and len(outcome.map_points) else {}
+    row.update(map_median_mm=m.get("median_mm", nan), map_p95_mm=m.get("p95_mm", nan), map_points=m.get("points", 0))
+    if outcome.merged_points is outcome.map_points:
+        row.update(merged_median_mm=row["map_median_mm"], merged_p95_mm=row["map_p95_mm"])
+    else:
+        mm = ev.map_accuracy(outcome.merged_points, truth.wall_ply) if has_wall and len(outcome.merged_points) else {}
+        row.update(merged_median_mm=mm.get("median_mm", nan), merged_p95_mm=mm.get("p95_mm", nan))
+    row["detail"] = outcome.detail
+    return row
+
+
+def ratio(a: float, b: float) -> float:
+    """a / b, NaN when either is missing or b is 0."""
+    if not (np.isfinite(a) and np.isfinite(b)) or b == 0:
+        return float("nan")
+    return float(a / b)

@@ -1,0 +1,309 @@
+"""BENCHMARKS.md and its plots from the figures ``harness.run_benchmark`` collected."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.metrics import ratio
+from benchmarks.plots import bar_chart, loglog_chart
+
+STAGES = (("front_end_s", "front-end"), ("icp_s", "ICP"), ("graph_s", "graph"), ("fusion_s", "fusion"))
+OTHER = ("load_s", "write_s", "recording_s", "wall_map_s")
+
+ACCURACY_COLUMNS = (
+    ("method", "method", None),
+    ("qr_rmse_mm", "QR RMSE mm", 2),
+    ("qr_max_mm", "QR max mm", 1),
+    ("codes", "codes found", None),
+    ("hand_eye_mm", "hand-eye mm", 2),
+    ("hand_eye_deg", "hand-eye °", 3),
+    ("camera_position_median_mm", "camera pos. median mm", 2),
+    ("camera_rotation_median_deg", "camera rot. median °", 3),
+    ("map_median_mm", "map median mm", 2),
+    ("map_p95_mm", "map p95 mm", 2),
+    ("merged_p95_mm", "merged-cloud p95 mm", 2),
+    ("seconds", "time s", 1),
+)
+
+
+def _f(v, digits: int | None) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and not math.isfinite(v):
+        return "–"
+    if digits is None:
+        return str(v)
+    return f"{v:.{digits}f}"
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def accuracy_table(rows: list[dict]) -> str:
+    body = []
+    for r in rows:
+        cells = []
+        for key, _, digits in ACCURACY_COLUMNS:
+            if key == "codes":
+                cells.append(f"{r['codes_found']}/{r['codes_true']}")
+            elif key == "method":
+                name = f"**{r['method']}**" if r["family"] == "posegraph-map" else r["method"]
+                cells.append(name + (f" (failed: {r['error'][:60]})" if r.get("error") else ""))
+            else:
+                cells.append(_f(r.get(key), digits))
+        body.append(cells)
+    return table([c[1] for c in ACCURACY_COLUMNS], body)
+
+
+def _row(rows: list[dict], name: str) -> dict | None:
+    return next((r for r in rows if r["method"] == name), None)
+
+
+def loglog_slope(xs, ys) -> float:
+    x, y = np.asarray(xs, float), np.asarray(ys, float)
+    ok = (x > 0) & (y > 0) & np.isfinite(y)
+    if ok.sum() < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(x[ok]), np.log(y[ok]), 1)[0])
+
+
+def _stage_s(point: dict, key: str) -> float:
+    return float(point.get("timings_s", {}).get(key, float("nan")))
+
+
+def _other_s(point: dict) -> float:
+    return float(sum(point.get("timings_s", {}).get(k, 0.0) for k in OTHER))
+
+
+def _targets(results: dict) -> list[tuple[str, str, str, str]]:
+    """(target, measured, verdict, what limits it) rows."""
+    out = []
+    paper = results["accuracy"].get("paper")
+    if paper:
+        rows = paper["rows"]
+        ours, seed = _row(rows, "posegraph-map"), _row(rows, "seed (paper)")
+        if ours and seed:
+            for key, label in (("qr_rmse_mm", "QR RMSE"), ("map_p95_mm", "map p95")):
+                k = ratio(seed[key], ours[key])
+                limit = ""
+                if not (k >= 3):
+                    limit = _accuracy_limit(key, ours, seed, rows)
+                out.append((f"paper: posegraph-map ≥ 3× more accurate than the seed in {label}",
+                            f"{seed[key]:.2f} / {ours[key]:.2f} mm = {k:.2f}×", _verdict(k >= 3), limit))
+        cv = [r for r in rows if r["family"] == "opencv" and math.isfinite(r["hand_eye_mm"])]
+        if ours and cv:
+            best_mm = min(cv, key=lambda r: r["hand_eye_mm"])
+            best_deg = min(cv, key=lambda r: r["hand_eye_deg"])
+            ok = ours["hand_eye_mm"] < best_mm["hand_eye_mm"] and ours["hand_eye_deg"] < best_deg["hand_eye_deg"]
+            out.append(("paper: hand-eye error below every OpenCV method's",
+                        f"{ours['hand_eye_mm']:.2f} mm / {ours['hand_eye_deg']:.3f}° vs best OpenCV "
+                        f"{best_mm['hand_eye_mm']:.2f} mm ({best_mm['method']}) / {best_deg['hand_eye_deg']:.3f}° ({best_deg['method']})",
+                        _verdict(ok), "" if ok else "the QR-only hand-eye signal: see the paper table's hand-eye columns"))
+    e2e = results.get("end_to_end")
+    if e2e:
+        ok = e2e["total_s"] < 20
+        out.append((f"{e2e['scenario']}: end to end under 20 s on 2 cores", f"{e2e['total_s']:.1f} s "
+                    f"({e2e['total_s'] / e2e['floor']['floor_s']:.1f}× the decode floor)", _verdict(ok),
+                    "" if ok else _time_limit(e2e)))
+    pts = {p["target_captures"]: p for p in results.get("scaling", [])}
+    big = pts.get(1000)
+    if big:
+        ok = big["total_s"] < 300
+        out.append(("1000 captures: end to end under 5 min", f"{big['total_s']:.0f} s ({big['captures']} captures)",
+                    _verdict(ok), "" if ok else _time_limit(big)))
+        ok = big["peak_rss_mb"] < 4096
+        out.append(("1000 captures: peak memory under 4 GB", f"{big['peak_rss_mb']:.0f} MB (RSS, process + workers)",
+                    _verdict(ok), "" if ok else _memory_limit(big)))
+        if 100 in pts:
+            k = big["total_s"] / pts[100]["total_s"]
+            out.append(("time(1000) / time(100) ≤ 12", f"{k:.1f}", _verdict(k <= 12), "" if k <= 12 else _growth_limit(pts[100], big)))
+    return out
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "**not met**"
+
+
+def _accuracy_limit(key: str, ours: dict, seed: dict, rows: list[dict]) -> str:
+    if key == "map_p95_mm":
+        return (f"the map's spread is depth noise, not pose error: posegraph-map's merged clouds have p95 "
+                f"{ours['merged_p95_mm']:.1f} mm vs the seed's {seed['merged_p95_mm']:.1f} mm; the fused map "
+                f"{ours['map_p95_mm']:.1f} mm")
+    no_icp = _row(rows, "posegraph-map without ICP edges")
+    extra = f"; without ICP edges {no_icp['qr_rmse_mm']:.2f} mm" if no_icp else ""
+    return f"QR centres are limited by the per-view depth-plane fit (median {ours['qr_median_mm']:.2f} mm){extra}"
+
+
+def _time_limit(point: dict) -> str:
+    t = {label: _stage_s(point, key) for key, label in STAGES}
+    t["load/write/recording"] = _other_s(point)
+    worst = max(t, key=lambda k: t[k] if math.isfinite(t[k]) else -1)
+    share = t[worst] / point["total_s"] * 100
+    return f"{worst} takes {t[worst]:.1f} s ({share:.0f}%); the decode floor alone is {point['floor']['floor_s']:.1f} s"
+
+
+def _memory_limit(point: dict) -> str:
+    stages = point.get("stages", [])
+    if not stages:
+        return ""
+    worst = max(stages, key=lambda s: s.get("peak_rss_mb", 0) or 0)
+    return f"the peak is in '{worst['stage']}' ({worst['peak_rss_mb']:.0f} MB)"
+
+
+def _growth_limit(small: dict, big: dict) -> str:
+    growth = {label: ratio(_stage_s(big, key), _stage_s(small, key)) for key, label in STAGES}
+    worst = max(growth, key=lambda k: growth[k] if math.isfinite(growth[k]) else -1)
+    return f"{worst} grows {growth[worst]:.1f}× from 100 to 1000 captures"
+
+
+def write_report(results: dict, out: Path, plots_dir: Path) -> None:
+    out, plots_dir = Path(out), Path(plots_dir)
+    plots_dir.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(plots_dir, out.parent)
+    meta = results["meta"]
+    opts = meta["options"]
+    md = [
+        "# Benchmarks",
+        "",
+        "Generated by `python -m benchmarks" + (" --quick" if opts.get("quick") else "") + "` (the same as `posegraph-map bench`) "
+        f"on {meta['date_utc']}, commit `{meta['commit']}`; {meta['machine']}, Python {meta['python']}, "
+        f"OpenCV {meta['opencv']}, Open3D {meta['open3d']}, GTSAM {meta['gtsam']}. Every session is simulated "
+        f"(seed {opts['seed']}) into the cache folder first; regenerate everything with the same command. "
+        f"The whole run took {meta.get('benchmark_wall_s', float('nan')) / 60:.1f} min.",
+        "",
+        "## Methods",
+        "",
+        "All methods read the same session and share posegraph-map's front-end (QR codes decoded and located "
+        "from depth, one prepared cloud per capture), so the differences below come from the methods. "
+        "Every method is scored by the same functions of `posegraph_map.evaluation` against `truth/`.",
+        "",
+        "* **seed (paper)**: the seed paper's answer: reported hand poses, nominal hand-eye, QR centres from "
+        "depth averaged per text, clouds merged as they are.",
+        "* **opencv-⟨method⟩**: classical calibration, then merge (what easy_handeye / MoveIt users do). "
+        "The target is the QR code seen in most captures of one station; its pose per capture comes from "
+        "`solvePnP(IPPE_SQUARE)` on the refined corners with the side length measured from depth. "
+        "`cv2.calibrateHandEye` (Tsai, Park, Horaud, Andreff, Daniilidis) with the reported hand poses, and "
+        "`cv2.calibrateRobotWorldHandEye` (Shah, Li: `rw-shah`, `rw-li`); then the seed's merge with that "
+        "hand-eye. The wrappers recover a known hand-eye to 1e-6 on exact data and reproduce ViSP's "
+        "calibration of a real Franka + D435 data set with Park to 0.08 mm / 0.02° (tests/test_bench_baselines.py).",
+        "* **open3d-multiway**: Open3D's multiway registration (its reconstruction-system recipe): point-to-plane "
+        "ICP on every candidate pair, `get_information_matrix_from_point_clouds`, a `PoseGraph` with odometry "
+        "and loop-closure edges, `global_optimization` (Levenberg-Marquardt, line-process pruning), initialised "
+        "from the reported poses, first capture fixed, nominal hand-eye; then QR centres from depth and the merge.",
+        "* **posegraph-map**: the full pipeline (arm priors, QR landmark factors, ICP edges, hand-eye, TSDF "
+        "fusion); its ablations rerun the graph and fusion on the same front-end without ICP edges, without QR "
+        "factors, with the hand-eye fixed at the nominal, and without robust kernels.",
+        "",
+        "Columns: QR centre error against the true centres (codes matched by text); hand-eye error against the "
+        "true `T_hand_camera` (methods that do not estimate it show the nominal's error); camera position and "
+        "rotation error, median over captures; map = distance of the method's map points to the true wall mesh "
+        "(posegraph-map: the TSDF-fused map; the others: the merged clouds); merged-cloud p95 = the prepared "
+        "clouds merged with the method's poses (isolates pose accuracy from fusion); time = wall clock end to "
+        "end of the method in the benchmark process, front-end included.",
+        "",
+    ]
+    md += ["## Targets", ""]
+    tg = _targets(results)
+    md += [table(["target", "measured", "verdict", "what limits it"], [list(r) for r in tg]) if tg else "(no target measured)", ""]
+
+    for scenario, acc in results["accuracy"].items():
+        md += [f"## Accuracy: `{scenario}`", "",
+               f"{acc['captures']} captures, {acc['stations']} station(s), {acc['codes_true']} QR codes on the wall, "
+               f"{acc['qr_observations']} QR observations, {acc['icp_edges']} ICP edges kept.", ""]
+        md += [accuracy_table(acc["rows"]), ""]
+        cv = [r for r in acc["rows"] if r["family"] == "opencv" and r.get("detail")]
+        if cv:
+            d = cv[0]["detail"]
+            md += [f"OpenCV target: code `{d.get('target')}` at station {d.get('station')}, seen in {d.get('views')} captures.", ""]
+        mw = _row(acc["rows"], "open3d-multiway")
+        if mw and mw.get("detail"):
+            d = mw["detail"]
+            md += [f"Open3D multiway: {d.get('pairs')} pairs registered, {d.get('odometry_edges')} odometry + "
+                   f"{d.get('loop_edges')} loop-closure edges, {d.get('edges_kept')} kept after pruning.", ""]
+        png = plots_dir / f"accuracy-{scenario}.png"
+        bar_chart(png, f"QR centre RMSE, {scenario} (mm, lower is better)", "QR centre RMSE, mm",
+                  [(r["method"], r["qr_rmse_mm"]) for r in acc["rows"]], highlight="posegraph-map")
+        if png.is_file():
+            md += [f"![QR centre RMSE per method, {scenario}]({rel}/{png.name})", ""]
+
+    e2e = results.get("end_to_end")
+    if e2e:
+        md += [f"## End to end: `posegraph-map run` on `{e2e['scenario']}`", "",
+               f"{e2e['captures']} captures: {e2e['total_s']:.1f} s in total (every output written, recording "
+               f"included; {e2e['process_wall_s']:.1f} s with interpreter start and imports), peak RSS "
+               f"{e2e['peak_rss_mb']:.0f} MB. Decode floor (read every colour and depth image and run the QR "
+               f"decoder, {e2e['floor']['workers']} processes): {e2e['floor']['floor_s']:.1f} s, so the pipeline "
+               f"costs {e2e['total_s'] / e2e['floor']['floor_s']:.1f}× the floor.", ""]
+        md += [stage_table([e2e]), ""]
+
+    pts = sorted(results.get("scaling", []), key=lambda p: p["captures"])
+    if pts:
+        md += [f"## Scaling: `{pts[0]['scenario']}` at several sizes", "",
+               "Each point is `posegraph-map run` in its own process (peaks separate); memory is the resident set "
+               "of the process and its worker processes, sampled every 50 ms (psutil) — `ru_maxrss` is given too.", ""]
+        md += [scaling_table(pts), ""]
+        ns = [p["captures"] for p in pts]
+        slopes = {label: loglog_slope(ns, [_stage_s(p, key) for p in pts]) for key, label in STAGES}
+        slopes["total"] = loglog_slope(ns, [p["total_s"] for p in pts])
+        slopes["floor"] = loglog_slope(ns, [p["floor"]["floor_s"] for p in pts])
+        md += ["Log-log slope of time against captures (1 = linear, 2 = quadratic): "
+               + ", ".join(f"{k} {v:.2f}" for k, v in slopes.items() if math.isfinite(v)) + ".", ""]
+        md += [stage_memory_table(pts), ""]
+        series = {"total": (ns, [p["total_s"] for p in pts]), "decode floor": (ns, [p["floor"]["floor_s"] for p in pts])}
+        for key, label in STAGES:
+            series[label] = (ns, [_stage_s(p, key) for p in pts])
+        loglog_chart(plots_dir / "scaling-time.png", "posegraph-map run: time per stage", "captures", "seconds", series, (1.0, 2.0))
+        loglog_chart(plots_dir / "scaling-memory.png", "posegraph-map run: peak memory", "captures", "MB (RSS)",
+                     {"peak RSS": (ns, [p["peak_rss_mb"] for p in pts])}, (1.0,))
+        md += [f"![time per stage against captures, log-log]({rel}/scaling-time.png)", "",
+               f"![peak memory against captures, log-log]({rel}/scaling-memory.png)", ""]
+    out.write_text("\n".join(md).rstrip() + "\n")
+
+
+def stage_table(points: list[dict]) -> str:
+    header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "decode floor s",
+              "total / floor", "peak RSS MB"]
+    rows = []
+    for p in points:
+        rows.append([str(p["captures"]), *(_f(_stage_s(p, key), 2) for key, _ in STAGES), _f(_other_s(p), 2),
+                     _f(p["total_s"], 1), _f(p["floor"]["floor_s"], 1), _f(p["total_s"] / p["floor"]["floor_s"], 1),
+                     _f(p["peak_rss_mb"], 0)])
+    return table(header, rows)
+
+
+def scaling_table(points: list[dict]) -> str:
+    header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "decode floor s",
+              "total / floor", "peak RSS MB", "ru_maxrss self / child MB", "ICP edges", "QR RMSE mm", "hand-eye mm"]
+    rows = []
+    for p in points:
+        acc = p.get("accuracy", {}).get("posegraph_map", {})
+        rows.append([
+            str(p["captures"]), *(_f(_stage_s(p, key), 2) for key, _ in STAGES), _f(_other_s(p), 2), _f(p["total_s"], 1),
+            _f(p["floor"]["floor_s"], 1), _f(p["total_s"] / p["floor"]["floor_s"], 1), _f(p["peak_rss_mb"], 0),
+            f"{p['self_mb']:.0f} / {p['children_mb']:.0f}", str(p.get("icp_edges", "–")),
+            _f(acc.get("qr", {}).get("rmse_mm"), 2), _f(acc.get("hand_eye", {}).get("translation_mm"), 2),
+        ])
+    return table(header, rows)
+
+
+def stage_memory_table(points: list[dict]) -> str:
+    names = []
+    for p in points:
+        for s in p.get("stages", []):
+            if s["stage"] not in names:
+                names.append(s["stage"])
+    rows = []
+    for p in points:
+        by = {s["stage"]: s for s in p.get("stages", [])}
+        rows.append([str(p["captures"])] + [
+            f"{by[n]['seconds']:.1f} s / {by[n]['peak_rss_mb']:.0f} MB" if n in by else "–" for n in names])
+    return "Per stage (time / peak RSS during the stage):\n\n" + table(["captures", *names], rows)
