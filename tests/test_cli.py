@@ -1,0 +1,89 @@
+"""The command line: discovery, `validate` output and exit codes, the installed console script."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from posegraph_map import cli
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_help_lists_the_foundation_commands(capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in ("validate", "import-pcd"):
+        assert name in out
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="cli.main checks click.ClickException, but typer 0.29 raises its vendored typer._click exceptions, "
+    "so usage errors escape as tracebacks (fix in cli.py; then drop this marker)",
+)
+def test_unknown_command_is_a_usage_error(capsys):
+    assert cli.main(["no-such-command"]) == 2
+    assert "no-such-command" in capsys.readouterr().err
+
+
+def test_validate_prints_a_summary(tiny_session, capsys):
+    root = tiny_session(n_captures=4, n_stations=2, with_joints=True)
+    assert cli.main(["validate", str(root)]) == 0
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "captures  4" in out
+    assert "stations  2: 0 (fixed), 1 (sigma 0.05 m / 0.02 rad)" in out
+    assert "camera    32x24" in out
+    assert "joint columns q1..q6: yes" in out
+    assert out.rstrip().endswith("ok")
+    assert "warning" not in captured.err
+
+
+def test_validate_warns_about_empty_depth(tiny_session, capsys):
+    root = tiny_session(n_captures=3, empty_depth_ids=(0, 2))
+    assert cli.main(["validate", str(root)]) == 0
+    captured = capsys.readouterr()
+    assert "warning: 2 capture(s) have an empty depth image" in captured.err
+    assert "ids 0, 2" in captured.err
+    assert "joint columns q1..q6: no" in captured.out
+
+
+def test_validate_json(tiny_session, capsys):
+    root = tiny_session(n_captures=2, empty_depth_ids=(1,))
+    assert cli.main(["validate", str(root), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["ok"] is True and summary["captures"] == 2
+    assert summary["empty_depth_captures"] == [1]
+    assert summary["median_valid_depth_fraction"] == pytest.approx(0.5)
+
+
+def test_validate_error_is_one_line_with_exit_2(tiny_session, capsys):
+    root = tiny_session()
+    (root / "depth" / "0001.png").unlink()
+    assert cli.main(["validate", str(root)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1
+    assert "captures.csv: line 3 (id 1): depth image 'depth/0001.png' does not exist" in lines[0]
+
+
+def test_installed_console_script(tiny_session):
+    script = Path(sys.executable).parent / "posegraph-map"
+    if not script.exists():
+        pytest.skip(f"console script not installed beside {sys.executable}")
+    root = tiny_session()
+    env = {**os.environ, "COLUMNS": "120"}
+    ok = subprocess.run([str(script), "validate", str(root)], capture_output=True, text=True, timeout=120, env=env)
+    assert ok.returncode == 0, ok.stderr
+    assert "captures  3" in ok.stdout
+    (root / "session.yaml").write_text((root / "session.yaml").read_text().replace("camera:", "camra:"))
+    bad = subprocess.run([str(script), "validate", str(root)], capture_output=True, text=True, timeout=120, env=env)
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == f"error: {root / 'session.yaml'}: unknown key 'camra' (did you mean 'camera'?)"
