@@ -21,10 +21,20 @@ class PrepareConfig(_Section):
     min_range_m: float = Field(0.2, gt=0, description="Depth below this (metres, along the optical axis) is dropped.")
     max_range_m: float = Field(3.0, gt=0, description="Depth above this (metres) is dropped: D435 noise grows as Z^2.")
     stride_px: int = Field(1, ge=1, description="Back-project every stride-th pixel in u and v (1 = all).")
-    voxel_size_m: float = Field(0.01, gt=0, description="Voxel edge (metres) of the centroid downsampling.")
-    normal_neighbours: int = Field(16, ge=5, description="Neighbours (count) used to fit each point's normal.")
+    downsample: Literal["image-blocks", "voxel"] = Field(
+        "image-blocks",
+        description="'image-blocks': centroid of each block of pixels about voxel_size_m wide at the median depth "
+        "(no split of one surface patch across voxel layers, which biases 3D-voxel centroids by about the depth "
+        "noise); 'voxel': centroid per 3D voxel.",
+    )
+    voxel_size_m: float = Field(0.01, gt=0, description="Spacing (metres) of the downsampled points.")
+    block_depth_gate_m: float = Field(
+        0.03, gt=0, description="In a pixel block, pixels farther than this (metres) from the block's mean depth are "
+        "left out of its centroid (depth edges)."
+    )
+    normal_neighbours: int = Field(30, ge=5, description="Neighbours (count) used to fit each point's normal.")
     normal_radius_m: float = Field(
-        0.04, gt=0, description="Neighbours farther than this (metres) are ignored in the normal fit."
+        0.06, gt=0, description="Neighbours farther than this (metres) are ignored in the normal fit."
     )
     max_points: int = Field(
         6000, ge=100, description="Cap on points kept per capture (seeded random subset beyond it), for memory."
@@ -67,6 +77,13 @@ class RegistrationConfig(_Section):
         "constrained directions); 'open3d': Open3D's point-to-plane ICP (slides along flat walls).",
     )
     max_iterations: int = Field(30, ge=1, description="Gauss-Newton iterations (count) at most.")
+    max_source_points: int = Field(
+        2000, ge=50, description="The iterations use at most this many source points (a fixed-seed subset); the "
+        "final correspondences and the information use all of them."
+    )
+    gate_shrink_iterations: int = Field(
+        5, ge=1, description="Iterations (count) over which the correspondence gate shrinks from start to end."
+    )
     max_correspondence_start_m: float = Field(
         0.05, gt=0, description="Correspondence gate (metres) of the first iteration: covers the arm prior's error."
     )
@@ -107,7 +124,7 @@ class InformationConfig(_Section):
         "eigen-decomposition; None = the RMS radius of the matched source points."
     )
     noise_correlation_length_m: float = Field(
-        0.03, ge=0, description="Depth noise is spatially correlated over about this length (metres); the information "
+        0.02, ge=0, description="Depth noise is spatially correlated over about this length (metres); the information "
         "is divided by the number of points in such a disc (the effective-sample factor)."
     )
     min_residual_sigma_m: float = Field(

@@ -1,0 +1,167 @@
+"""Honest 6x6 information of a point-to-plane ICP edge, with unconstrained directions removed.
+
+Conventions (GTSAM): tangent order (omega, v), rotation first; right perturbation
+``T_i_j * Exp(xi)``. For a correspondence (p_j in camera j, q_i with unit normal n_i in
+camera i) the residual is ``r = n_i . (T_i_j p_j - q_i)`` and
+
+    d r / d xi = n_i^T R [ -[p_j]x , I ]       (R = rotation of T_i_j)
+
+so ``H = sum J^T J / sigma^2``. On a flat wall H has rank 3 (the two tilts and the offset
+along the normal); Open3D's ``get_information_matrix_from_point_clouds`` looks full rank
+because noise fills the null space, which a factor graph then trusts. Here H is scaled
+(rotation columns times a characteristic length, so radians and metres compare), its
+eigen-directions below ``rank_threshold`` x the largest eigenvalue are zeroed, and the
+result is scaled back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from posegraph_map.clouds.config import InformationConfig
+
+
+def point_to_plane_jacobians(T_i_j: np.ndarray, p_j: np.ndarray, n_i: np.ndarray) -> np.ndarray:
+    """Nx6 rows d r / d xi, xi = (omega, v) in the right-perturbation tangent of T_i_j."""
+    R = T_i_j[:3, :3]
+    m = np.asarray(n_i, float) @ R  # rows n_i^T R (the normal in camera j's axes)
+    p = np.asarray(p_j, float)
+    # n^T R (-[p]x w) = -(m . (p x w)) = -(w . (m x p)) = w . (p x m)
+    return np.concatenate([np.cross(p, m), m], axis=1)
+
+
+def point_to_plane_residuals(T_i_j: np.ndarray, p_j: np.ndarray, q_i: np.ndarray, n_i: np.ndarray) -> np.ndarray:
+    p = np.asarray(p_j, float) @ T_i_j[:3, :3].T + T_i_j[:3, 3]
+    return np.einsum("ni,ni->n", np.asarray(n_i, float), p - np.asarray(q_i, float))
+
+
+@dataclass
+class TruncatedInformation:
+    """Eigen-truncated information and the pieces needed to solve or test with it."""
+
+    information: np.ndarray  # 6x6, original (rad, m) units, zero in unconstrained directions
+    rank: int
+    range_basis: np.ndarray  # 6 x rank, orthonormal in scaled coordinates, mapped back (not orthonormal)
+    null_basis: np.ndarray  # 6 x (6 - rank), spans the unconstrained tangent directions
+    eigenvalues_scaled: np.ndarray  # 6, descending, of the scaled information
+    length_m: float
+
+
+def scale_matrix(length_m: float) -> np.ndarray:
+    """D with xi = D xi_scaled: rotation components of xi_scaled are arc lengths in metres."""
+    return np.diag([1.0 / length_m] * 3 + [1.0] * 3)
+
+
+def truncate_information(H: np.ndarray, length_m: float, rank_threshold: float) -> TruncatedInformation:
+    """Zero the eigen-directions of ``H`` the geometry does not constrain (see module doc)."""
+    D = scale_matrix(length_m)
+    Hs = D @ H @ D
+    Hs = 0.5 * (Hs + Hs.T)
+    vals, vecs = np.linalg.eigh(Hs)
+    vals, vecs = vals[::-1], vecs[:, ::-1]
+    top = max(float(vals[0]), 0.0)
+    keep = vals > rank_threshold * top if top > 0 else np.zeros(6, bool)
+    rank = int(keep.sum())
+    Vk, Lk = vecs[:, keep], vals[keep]
+    Hs_trunc = (Vk * Lk) @ Vk.T
+    D_inv = np.linalg.inv(D)
+    H_trunc = D_inv @ Hs_trunc @ D_inv
+    return TruncatedInformation(
+        information=0.5 * (H_trunc + H_trunc.T),
+        rank=rank,
+        range_basis=D_inv @ Vk,
+        null_basis=D @ vecs[:, ~keep],
+        eigenvalues_scaled=vals,
+        length_m=length_m,
+    )
+
+
+def truncated_step(H: np.ndarray, g: np.ndarray, length_m: float, rank_threshold: float) -> tuple[np.ndarray, int]:
+    """Gauss-Newton step -H^+ g restricted to the constrained directions (zero along the rest).
+
+    This is the "solution remapping" of Zhang, Kaess and Singh (ICRA 2016): along directions
+    the geometry does not constrain, the estimate stays at the initial guess (the arm prior)
+    instead of sliding on noise.
+    """
+    D = scale_matrix(length_m)
+    Hs = D @ H @ D
+    vals, vecs = np.linalg.eigh(0.5 * (Hs + Hs.T))
+    top = max(float(vals.max()), 0.0)
+    keep = vals > rank_threshold * top if top > 0 else np.zeros(6, bool)
+    Vk = vecs[:, keep]
+    step_scaled = -Vk @ ((Vk.T @ (D @ g)) / vals[keep])
+    return D @ step_scaled, int(keep.sum())
+
+
+def effective_sample_factor(n_points: int, area_m2: float, correlation_length_m: float, voxel_size_m: float) -> float:
+    """How many matched points share one independent depth-noise sample (>= 1).
+
+    Depth noise correlated over a disc of radius L makes the points inside it one sample,
+    not many. Points per disc = n * pi L^2 / area, with the area covered by the matched
+    points; without an area, one point per voxel.
+    """
+    if correlation_length_m <= 0:
+        return 1.0
+    disc = np.pi * correlation_length_m**2
+    if area_m2 > 0 and n_points > 0:
+        per_disc = n_points * disc / area_m2
+    else:
+        per_disc = disc / voxel_size_m**2
+    return float(max(1.0, per_disc))
+
+
+def footprint_area_m2(points: np.ndarray, normals: np.ndarray, cell_m: float) -> float:
+    """Area (m^2) covered by points, counted as occupied cells of a grid in the mean tangent plane."""
+    if len(points) == 0:
+        return 0.0
+    n = normals.mean(axis=0)
+    n /= max(np.linalg.norm(n), 1e-12)
+    a = np.cross(n, [1.0, 0.0, 0.0])
+    if np.linalg.norm(a) < 0.1:
+        a = np.cross(n, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    uv = np.stack([points @ a, points @ b], axis=1)
+    cells = np.unique(np.floor(uv / cell_m).astype(np.int64), axis=0)
+    return float(len(cells)) * cell_m**2
+
+
+@dataclass
+class EdgeInformation:
+    information: np.ndarray  # 6x6
+    rank: int
+    sigma_residual_m: float
+    sample_factor: float
+    truncated: TruncatedInformation
+
+
+def edge_information(
+    T_i_j: np.ndarray,
+    p_j: np.ndarray,
+    q_i: np.ndarray,
+    n_i: np.ndarray,
+    config: InformationConfig | None = None,
+    voxel_size_m: float = 0.01,
+    weights: np.ndarray | None = None,
+) -> EdgeInformation:
+    """Information of T_i_j from the inlier correspondences at the ICP solution.
+
+    sigma^2 is the measured (robust, MAD-based) residual variance, floored; H is divided
+    by the effective-sample factor of spatially correlated depth noise, then truncated.
+    """
+    cfg = config or InformationConfig()
+    J = point_to_plane_jacobians(T_i_j, p_j, n_i)
+    r = point_to_plane_residuals(T_i_j, p_j, q_i, n_i)
+    w = np.ones(len(r)) if weights is None else np.asarray(weights, float)
+    mad = float(np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
+    sigma = max(1.4826 * mad, float(np.sqrt(np.average(r**2, weights=w))) if len(r) else 0.0, cfg.min_residual_sigma_m)
+    # RMS and MAD both: the larger is honest for light-tailed and for outlier-laden residuals
+    area = footprint_area_m2(np.asarray(q_i, float), np.asarray(n_i, float), voxel_size_m)
+    factor = effective_sample_factor(len(r), area, cfg.noise_correlation_length_m, voxel_size_m)
+    H = (J * w[:, None]).T @ J / sigma**2 / factor
+    p = np.asarray(p_j, float)
+    length = cfg.characteristic_length_m or float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) or 1.0
+    trunc = truncate_information(H, length, cfg.rank_threshold)
+    return EdgeInformation(trunc.information, trunc.rank, sigma, factor, trunc)
