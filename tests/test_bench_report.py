@@ -1,0 +1,97 @@
+"""The benchmark's bookkeeping: memory sampler, stage timer, slope, targets, report and plots."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from benchmarks import report as rp
+from benchmarks.monitor import MemorySampler, StageProgress, maxrss_mb
+from benchmarks.plots import bar_chart, loglog_chart
+
+
+def test_memory_sampler_sees_a_large_allocation():
+    pytest.importorskip("psutil")
+    with MemorySampler(interval_s=0.01) as mem:
+        before = mem.rss_mb()
+        block = np.ones(300 * 2**20 // 8)  # 300 MB, touched
+        time.sleep(0.1)
+        del block
+    assert mem.peak_mb() - before > 250
+    assert maxrss_mb()["self_mb"] > 250
+
+
+def test_stage_progress_times_each_stage():
+    p = StageProgress()
+    with p.stage("a", total=3) as advance:
+        advance(1)
+        time.sleep(0.05)
+    with p.stage("b"):
+        pass
+    rows = p.table()
+    assert [r["stage"] for r in rows] == ["a", "b"]
+    assert rows[0]["seconds"] == pytest.approx(0.05, abs=0.04)
+    assert rows[1]["seconds"] < 0.01
+
+
+def test_loglog_slope_of_power_laws():
+    n = [25, 100, 400, 1000]
+    assert rp.loglog_slope(n, [0.3 * x for x in n]) == pytest.approx(1.0, abs=1e-9)
+    assert rp.loglog_slope(n, [1e-3 * x**2 for x in n]) == pytest.approx(2.0, abs=1e-9)
+    assert np.isnan(rp.loglog_slope([10], [1.0]))
+
+
+def _row(method, family, qr, p95, he_mm, he_deg):
+    return {"method": method, "family": family, "qr_rmse_mm": qr, "qr_median_mm": qr * 0.8, "qr_max_mm": qr * 2,
+            "codes_found": 9, "codes_true": 10, "hand_eye_mm": he_mm, "hand_eye_deg": he_deg,
+            "camera_position_median_mm": 3.0, "camera_rotation_median_deg": 0.2, "map_median_mm": p95 / 3,
+            "map_p95_mm": p95, "merged_p95_mm": p95 * 1.1, "seconds": 5.0, "error": None, "detail": {}}
+
+
+def _point(n, total):
+    t = {"front_end_s": 0.6 * total, "icp_s": 0.1 * total, "graph_s": 0.1 * total, "fusion_s": 0.1 * total, "load_s": 0.1 * total}
+    return {"captures": n, "target_captures": n, "scenario": "large", "total_s": total, "timings_s": t,
+            "floor": {"floor_s": total / 4, "workers": 2}, "peak_rss_mb": 500 + n, "self_mb": 400, "children_mb": 300,
+            "stages": [{"stage": "front-end", "seconds": 0.6 * total, "peak_rss_mb": 450.0}],
+            "icp_edges": 2 * n, "process_wall_s": total + 2, "accuracy": {"posegraph_map": {"qr": {"rmse_mm": 1.0}}}}
+
+
+def test_report_tables_targets_and_plots(tmp_path):
+    rows = [
+        _row("posegraph-map", "posegraph-map", 1.0, 4.0, 1.0, 0.1),
+        _row("seed (paper)", "seed", 6.0, 9.0, 7.0, 1.0),
+        _row("opencv-park", "opencv", 4.0, 8.0, 3.0, 0.05),
+    ]
+    results = {
+        "meta": {"date_utc": "now", "commit": "abc", "machine": "x86_64, 2 cores", "python": "3.11", "opencv": "5",
+                 "open3d": "0.20", "gtsam": "4.3", "options": {"quick": False, "seed": 0}, "benchmark_wall_s": 60.0},
+        "accuracy": {"paper": {"captures": 25, "stations": 1, "codes_true": 10, "qr_observations": 80, "icp_edges": 40, "rows": rows}},
+        "end_to_end": {**_point(25, 12.0), "scenario": "paper"},
+        "scaling": [_point(100, 40.0), _point(1000, 520.0), _point(25, 10.0)],
+    }
+    out = tmp_path / "BENCH.md"
+    rp.write_report(results, out, tmp_path / "docs" / "benchmarks")
+    text = out.read_text()
+    assert "| **posegraph-map** | 1.00 | 2.0 | 9/10 |" in text
+    targets = {r[0]: r[2] for r in rp._targets(results)}
+    assert targets["paper: posegraph-map ≥ 3× more accurate than the seed in QR RMSE"] == "met"  # 6.0 / 1.0
+    assert targets["paper: posegraph-map ≥ 3× more accurate than the seed in map p95"] == "**not met**"  # 9 / 4
+    assert targets["paper: hand-eye error below every OpenCV method's"] == "**not met**"  # 0.1 deg > park's 0.05
+    assert targets["paper: end to end under 20 s on 2 cores"] == "met"
+    assert targets["1000 captures: end to end under 5 min"] == "**not met**"
+    assert targets["time(1000) / time(100) ≤ 12"] == "**not met**"  # 13x
+    assert "front-end takes 312.0 s (60%)" in text
+    assert "total 1.08" in text  # least-squares log-log slope of 10, 40, 520 s at 25, 100, 1000 captures
+    for name in ("accuracy-paper.png", "scaling-time.png", "scaling-memory.png"):
+        img = Image.open(tmp_path / "docs" / "benchmarks" / name)
+        assert img.size[0] == 900 and np.asarray(img).std() > 5  # drawn, not blank
+        assert f"(docs/benchmarks/{name})" in text
+
+
+def test_charts_skip_when_nothing_is_plottable(tmp_path):
+    loglog_chart(tmp_path / "a.png", "t", "x", "y", {"s": ([1, 2], [float("nan"), 0.0])})
+    bar_chart(tmp_path / "b.png", "t", "x", [("m", float("nan"))])
+    assert not (tmp_path / "a.png").exists() and not (tmp_path / "b.png").exists()
