@@ -96,15 +96,16 @@ def fuse(
         extrinsic = o3c.Tensor(invert(np.asarray(T_world_camera, float)), o3c.float64)  # world -> camera
         return depth_img, color_img, extrinsic, median_z
 
-    depth0, color0, ext0, _ = images(first)
+    depth0, color0, ext0, median0 = images(first)
     with_color = color0 is not None
+    probe_blocks = vbg_probe_blocks(depth0, K, ext0, depth_scale, config, trunc) if np.isfinite(median0) else 0
     vbg = o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight", "color") if with_color else ("tsdf", "weight"),
         (o3c.float32, o3c.float32, o3c.float32) if with_color else (o3c.float32, o3c.float32),
         ((1), (1), (3)) if with_color else ((1), (1)),
         config.voxel_size_m,
         config.block_resolution,
-        config.block_count or _initial_block_count(vbg_probe_blocks(depth0, K, ext0, depth_scale, config, trunc), config),
+        config.block_count or _initial_block_count(probe_blocks, config),
         o3c.Device("CPU:0"),
     )
     warnings: list[str] = []
@@ -136,6 +137,8 @@ def fuse(
         if progress is not None:
             progress(n_frames)
 
+    if n_integrations == 0:
+        return FusionResult(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), stats={"frames": n_frames, "integrations": 0}, warnings=warnings + ["no frame had valid depth in range"])
     pcd = vbg.extract_point_cloud(config.weight_threshold)
     points = pcd.point.positions.numpy().astype(np.float64) if "positions" in pcd.point else np.zeros((0, 3))
     colors = _to_uint8(pcd.point.colors.numpy()) if with_color and "colors" in pcd.point else np.zeros((len(points), 3), np.uint8)

@@ -1,0 +1,176 @@
+"""refine_graph on seeded synthetic scenes: accuracy, gauge, outliers, observability, association."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posegraph_map.backend.association import associate, triangulate_rays
+from posegraph_map.backend.config import BackendConfig
+from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
+from posegraph_map.backend.synthetic import make_scene
+from posegraph_map.errors import InputError
+from posegraph_map.geometry import invert, pose_error, se3_exp, se3_log
+
+
+def _refine(scene, config: BackendConfig | None = None):
+    return refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges, config or BackendConfig())
+
+
+def _nominal_T_world_camera(scene):
+    stations = {s.id: s for s in scene.stations}
+    return {c.id: stations[c.station].T_world_base @ c.T_base_hand @ scene.T_hand_camera_nominal for c in scene.captures}
+
+
+def _landmark_errors_m(scene, landmarks) -> np.ndarray:
+    return np.array([np.linalg.norm(lm.p_world - scene.truth_landmarks[lm.text]) for lm in landmarks])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    # 2 stations x 40 captures with varied rotations, 10 codes, arm noise 2 mm / 0.2 deg,
+    # nominal hand-eye 5 mm / 1 deg off, station 1 about 3 cm / 0.6 deg off its nominal.
+    return make_scene(seed=3, n_stations=2, captures_per_station=40, n_landmarks=10)
+
+
+@pytest.fixture(scope="module")
+def result(scene):
+    return _refine(scene)
+
+
+def test_recovers_hand_eye_and_beats_nominal_landmarks(scene, result):
+    t_nominal, r_nominal = pose_error(scene.T_hand_camera_nominal, scene.truth_T_hand_camera)
+    assert t_nominal == pytest.approx(0.005, abs=1e-6) and np.degrees(r_nominal) == pytest.approx(1.0, abs=1e-6)
+    t_err, r_err = pose_error(result.T_hand_camera, scene.truth_T_hand_camera)
+    assert t_err < 0.002
+    assert np.degrees(r_err) < 0.2
+    # The reported covariance is honest: the error is within ~3 sigma (6-dof Mahalanobis).
+    xi = se3_log(invert(result.T_hand_camera) @ scene.truth_T_hand_camera)
+    assert xi @ np.linalg.solve(result.cov_hand_eye, xi) < 22.5  # chi2(6) 99.9 %
+    groups, _ = associate(scene.qr, _nominal_T_world_camera(scene), BackendConfig())
+    nominal = np.array([np.linalg.norm(g.p_world_init - scene.truth_landmarks[g.text]) for g in groups])
+    refined = _landmark_errors_m(scene, result.landmarks)
+    assert len(result.landmarks) == len(groups) >= 8
+    assert np.mean(refined) < 0.4 * np.mean(nominal)
+    assert np.max(refined) < 0.006
+    for lm in result.landmarks:
+        assert lm.views >= 1 and lm.size_m == pytest.approx(0.05)
+        assert np.all(np.linalg.eigvalsh(lm.cov_world) > 0)
+
+
+def test_gauge_station_is_exactly_fixed_and_cost_decreases(scene, result):
+    np.testing.assert_array_equal(result.T_world_base[0], scene.stations[0].T_world_base)
+    t_err, _ = pose_error(result.T_world_base[1], scene.truth_T_world_base[1])
+    t_nom, _ = pose_error(scene.stations[1].T_world_base, scene.truth_T_world_base[1])
+    assert t_err < 0.3 * t_nom
+    costs = result.cost_per_iteration
+    assert len(costs) >= 2 and costs[-1] < 0.1 * costs[0]
+    assert all(b <= a + 1e-9 for a, b in zip(costs, costs[1:]))
+    assert result.outliers == [] and result.flagged_captures == []
+    for kind in ("arm", "qr_point", "icp", "station", "hand_eye"):
+        assert kind in result.residuals
+    assert 0.2 < result.residuals["arm"]["chi2_per_dof"] < 2.0  # arm noise is what the covariance says
+    assert result.hand_eye_observability["unobservable"] == []
+    cams = np.array([pose_error(result.T_world_camera[i], scene.truth_T_world_camera[i])[0] for i in result.T_world_camera])
+    assert np.median(cams) < 0.003
+
+
+def test_glitched_arm_pose_and_wrong_qr_are_flagged():
+    scene = make_scene(seed=3, n_stations=2, captures_per_station=40, n_landmarks=10)
+    glitch = 7  # 5 cm and 5 deg off
+    scene.captures[glitch].T_base_hand = scene.captures[glitch].T_base_hand @ se3_exp(
+        np.concatenate([np.full(3, np.radians(5) / np.sqrt(3)), np.full(3, 0.05 / np.sqrt(3))])
+    )
+    counts = np.bincount([o.capture_id for o in scene.qr])
+    victim = int(np.argmax(counts))  # a capture that sees many codes, so the wrong one is identifiable
+    wrong = next(k for k, o in enumerate(scene.qr) if o.capture_id == victim)
+    scene.qr[wrong].p_camera = scene.qr[wrong].p_camera + np.array([0.05, 0.0, 0.0])
+    result = _refine(scene)
+    assert result.flagged_captures == [glitch]
+    flagged_qr = [o for o in result.outliers if o["type"] == "qr_point"]
+    assert [o["observation"] for o in flagged_qr] == [wrong]
+    assert len(result.outliers) == 2 and all(o["whitened_error"] > 10 for o in result.outliers)
+    # Robust kernels keep the rest of the solution intact.
+    t_err, r_err = pose_error(result.T_hand_camera, scene.truth_T_hand_camera)
+    assert t_err < 0.003 and np.degrees(r_err) < 0.2
+    assert np.max(_landmark_errors_m(scene, result.landmarks)) < 0.008
+    assert pose_error(result.T_world_camera[glitch], scene.truth_T_world_camera[glitch])[0] < 0.015
+    assert any("capture(s) [7]" in w for w in result.warnings)
+
+
+def test_pure_translation_leaves_hand_eye_translation_at_nominal():
+    scene = make_scene(seed=1, n_stations=1, captures_per_station=40, n_landmarks=10, max_tilt_rad=0.0, max_roll_rad=0.0)
+    result = _refine(scene)
+    obs = result.hand_eye_observability
+    assert obs["unobservable"] == ["translation along camera x", "translation along camera y", "translation along camera z"]
+    assert obs["locked_to_nominal"]
+    for axis in "xyz":
+        assert obs["directions"][f"translation along camera {axis}"]["ratio"] > 0.9
+        assert obs["directions"][f"rotation about camera {axis}"]["ratio"] < 0.1
+    xi = se3_log(invert(scene.T_hand_camera_nominal) @ result.T_hand_camera)
+    xi_true = se3_log(invert(scene.T_hand_camera_nominal) @ scene.truth_T_hand_camera)
+    assert np.max(np.abs(xi[3:])) < 1e-4  # translation kept at the nominal (not noise)
+    assert np.max(np.abs(xi[:3] - xi_true[:3])) < np.radians(0.2)  # rotation still estimated
+    # Reported covariance stays honest: the prior in the unobservable directions.
+    assert np.sqrt(result.cov_hand_eye[3, 3]) == pytest.approx(BackendConfig().hand_eye_sigma_translation_m, rel=0.05)
+    assert any("not observable" in w and "translation along camera z" in w for w in result.warnings)
+
+
+def test_rotation_about_one_axis_names_translation_along_it():
+    scene = make_scene(seed=2, n_stations=1, captures_per_station=40, n_landmarks=10, max_tilt_rad=0.0, max_roll_rad=1.5)
+    result = _refine(scene)
+    assert result.hand_eye_observability["unobservable"] == ["translation along camera z"]
+
+
+def test_repeated_text_is_split_into_two_landmarks():
+    scene = make_scene(seed=4, n_stations=2, captures_per_station=30, n_landmarks=10)
+    a, b = "QR-001", "QR-002"
+    assert np.linalg.norm(scene.truth_landmarks[a] - scene.truth_landmarks[b]) > 0.2
+    for obs in scene.qr:
+        if obs.text == b:
+            obs.text = a  # a labelling mistake: two codes carry the same text
+    result = _refine(scene)
+    keys = sorted(lm.key for lm in result.landmarks if lm.text == a)
+    assert keys == [a, f"{a}#2"]
+    truths = [scene.truth_landmarks[a], scene.truth_landmarks[b]]
+    for lm in (lm for lm in result.landmarks if lm.text == a):
+        assert min(np.linalg.norm(lm.p_world - t) for t in truths) < 0.006
+    assert any("split" in w and repr(a) in w for w in result.warnings)
+
+
+def test_bearing_only_landmarks_triangulated_or_reported_weak():
+    scene = make_scene(seed=5, n_stations=1, captures_per_station=40, n_landmarks=10)
+    counts = {t: sum(o.text == t for o in scene.qr) for t in scene.truth_landmarks}
+    many = max(counts, key=counts.get)
+    for obs in scene.qr:
+        if obs.text == many:
+            obs.bearing_only, obs.p_camera, obs.cov_p_camera = True, None, None
+    # A code seen once, bearing-only: its depth along the ray cannot be known.
+    lonely = scene.qr[0]
+    lonely_obs = type(lonely)(lonely.capture_id, "LONELY", lonely.corners_px, lonely.center_px, lonely.ray_camera, True)
+    scene.qr.append(lonely_obs)
+    result = _refine(scene)
+    by_key = {lm.key: lm for lm in result.landmarks}
+    good = by_key[many]
+    assert good.bearing_only and not good.weakly_determined and good.views == counts[many]
+    assert np.linalg.norm(good.p_world - scene.truth_landmarks[many]) < 0.005
+    weak = by_key["LONELY"]
+    assert weak.weakly_determined and np.sqrt(np.max(np.linalg.eigvalsh(weak.cov_world))) > 0.1
+    assert any("LONELY" in w and "weakly determined" in w for w in result.warnings)
+    assert result.residuals["qr_bearing"]["count"] == counts[many] + 1
+
+
+def test_triangulate_rays_exact():
+    p = np.array([0.3, 0.8, 0.2])
+    origins = np.array([[0.0, 0.0, 0.0], [0.4, 0.1, 0.3], [-0.2, 0.2, 0.1]])
+    point, parallax = triangulate_rays(origins, p - origins)
+    np.testing.assert_allclose(point, p, atol=1e-12)
+    assert parallax > 0.3
+
+
+def test_no_fixed_station_is_an_input_error():
+    cap = CaptureInput(0, 0, np.eye(4), np.eye(6) * 1e-6)
+    with pytest.raises(InputError, match="fixes the map frame"):
+        refine_graph([cap], [StationInput(0, np.eye(4), 0.05, 0.02)], np.eye(4), [], [], BackendConfig())
+    with pytest.raises(InputError, match="unknown station"):
+        refine_graph([CaptureInput(0, 3, np.eye(4), np.eye(6) * 1e-6)], [StationInput(0, np.eye(4), 0, 0)], np.eye(4), [], [])
