@@ -87,3 +87,19 @@ def test_installed_console_script(tiny_session):
     bad = subprocess.run([str(script), "validate", str(root)], capture_output=True, text=True, timeout=120, env=env)
     assert bad.returncode == 2
     assert bad.stderr.strip() == f"error: {root / 'session.yaml'}: unknown key 'camra' (did you mean 'camera'?)"
+
+
+def test_validate_reports_and_checks_truth(tiny_session, capsys):
+    import numpy as np
+
+    from posegraph_map.session import QRTruth, Station, Truth, write_truth
+
+    root = tiny_session()
+    truth = Truth(np.eye(4), {0: Station(0, np.eye(4))}, {0: np.eye(4), 1: np.eye(4)},
+                  [QRTruth("A", 0.05, np.zeros(3), np.array([0.0, 0.0, 1.0]))], root / "truth" / "wall.ply")
+    write_truth(root, truth)
+    assert cli.main(["validate", str(root)]) == 0
+    assert "truth     present (2 true camera poses, 1 QR codes)" in capsys.readouterr().out
+    (root / "truth" / "qr_codes.csv").write_text("text,size,x,y,z,nx,ny,nz\nA,0.05,0,0,zero,0,0,1\n")
+    assert cli.main(["validate", str(root)]) == 2
+    assert "qr_codes.csv: line 2: malformed row" in capsys.readouterr().err

@@ -415,3 +415,39 @@ def test_import_pcd_errors_exit_2_and_write_nothing(tmp_path, capsys, kind, name
     assert err.startswith("error: ") and "\n" not in err
     assert named in err and words in err
     assert snapshot(tmp_path) == before  # nothing written, no temporary folder left
+
+
+# --------------------------------------------------------------------------- real frames
+
+
+SLAMBOOK = Path(__file__).resolve().parents[2] / "shared" / "data" / "slambook2_rgbd_5frames"
+
+
+def test_import_real_rgbd_frames(tmp_path):
+    """Two real 640x480 RGB-D frames (slambook2 ch5, fx 518 fy 519 cx 325.5 cy 253.5) through PCD and back."""
+    if not (SLAMBOOK / "pose.txt").is_file():
+        pytest.skip(f"{SLAMBOOK} is not available")
+    import cv2
+
+    from posegraph_map.geometry import T_from_xyz_quat
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    lines = (SLAMBOOK / "pose.txt").read_text().split("\n")
+    frames = []
+    for k in (1, 2):
+        rgb = cv2.cvtColor(cv2.imread(str(SLAMBOOK / "color" / f"{k}.png")), cv2.COLOR_BGR2RGB)
+        depth = cv2.imread(str(SLAMBOOK / "depth" / f"{k}.pgm"), cv2.IMREAD_UNCHANGED)
+        write_organized_pcd(scans / f"frame{k}.pcd", cloud_from_depth(depth, 518.0, 519.0, 325.5, 253.5), rgb)
+        v = [float(x) for x in lines[k - 1].split()]
+        T = T_from_xyz_quat(v[:3], v[3:])  # a camera pose standing in for T_base_hand
+        (scans / f"frame{k}.txt").write_text(pose_text(T, 16))
+        frames.append((rgb, depth, T))
+    s = import_pcd_folder(scans, tmp_path / "session")
+    assert (s.camera.width, s.camera.height) == (640, 480)
+    for got, want in ((s.camera.fx, 518.0), (s.camera.fy, 519.0), (s.camera.cx, 325.5), (s.camera.cy, 253.5)):
+        assert got == pytest.approx(want, abs=1e-3)
+    for c, (rgb, depth, T) in zip(s.captures, frames):
+        np.testing.assert_array_equal(s.read_color(c), rgb)
+        np.testing.assert_array_equal(s.read_depth(c), depth)
+        np.testing.assert_allclose(c.T_base_hand, T, atol=1e-9)

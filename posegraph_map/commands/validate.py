@@ -40,9 +40,10 @@ def validate(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from posegraph_map.session import load_session, validate_session
+    from posegraph_map.session import load_truth, load_session, validate_session
 
     session = load_session(session_dir)
+    truth = load_truth(session_dir)  # simulator sessions only; a bad truth/ file is an error too
     show_bar = sys.stderr.isatty() and not as_json
     if show_bar:
         columns = (TextColumn("opening images"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
@@ -52,10 +53,11 @@ def validate(
     else:
         summary = validate_session(session)
     empty = summary["empty_depth_captures"]
+    truth_text = "absent" if truth is None else f"present ({len(truth.T_world_camera)} true camera poses, {len(truth.qr_codes)} QR codes)"
     if as_json:
-        typer.echo(json.dumps({**summary, "root": str(session.root), "ok": True}, indent=2))
+        typer.echo(json.dumps({**summary, "root": str(session.root), "truth": truth is not None, "ok": True}, indent=2))
     else:
-        for line in _summary_lines(summary, session):
+        for line in _summary_lines(summary, session) + [f"truth     {truth_text}"]:
             typer.echo(line)
     if empty:
         shown = ", ".join(str(i) for i in empty[:20]) + (" ..." if len(empty) > 20 else "")

@@ -292,8 +292,7 @@ def import_pcd_folder(
         log.info("intrinsics from %d clouds: %s (worst RMS %.4f px)", len(fits), mean, max(f.rms_px for _, f in fits))
         session = Session(
             root=tmp, name=src_dir.name, camera=camera, arm_model="kinova-j2n6s300", orientation=angles,
-            T_hand_camera=T_hand_camera, stations=stations, captures=captures,
-            extra_yaml={"imported_from": {"layout": "pcd-folder", "folder": str(src_dir.resolve()), "clouds": len(clouds)}},
+            T_hand_camera=T_hand_camera, stations=stations, captures=captures,  # captures.csv 'source' names each cloud
         )
         write_session(session, tmp)
         load_session(tmp)  # read back with the reader every other tool uses
