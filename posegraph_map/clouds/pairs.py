@@ -50,7 +50,7 @@ def _seen_fraction(
     """For M pairs: fraction of footprint_world[m] (M x S x 3) that camera m sees (poses M x 4 x 4)."""
     R = poses[:, :3, :3]
     t = poses[:, :3, 3]
-    p = np.einsum("mji,msj->msi", R, footprint_world - t[:, None, :])  # R^T (x - t)
+    p = np.matmul(footprint_world - t[:, None, :], R)  # rows (R^T (x - t))^T
     z = p[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = intrinsics.fx * p[..., 0] / z + intrinsics.cx
@@ -81,10 +81,10 @@ def _pair_overlaps(
     intrinsics: CameraIntrinsics, cfg: PairsConfig, chunk: int = 4096,
 ) -> np.ndarray:
     out = np.zeros(len(a))
+    footprints = _footprint_world(poses, depths, rays)  # once per capture
     for s in range(0, len(a), chunk):
         ia, ib = a[s : s + chunk], b[s : s + chunk]
-        fa = _footprint_world(poses[ia], depths[ia], rays)
-        fb = _footprint_world(poses[ib], depths[ib], rays)
+        fa, fb = footprints[ia], footprints[ib]
         o_ab = _seen_fraction(fa, poses[ib], depths[ib], intrinsics, cfg.depth_tolerance)
         o_ba = _seen_fraction(fb, poses[ia], depths[ia], intrinsics, cfg.depth_tolerance)
         axis_cos = np.einsum("mi,mi->m", poses[ia, :3, 2], poses[ib, :3, 2])
@@ -95,7 +95,7 @@ def _pair_overlaps(
 
 def _footprint_world(poses: np.ndarray, depths: np.ndarray, rays: np.ndarray) -> np.ndarray:
     pts = rays[None, :, :] * depths[:, None, None]  # M x S x 3, camera frame
-    return np.einsum("mij,msj->msi", poses[:, :3, :3], pts) + poses[:, None, :3, 3]
+    return np.matmul(pts, poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
 
 
 def candidate_pairs(
@@ -123,16 +123,20 @@ def candidate_pairs(
                 depths[k] = float(d)
     rays = _footprint_rays(intrinsics, cfg.footprint_samples)
     half_diag = float(np.hypot(intrinsics.width / 2 / intrinsics.fx, intrinsics.height / 2 / intrinsics.fy))
-    radius = depths * half_diag * (1 + cfg.depth_tolerance)
+    radius = depths * half_diag
     look_at = poses[:, :3, 3] + poses[:, :3, 2] * depths[:, None]
     tree = cKDTree(look_at)
-    neighbours = tree.query_ball_point(look_at, r=radius + radius.max())
-    a_list, b_list = [], []
-    for k, nb in enumerate(neighbours):
-        nb = np.asarray(nb, dtype=np.int64)
-        nb = nb[nb > k]
-        a_list.append(np.full(len(nb), k))
-        b_list.append(nb)
+    # prefilter: the nearest look-at points (a few times k), within reach of both footprints
+    k_query = min(n, 4 * cfg.max_neighbours + 1)
+    dist, idx = tree.query(look_at, k=k_query, distance_upper_bound=2.0 * float(radius.max()))
+    dist, idx = dist.reshape(n, -1), idx.reshape(n, -1)
+    rows = np.repeat(np.arange(n), dist.shape[1])
+    cols, dd = idx.ravel(), dist.ravel()
+    ok = np.isfinite(dd) & (cols != rows)
+    rows, cols, dd = rows[ok], cols[ok], dd[ok]
+    ok = dd <= radius[rows] + radius[cols]
+    rows, cols = rows[ok], cols[ok]
+    a_list, b_list = [np.minimum(rows, cols)], [np.maximum(rows, cols)]
     seq = np.arange(n - 1)
     a = np.concatenate(a_list + [seq])
     b = np.concatenate(b_list + [seq + 1])

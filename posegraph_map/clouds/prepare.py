@@ -260,17 +260,18 @@ class CloudCache:
         self.hits = 0
         self.misses = 0
 
-    def key(self, key_paths: Sequence[str | Path], config: BaseModel | None = None) -> str:
-        return _hash_files(key_paths, "" if config is None else config.model_dump_json())
+    def key(self, key_paths: Sequence[str | Path], config: BaseModel | None = None, extra: str = "") -> str:
+        return _hash_files(key_paths, ("" if config is None else config.model_dump_json()) + "\0" + extra)
 
     def get_or_compute(
         self,
         key_paths: Sequence[str | Path],
         fn: Callable[[], PreparedCloud],
         config: BaseModel | None = None,
+        extra: str = "",
     ) -> PreparedCloud:
-        """The cached cloud for these input files (and config), computing and storing it on a miss."""
-        path = self.folder / f"{self.key(key_paths, config)}.npz"
+        """The cached cloud for these input files (and config / extra key text), computed and stored on a miss."""
+        path = self.folder / f"{self.key(key_paths, config, extra)}.npz"
         if path.exists():
             try:
                 cloud = _load_npz(path)

@@ -100,3 +100,20 @@ def render_depth(
         z = z + noise_scale * depth_sigma_m(np.nan_to_num(z), intrinsics.fx) * unit
     z = np.where(np.isfinite(z) & (z > 0) & (z < max_range_m), z, 0.0)
     return np.round(z / intrinsics.depth_scale).astype(np.uint16)
+
+
+def random_view_pair(
+    rng: np.random.Generator,
+    depth_range_m: tuple[float, float] = (0.6, 1.0),
+    max_offset_m: float = 0.2,
+    aim_sigma_m: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Two overlapping camera poses T_world_camera in front of the wall (see module doc)."""
+    centre = rng.uniform(-0.1, 0.1, 2)
+    offset = rng.uniform(-max_offset_m, max_offset_m, 2)
+    poses = []
+    for c in (centre, centre + offset):
+        depth = rng.uniform(*depth_range_m)
+        aim = c + rng.normal(0.0, aim_sigma_m, 2)
+        poses.append(look_at(np.array([c[0], c[1], depth]), np.array([aim[0], aim[1], 0.0])))
+    return poses[0], poses[1]
