@@ -125,4 +125,7 @@ def load_arm(model: str | Path) -> DHArm:
         raise InputError(path, f"not a DH arm file ({err})") from err
     if not joints:
         raise InputError(path, "no joints")
+    for k, j in enumerate(joints):
+        if not all(np.isfinite([j.a_m, j.d_m, j.alpha_rad, j.theta_sign, j.theta_offset_rad])):
+            raise InputError(path, "has a NaN or infinite parameter", f"joints[{k}]")
     return DHArm(str(data.get("model", path.stem)), joints)

@@ -113,10 +113,17 @@ class Session:
         if capture.joints_rad is None:
             raise InputError(self.root / CAPTURES_CSV, "has no joint columns q1..q6", f"capture {capture.id}")
         if arm is None:
-            from posegraph_map.kinematics import load_arm
-
-            arm = load_arm(self.arm_model)
+            arm = self.load_arm()
         return arm.forward(capture.joints_rad)
+
+    def load_arm(self):
+        """The DH arm named by ``arm.model``: a known model name, or a YAML path (relative to the session folder)."""
+        from posegraph_map.kinematics import ARM_MODELS, load_arm
+
+        model = self.arm_model
+        if model not in ARM_MODELS and not Path(model).is_absolute() and (self.root / model).is_file():
+            return load_arm(self.root / model)
+        return load_arm(model)
 
     @property
     def fixed_station(self) -> int:
@@ -428,6 +435,10 @@ def load_session(root: str | Path, check_files: bool = True) -> Session:
 
 def validate_session(session: Session, progress=None) -> dict:
     """Open every image of the session; return a summary. Raises InputError on the first bad one."""
+    if session.has_joints:
+        arm = session.load_arm()  # the joint columns need a readable arm model
+        if arm.dof != len(JOINT_COLUMNS):
+            raise InputError(session.root / SESSION_YAML, f"arm model {session.arm_model!r} has {arm.dof} joints, captures.csv has 6", "arm.model")
     empty_depth = []
     valid_fraction = []
     for capture in session.captures:

@@ -451,3 +451,15 @@ def test_import_real_rgbd_frames(tmp_path):
         np.testing.assert_array_equal(s.read_color(c), rgb)
         np.testing.assert_array_equal(s.read_depth(c), depth)
         np.testing.assert_allclose(c.T_base_hand, T, atol=1e-9)
+
+
+def test_captures_are_in_natural_file_name_order(tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for k, stem in enumerate(["scan_10", "scan_2", "scan_1"]):
+        rgb, depth = synthetic_rgbd(k)
+        write_organized_pcd(scans / f"{stem}.pcd", cloud_from_depth(depth), rgb)
+        (scans / f"{stem}.txt").write_text(f"0.{k + 1} 0.2 0.3 0 0 0\n")
+    s = import_pcd_folder(scans, tmp_path / "s")
+    assert [c.extra["source"] for c in s.captures] == ["scan_1.pcd", "scan_2.pcd", "scan_10.pcd"]
+    assert [c.hand_xyz_m[0] for c in s.captures] == [0.3, 0.2, 0.1]

@@ -168,3 +168,10 @@ def test_load_arm_from_a_custom_file(tmp_path):
     planar = load_arm(path)
     assert planar.name == "planar-2r" and planar.dof == 2
     np.testing.assert_allclose(planar.forward([np.pi / 2, -np.pi / 2])[:3, 3], [0.5, 1.0, 0.0], atol=1e-12)
+
+
+def test_load_arm_rejects_non_finite_parameters(tmp_path):
+    path = tmp_path / "nan_arm.yaml"
+    path.write_text("joints:\n  - {a_m: 0.0, d_m: .nan, alpha_rad: 0}\n")
+    with pytest.raises(InputError, match=r"nan_arm.yaml: joints\[0\]: has a NaN or infinite parameter"):
+        load_arm(path)

@@ -431,3 +431,35 @@ def test_thousand_capture_session_opens(tmp_path):
     assert summary["captures"] == 1000 and summary["empty_depth_captures"] == []
     print(f"\n1000 captures: load_session(check_files=False) {csv_only_s * 1e3:.1f} ms, "
           f"with files {with_files_s * 1e3:.1f} ms, validate_session (2000 8x6 PNGs) {validate_s * 1e3:.1f} ms")
+
+
+def test_arm_model_path_is_relative_to_the_session(tiny_session):
+    root = tiny_session(with_joints=True)
+    s = load_session(root)
+    (root / "my_arm.yaml").write_text((Path(__file__).resolve().parents[1] / "calib" / "jaco2_j2n6s300.yaml").read_text())
+    replace_text("session.yaml", "model: kinova-j2n6s300", "model: my_arm.yaml")(root)
+    s = load_session(root)
+    assert s.load_arm().dof == 6
+    np.testing.assert_allclose(s.T_base_hand_fk(s.captures[0]), s.captures[0].T_base_hand, atol=1e-12)
+    assert validate_session(s)["joint_columns"] is True
+
+
+@pytest.mark.parametrize(
+    "model, arm_text, words",
+    [
+        ("kinova-j9", None, "unknown arm model 'kinova-j9'"),
+        ("planar.yaml", "joints:\n  - {a_m: 1.0, d_m: 0.0, alpha_rad: 0.0}\n", "has 1 joints, captures.csv has 6"),
+        ("broken.yaml", "joints: [1, 2]\n", "broken.yaml: not a DH arm file"),
+    ],
+)
+def test_joint_columns_need_a_readable_arm(tiny_session, capsys, model, arm_text, words):
+    root = tiny_session(with_joints=True)
+    if arm_text is not None:
+        (root / model).write_text(arm_text)
+    replace_text("session.yaml", "model: kinova-j2n6s300", f"model: {model}")(root)
+    s = load_session(root)
+    with pytest.raises(InputError) as info:
+        validate_session(s)
+    assert words in str(info.value)
+    assert cli.main(["validate", str(root)]) == 2
+    assert words in capsys.readouterr().err

@@ -38,9 +38,9 @@ def import_pcd(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from posegraph_map.importers.pcd_folder import import_pcd_folder
+    from posegraph_map.importers.pcd_folder import import_pcd_folder, list_clouds
 
-    n_clouds = len(list(src_dir.glob("*.pcd"))) if src_dir.is_dir() else 0
+    n_clouds = len(list_clouds(src_dir))
     kwargs = dict(angles=angles, station_yaml=station_yaml, hand_eye_yaml=hand_eye, depth_scale_m=depth_scale)
     if sys.stderr.isatty():
         columns = (TextColumn("importing clouds"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())

@@ -215,6 +215,18 @@ def _write_images(folder: Path, index: int, rgb: np.ndarray, depth: np.ndarray) 
     return color_rel, depth_rel
 
 
+def _natural_key(path: Path) -> list:
+    return [(0, int(part), "") if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", path.name)]
+
+
+def list_clouds(src_dir: str | Path) -> list[Path]:
+    """The folder's .pcd files in natural file-name order (scan_2 before scan_10)."""
+    src_dir = Path(src_dir)
+    if not src_dir.is_dir():
+        return []
+    return sorted((p for p in src_dir.iterdir() if p.suffix.lower() == ".pcd" and p.is_file()), key=_natural_key)
+
+
 def import_pcd_folder(
     src_dir: str | Path,
     session_dir: str | Path,
@@ -226,7 +238,7 @@ def import_pcd_folder(
 ) -> Session:
     """Convert a folder of organized PCD + pose files into a session at ``session_dir``.
 
-    Captures are ordered by file name (id = time = index). Writes nothing unless everything
+    Captures are ordered by file name, numbers compared as numbers (id = time = index). Writes nothing unless everything
     reads; refuses to overwrite an existing ``session_dir``. Returns the loaded session.
     """
     src_dir, session_dir = Path(src_dir), Path(session_dir)
@@ -238,7 +250,7 @@ def import_pcd_folder(
         raise InputError(session_dir, "already exists; refusing to overwrite (choose a new SESSION folder)")
     if not src_dir.is_dir():
         raise InputError(src_dir, "folder does not exist")
-    clouds = sorted(p for p in src_dir.iterdir() if p.suffix.lower() == ".pcd" and p.is_file())
+    clouds = list_clouds(src_dir)
     if not clouds:
         raise InputError(src_dir, "has no .pcd files")
 
