@@ -188,18 +188,27 @@ def fit_wall_curve(
     which = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, n_bins - 1)
     centres = 0.5 * (edges[:-1] + edges[1:])
     medians = np.full(n_bins, np.nan)
+    knot_s = np.full(n_bins, np.nan)
     order = np.argsort(which, kind="stable")
     splits = np.searchsorted(which[order], np.arange(n_bins + 1))
     for b in range(n_bins):
-        members = t[order[splits[b] : splits[b + 1]]]
+        members = order[splits[b] : splits[b + 1]]
         if len(members) >= 3 or (len(members) and len(xy) < 3 * n_bins):
-            medians[b] = np.median(members)
+            # The median offset belongs to the median position, not to the bin's centre: on a
+            # steep stretch the two differ by slope x (half a bin).
+            medians[b], knot_s[b] = np.median(t[members]), np.median(s[members])
     valid = np.isfinite(medians)
     if valid.sum() < 2:  # a straight segment through the points
         centres, medians = np.array([s_lo, s_hi]), np.array([np.median(t)] * 2)
     else:
-        medians = np.interp(centres, centres[valid], medians[valid])
+        medians = np.interp(centres, knot_s[valid], medians[valid])
         medians = _moving_average(medians, smooth_bins)
+        if len(centres) >= 2:  # continue the end slopes out to the extreme points (half a bin)
+            slope_lo = (medians[1] - medians[0]) / (centres[1] - centres[0])
+            slope_hi = (medians[-1] - medians[-2]) / (centres[-1] - centres[-2])
+            centres = np.concatenate([[s_lo], centres, [s_hi]])
+            medians = np.concatenate([[medians[0] - slope_lo * (centres[1] - s_lo)], medians,
+                                      [medians[-1] + slope_hi * (s_hi - centres[-2])]])
     n_samples = int(np.clip(span / sample_m, 200, 20_000))
     s_dense = np.linspace(s_lo, s_hi, n_samples)
     t_dense = np.interp(s_dense, centres, medians)
@@ -278,7 +287,7 @@ def render_wall_map(
     viewpoint_world: np.ndarray | None = None,
     title: str = "posegraph-map wall map",
     max_offset_m: float = 0.25,
-    fill_holes_m: float = 0.015,
+    fill_holes_m: float = 0.02,
 ) -> WallMapInfo:
     """Render the unrolled wall to ``out_png`` (written atomically) and return its mapping.
 
@@ -286,7 +295,8 @@ def render_wall_map(
     map; points farther than ``max_offset_m`` from the wall's curve are left out. The scale
     is ``mm_per_px`` or, when None, a round value that makes the larger side of the wall
     about 2000 px. ``viewpoint_world`` (default: ``origin_world``, the start zone) says
-    which side the wall is seen from. Holes up to ``fill_holes_m`` across are filled.
+    which side the wall is seen from. Holes up to ``fill_holes_m`` across are filled
+    (the outline of the wall does not grow).
     """
     out_png = Path(out_png)
     points = np.asarray(points_world, dtype=float).reshape(-1, 3)
@@ -296,6 +306,8 @@ def render_wall_map(
     code_p = np.array([np.asarray(c.p_world, dtype=float).reshape(3) for c in codes]).reshape(-1, 3)
     origin = np.asarray(origin_world, dtype=float).reshape(3)
     fit_input = points if len(points) >= 10 else np.vstack([points, code_p])
+    if len(fit_input) < 2:
+        raise ValueError(f"render_wall_map: no points to map ({len(points)} points, {len(code_p)} codes)")
     curve = fit_wall_curve(fit_input, viewpoint_world=origin if viewpoint_world is None else viewpoint_world)
 
     uvw = curve.project(points) if len(points) else np.zeros((0, 3))
@@ -385,11 +397,13 @@ def _splat(image: np.ndarray, info: WallMapInfo, uvw: np.ndarray, colors: np.nda
 
 
 def _reach_mask(mask: np.ndarray, fill_px: int) -> np.ndarray:
-    """Pixels with a drawn point within about fill_px (uint8 0/255)."""
-    if fill_px <= 0:
+    """Pixels inside gaps up to about fill_px across (uint8 0/255): a morphological closing,
+    so holes are filled but the wall's outline does not grow."""
+    if fill_px <= 1:
         return mask
-    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * fill_px + 1, 2 * fill_px + 1))
-    return cv2.dilate(mask, kernel)
+    size = fill_px | 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))
+    return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _fill_holes(wall: np.ndarray, mask: np.ndarray, fill_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -397,8 +411,8 @@ def _fill_holes(wall: np.ndarray, mask: np.ndarray, fill_px: int) -> tuple[np.nd
 
     Returns the filled image and the mask (uint8 0/255) of pixels that got a colour. The
     full-resolution work is one float conversion and a few resizes; the averaging happens
-    on the 1/4, 1/16, ... sized levels. ``_reach_mask`` then limits the fill to pixels
-    within about ``fill_px`` of a drawn point.
+    on the 1/4, 1/16, ... sized levels. ``_reach_mask`` then limits the fill to holes up
+    to about ``fill_px`` across.
     """
     levels = int(math.ceil(math.log2(fill_px))) + 1 if fill_px >= 1 else 0
     if levels == 0 or min(mask.shape) < 4:
@@ -428,7 +442,7 @@ def _fill_holes(wall: np.ndarray, mask: np.ndarray, fill_px: int) -> tuple[np.nd
             level_mean = np.where(has_data[:, :, None], level_mean, up)
             has_data |= cv2.resize(valid, size, interpolation=cv2.INTER_NEAREST) > 0
         mean, valid = level_mean, has_data.astype(np.uint8)
-    out = cv2.resize(np.clip(mean, 0, 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    out = cv2.resize(np.clip(np.rint(mean), 0, 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
     valid_full = cv2.resize(valid, (w, h), interpolation=cv2.INTER_NEAREST) * np.uint8(255)
     cv2.copyTo(wall, mask, out)  # drawn points keep their own colour
     return out, cv2.bitwise_or(valid_full, mask)
