@@ -153,9 +153,7 @@ def hand_poses(session: Session, config: PipelineConfig) -> tuple[dict[int, np.n
     poses, covs = {}, {}
     arm = None
     if source == "fk":
-        from posegraph_map.kinematics import load_arm
-
-        arm = load_arm(session.arm_model)
+        arm = session.load_arm()
     base_cov = np.diag([config.arm.sigma_rotation_rad**2] * 3 + [config.arm.sigma_translation_m**2] * 3)
     for c in session.captures:
         if arm is not None:

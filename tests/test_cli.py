@@ -22,11 +22,6 @@ def test_help_lists_the_foundation_commands(capsys):
         assert name in out
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cli.main checks click.ClickException, but typer 0.29 raises its vendored typer._click exceptions, "
-    "so usage errors escape as tracebacks (fix in cli.py; then drop this marker)",
-)
 def test_unknown_command_is_a_usage_error(capsys):
     assert cli.main(["no-such-command"]) == 2
     assert "no-such-command" in capsys.readouterr().err
