@@ -130,11 +130,9 @@ def block_downsample(
     if len(points) == 0 or block_px <= 1:
         return points, colors
     bw = int(u.max()) // block_px + 1
-    block = (v // block_px) * bw + (u // block_px)
-    _, inverse = np.unique(block, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    inverse = (v // block_px) * bw + (u // block_px)  # dense block index
     count = np.bincount(inverse).astype(np.float64)
-    mean_z = np.bincount(inverse, weights=points[:, 2]) / count
+    mean_z = np.bincount(inverse, weights=points[:, 2]) / np.maximum(count, 1.0)
     keep = np.abs(points[:, 2] - mean_z[inverse]) <= depth_gate_m
     inv = inverse[keep]
     count = np.bincount(inv, minlength=len(mean_z)).astype(np.float64)

@@ -106,7 +106,7 @@ def random_view_pair(
     rng: np.random.Generator,
     depth_range_m: tuple[float, float] = (0.6, 1.0),
     max_offset_m: float = 0.2,
-    aim_sigma_m: float = 0.1,
+    aim_sigma_m: float = 0.04,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Two overlapping camera poses T_world_camera in front of the wall (see module doc)."""
     centre = rng.uniform(-0.1, 0.1, 2)
