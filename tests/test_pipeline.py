@@ -1,0 +1,104 @@
+"""The pipeline's contract: outputs of the spec, atomic writing, config, bad input -> exit 2."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from posegraph_map import cli
+from posegraph_map.config import PipelineConfig, load_config
+from posegraph_map.errors import InputError
+from posegraph_map.geometry import rotation_problem
+from posegraph_map.pipeline import run
+
+SPEC_OUTPUTS = {"qr_map.csv", "cameras.csv", "hand_eye.yaml", "map.ply", "report.json", "recording.rrd", "wall_map.png"}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from conftest import make_tiny_session
+
+    base = tmp_path_factory.mktemp("pipeline")
+    session = make_tiny_session(base / "session", images=True, n_captures=5, width=160, height=120)
+    out = base / "out"
+    result = run(session, out, PipelineConfig(workers=1))
+    return session, out, result
+
+
+def test_run_writes_every_spec_output_with_the_spec_columns(tiny_run):
+    session, out, result = tiny_run
+    names = {p.name for p in out.iterdir()}
+    assert SPEC_OUTPUTS <= names
+    with open(out / "cameras.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["id", "x", "y", "z", "qx", "qy", "qz", "qw"]
+    assert len(rows) - 1 == len(result.session.captures)
+    q = np.array([[float(v) for v in r[4:8]] for r in rows[1:]])
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    with open(out / "qr_map.csv") as f:
+        header = next(csv.reader(f))
+    assert header == ["text", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z", "views", "size"]
+    he = yaml.safe_load((out / "hand_eye.yaml").read_text())
+    assert rotation_problem(np.array(he["rotation"])) is None
+    cov = np.array(he["covariance"])
+    assert cov.shape == (6, 6) and np.allclose(cov, cov.T, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov) > -1e-12)
+    report = json.loads((out / "report.json").read_text())
+    assert report["captures"] == 5
+    assert set(report["timings_s"]) >= {"front_end_s", "graph_s", "fusion_s", "total_s"}
+    resolved = yaml.safe_load((out / "config.yaml").read_text())
+    assert PipelineConfig.model_validate(resolved) == result.config
+    assert not any(p.name.startswith(".out.tmp") for p in out.parent.iterdir())
+
+
+def test_run_refuses_a_non_empty_out_and_changes_nothing(tiny_run, tmp_path):
+    session, _, _ = tiny_run
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("my notes")
+    with pytest.raises(InputError, match="not empty"):
+        run(session, out, PipelineConfig(workers=1))
+    # --overwrite still refuses a folder that is not an earlier output
+    with pytest.raises(InputError, match="not an earlier posegraph-map output"):
+        run(session, out, PipelineConfig(workers=1), overwrite=True)
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+    assert (out / "notes.txt").read_text() == "my notes"
+    assert [p.name for p in tmp_path.iterdir()] == ["mine"]
+
+
+def test_cli_bad_session_is_exit_2_and_writes_nothing(tiny_run, tmp_path, capsys):
+    session, _, _ = tiny_run
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for name in ("session.yaml", "captures.csv"):
+        (bad / name).write_text((session / name).read_text())
+    (bad / "color").symlink_to(session / "color")
+    (bad / "depth").symlink_to(session / "depth")
+    lines = (bad / "captures.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    row = lines[2].split(",")
+    row[header.index("x")] = "812.0"  # millimetres
+    lines[2] = ",".join(row)
+    (bad / "captures.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert cli.main(["run", str(bad), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "captures.csv" in err[0] and "millimetres" in err[0]
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad"]
+
+
+def test_config_file_and_dotted_overrides(tmp_path):
+    path = tmp_path / "cfg.yaml"
+    path.write_text("arm:\n  sigma_translation_m: 0.01\nuse_icp_edges: false\n")
+    cfg = load_config(path, ["arm.sigma_rotation_rad=0.02", "workers=1"])
+    assert cfg.arm.sigma_translation_m == 0.01 and cfg.arm.sigma_rotation_rad == 0.02
+    assert cfg.use_icp_edges is False and cfg.workers == 1
+    with pytest.raises(InputError, match="arm.sigma_translatoin_m"):
+        load_config(None, ["arm.sigma_translatoin_m=0.01"])
+    with pytest.raises(InputError, match="section.key=value"):
+        load_config(None, ["nonsense"])
