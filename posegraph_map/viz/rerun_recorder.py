@@ -251,10 +251,16 @@ class RerunRecorder:
         )
         if truth_p_world is not None:
             truth = np.asarray(truth_p_world, dtype=float).reshape(-1, 3)
-            rec.log("world/landmarks/truth", rr.Points3D(truth, colors=TRUTH_COLOR, radii=0.003), static=True)
+            matched = np.all(np.isfinite(truth), axis=1) & np.all(np.isfinite(p), axis=1)  # NaN row = no truth
+            rec.log(
+                "world/landmarks/truth",
+                rr.Points3D(truth[matched], colors=TRUTH_COLOR, radii=0.003),
+                rr.AnyValues(error_mm=1000.0 * np.linalg.norm(p[matched] - truth[matched], axis=1)),
+                static=True,
+            )
             rec.log(
                 "world/landmarks/error",
-                rr.LineStrips3D(np.stack([p, truth], axis=1), colors=TRUTH_COLOR, radii=0.001),
+                rr.LineStrips3D(np.stack([p[matched], truth[matched]], axis=1), colors=TRUTH_COLOR, radii=0.001),
                 static=True,
             )
 

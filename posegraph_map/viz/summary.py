@@ -85,9 +85,10 @@ def summary_markdown(report: dict) -> str:
         lines.append(f"| **total** | {_fmt(sum(float(s) for s in timings.values()), 2)} |")
     truth = report.get("truth") or {}
     if truth:
-        lines += ["", "## Accuracy against truth", "", "| metric | this method | seed method |", "|---|---|---|"]
-        for name, ours, seed in _truth_rows(truth):
-            lines.append(f"| {name} | {ours} | {seed} |")
+        lines += ["", "## Accuracy against truth", "", "| metric | this method | seed method | seed / this |",
+                  "|---|---|---|---|"]
+        for name, ours, seed, ratio in _truth_rows(truth):
+            lines.append(f"| {name} | {ours} | {seed} | {ratio} |")
     warnings = report.get("warnings") or []
     if warnings:
         lines += ["", "## Warnings", ""] + [f"- {w}" for w in warnings]
@@ -159,12 +160,14 @@ def _truth_table(truth: dict[str, Any]) -> Table:
     table.add_column("metric")
     table.add_column("this method", justify="right")
     table.add_column("seed method", justify="right")
-    for name, ours, seed in _truth_rows(truth):
-        table.add_row(name, ours, seed)
+    table.add_column("seed / this", justify="right")
+    for name, ours, seed, ratio in _truth_rows(truth):
+        table.add_row(name, ours, seed, ratio)
     return table
 
 
-def _truth_rows(truth: dict[str, Any]) -> Iterable[tuple[str, str, str]]:
+def _truth_rows(truth: dict[str, Any]) -> Iterable[tuple[str, str, str, str]]:
+    """(metric label with unit, this method, seed method, seed / this on the median or value)."""
     for key, value in truth.items():
         if key.startswith("seed_"):
             if key[len("seed_") :] in truth:
@@ -178,7 +181,21 @@ def _truth_rows(truth: dict[str, Any]) -> Iterable[tuple[str, str, str]]:
             if label.endswith(suffix):
                 label = label[: -len(suffix)]
                 break
-        yield f"{label.replace('_', ' ')} ({unit})" if unit else label.replace("_", " "), _stats(ours), _stats(seed)
+        label = f"{label.replace('_', ' ')} ({unit})" if unit else label.replace("_", " ")
+        yield label, _stats(ours), _stats(seed), _ratio(seed, ours)
+
+
+def _headline(value: Any) -> float | None:
+    if isinstance(value, dict):
+        value = next((value[k] for k in STAT_ORDER if k in value), None)
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def _ratio(seed: Any, ours: Any) -> str:
+    a, b = _headline(seed), _headline(ours)
+    if a is None or b is None or b <= 0 or not math.isfinite(a / b):
+        return "-"
+    return f"{a / b:.1f}x"
 
 
 def _stats(value: Any) -> str:
@@ -186,7 +203,7 @@ def _stats(value: Any) -> str:
         return "-"
     if isinstance(value, dict):
         keys = [k for k in STAT_ORDER if k in value] + [k for k in value if k not in STAT_ORDER]
-        return ", ".join(f"{k} {_fmt(value[k])}" for k in keys)
+        return ", ".join(f"{k} {_fmt(value[k], 2)}" for k in keys)
     return _fmt(value)
 
 

@@ -606,7 +606,7 @@ def _draw_title(image: np.ndarray, info: WallMapInfo, title: str, n_codes: int, 
 
 
 def _write_png_atomic(out_png: Path, image_rgb: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])
     if not ok:
         raise OSError(f"{out_png}: PNG encoding failed")
     out_png.parent.mkdir(parents=True, exist_ok=True)
