@@ -502,7 +502,7 @@ def _draw_scale_bar(image: np.ndarray, info: WallMapInfo, width_m: float, scale:
         cv2.rectangle(image, (xa, y0 - 6), (xb, y0), (0, 0, 0) if i % 2 == 0 else (255, 255, 255), -1)
     cv2.rectangle(image, (x0, y0 - 6), (x0 + length_px, y0), (0, 0, 0), 1)
     label = f"{length_m * 100:.3g} cm" if length_m < 1 else f"{length_m:.3g} m"
-    _text(image, f"0   {label}   (scale {info.mm_per_px:.3g} mm/px)", (x0 + length_px + 10, y0), scale * 0.85)
+    _text(image, f"scale bar {label}  ({info.mm_per_px:.3g} mm per pixel)", (x0 + length_px + 10, y0), scale * 0.85)
 
 
 def _locate_code(info: WallMapInfo, code: WallCode, uvw: np.ndarray) -> DrawnCode:
@@ -606,7 +606,8 @@ def _draw_title(image: np.ndarray, info: WallMapInfo, title: str, n_codes: int, 
 
 
 def _write_png_atomic(out_png: Path, image_rgb: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB])
+    png_options = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]  # fast
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), png_options)
     if not ok:
         raise OSError(f"{out_png}: PNG encoding failed")
     out_png.parent.mkdir(parents=True, exist_ok=True)
