@@ -200,3 +200,14 @@ def test_float_colours_and_no_points_errors(tmp_path):
         render_wall_map(points, colors[:-1], [], tmp_path / "g.png")
     with pytest.raises(ValueError, match="no points"):
         render_wall_map(np.zeros((0, 3)), np.zeros((0, 3)), [], tmp_path / "h.png")
+
+
+def test_a_few_stray_points_do_not_stretch_the_picture(tmp_path):
+    points, _ = _flat_wall(step_m=0.02)
+    colors = np.tile(GREY, (len(points), 1))
+    clean = render_wall_map(points, colors, [], tmp_path / "clean.png", mm_per_px=5.0)
+    stray = np.array([[1.0, 1.5, 4.0 + 0.1 * i] for i in range(10)])  # on the wall's curve, far above it
+    noisy = render_wall_map(np.vstack([points, stray]), np.vstack([colors, np.tile(GREY, (10, 1))]), [],
+                            tmp_path / "noisy.png", mm_per_px=5.0)
+    assert noisy.height_px == pytest.approx(clean.height_px, abs=3)
+    assert noisy.width_px == pytest.approx(clean.width_px, abs=3)

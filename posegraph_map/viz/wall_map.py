@@ -41,6 +41,7 @@ TARGET_SIZE_PX = 1800
 MIN_CODE_HALF_PX = 4
 MARGIN_LEFT_PX, MARGIN_RIGHT_PX, MARGIN_TOP_PX, MARGIN_BOTTOM_PX = 70, 40, 90, 100
 MAX_FIT_POINTS = 50_000
+EXTENT_TRIM_PERCENT = 0.05
 
 
 @dataclass(frozen=True)
@@ -294,7 +295,7 @@ def render_wall_map(
     ``points_world`` Nx3 and ``colors_rgb`` Nx3 (uint8, or floats in [0, 1]) are the fused
     map; points farther than ``max_offset_m`` from the wall's curve are left out. The scale
     is ``mm_per_px`` or, when None, a round value that makes the larger side of the wall
-    about 2000 px. ``viewpoint_world`` (default: ``origin_world``, the start zone) says
+    about 1800 px. ``viewpoint_world`` (default: ``origin_world``, the start zone) says
     which side the wall is seen from. Holes up to ``fill_holes_m`` across are filled
     (the outline of the wall does not grow).
     """
@@ -316,9 +317,12 @@ def render_wall_map(
     code_uvw = curve.project(code_p) if len(code_p) else np.zeros((0, 3))
     origin_uvw = curve.project(origin[None])[0]
 
-    extent_uv = np.vstack([uvw[:, :2], code_uvw[:, :2]])
-    if len(extent_uv) == 0:
+    if len(uvw) == 0 and len(code_uvw) == 0:
         raise ValueError("render_wall_map: no points near the wall and no codes to draw")
+    # The extent trims 0.05 % of the points at each side: stray points must not stretch the
+    # picture (on a uniform cloud this trims about 2 mm of a 4 m wall).
+    extent_uv = np.vstack([np.percentile(uvw[:, :2], [EXTENT_TRIM_PERCENT, 100 - EXTENT_TRIM_PERCENT], axis=0)
+                           if len(uvw) >= 1000 else uvw[:, :2], code_uvw[:, :2]])
     lo, hi = extent_uv.min(axis=0), extent_uv.max(axis=0)
     near = np.all(origin_uvw[:2] >= lo - 0.5) and np.all(origin_uvw[:2] <= hi + 0.5)
     if near:  # the start zone is close: include it in the picture
