@@ -169,6 +169,18 @@ def icp_open3d(source: PreparedCloud, target: PreparedCloud, T_init: np.ndarray,
     return IcpResult(T, total, True, final)
 
 
+def orthonormalized(T: np.ndarray) -> np.ndarray:
+    """T with its rotation projected onto SO(3) (SVD): guesses built from float32 or CSV data drift off it."""
+    U, _, Vt = np.linalg.svd(np.asarray(T, float)[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.array(T, dtype=float)
+    out[:3, :3] = R
+    return out
+
+
 def register_pair(
     i: int,
     j: int,
@@ -181,6 +193,7 @@ def register_pair(
     cfg = config or CloudConfig()
     reg = cfg.registration
     start = time.perf_counter()
+    T_i_j_init = orthonormalized(T_i_j_init)
     if len(cloud_i) < reg.min_inliers or len(cloud_j) < reg.min_inliers:
         return PairResult(i, j, None, "too few points", time.perf_counter() - start)
     if reg.method == "open3d":
