@@ -9,7 +9,7 @@ from gtsam.utils.numerical_derivative import numericalDerivative31, numericalDer
 from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
 
 from posegraph_map.backend.config import BackendConfig
-from posegraph_map.backend.factors import arm_prior_factor, icp_noise, point_as_bearing_range
+from posegraph_map.backend.factors import arm_prior_factor, icp_noise, qr_point_factors
 from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
 from posegraph_map.backend.synthetic import PAPER_T_HAND_CAMERA, plane_information
 from posegraph_map.datatypes import IcpEdge, QRObservation
@@ -72,22 +72,42 @@ def test_arm_prior_fixed_station_jacobians_and_equivalence():
     np.testing.assert_allclose(A, numerical, atol=1e-6)
 
 
-def test_qr_point_factor_whitened_error_equals_point_mahalanobis():
+def test_qr_point_factors_equal_point_mahalanobis_after_eliminating_aux():
     rng = np.random.default_rng(3)
     p_camera = np.array([0.08, -0.05, 0.45])
     A = rng.normal(size=(3, 3))
     cov = A @ A.T * 1e-6 + 1e-7 * np.eye(3)
-    u, r, cov_br = point_as_bearing_range(p_camera, cov)
-    noise = gtsam.noiseModel.Gaussian.Covariance(cov_br)
+    tie_sigma = 1e-5
+    tie, prior, base = qr_point_factors(9, 1, 2, p_camera, cov, tie_sigma, "none", 1.0)
     T_world_camera = _random_pose(rng)
-    factor = gtsam.BearingRangeFactor3D(1, 2, u, r, noise)
-    for _ in range(5):
+    for _ in range(3):
         d_camera = rng.normal(size=3) * 1e-3
+        L = T_world_camera[:3, :3] @ (p_camera + d_camera) + T_world_camera[:3, 3]
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(tie), graph.add(prior)
+        graph.add(gtsam.PriorFactorPose3(1, gtsam.Pose3(T_world_camera), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)))
+        graph.add(gtsam.PriorFactorPoint3(2, L, gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)))
         values = _values(w=(1, T_world_camera))
-        values.insert(2, T_world_camera[:3, :3] @ (p_camera + d_camera) + T_world_camera[:3, 3])
-        w = noise.whiten(factor.unwhitenedError(values))
-        mahalanobis = d_camera @ np.linalg.solve(cov, d_camera)
-        assert w @ w == pytest.approx(mahalanobis, rel=0.02)
+        values.insert(2, L), values.insert(9, p_camera)
+        solved = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+        # tie is zero exactly when q = W^-1 L
+        q = solved.atPoint3(9)
+        np.testing.assert_allclose(q, p_camera + d_camera, atol=2e-5)
+        mahalanobis = d_camera @ np.linalg.solve(cov + tie_sigma**2 * np.eye(3), d_camera)
+        assert 2.0 * (tie.error(solved) + prior.error(solved)) == pytest.approx(mahalanobis, rel=1e-3)
+    # Exact Jacobians: the tie against numerical derivatives at a point with a large error.
+    values = _values(w=(1, T_world_camera))
+    values.insert(2, np.array([0.3, 0.2, 0.9])), values.insert(9, p_camera)
+    H, _ = tie.linearize(values).jacobian()
+
+    def tie_error(q, w, landmark):
+        v = gtsam.Values()
+        v.insert(9, q), v.insert(1, w), v.insert(2, landmark)
+        return tie.unwhitenedError(v) / tie_sigma
+
+    args = (p_camera, gtsam.Pose3(T_world_camera), np.array([0.3, 0.2, 0.9]))
+    numerical = np.hstack([numericalDerivative31(tie_error, *args), numericalDerivative32(tie_error, *args), numericalDerivative33(tie_error, *args)])
+    np.testing.assert_allclose(H, numerical, rtol=1e-5, atol=1e-2)
 
 
 def test_bearing_factor_penalises_angle_not_range():

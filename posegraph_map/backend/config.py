@@ -45,6 +45,10 @@ class BackendConfig(_Section):
         0.0002, gt=0, description="Floor (metres) added in quadrature to every QR centre covariance (guards against "
         "over-confident front-end covariances)."
     )
+    qr_tie_sigma_m: float = Field(
+        1e-5, gt=0, description="Sigma (metres) of the tie between a QR observation's auxiliary camera-frame point "
+        "and the landmark seen from the camera; adds this in quadrature to the measurement sigma."
+    )
     icp_information_epsilon: float = Field(
         1e-6, gt=0, description="Added to the diagonal of every ICP information matrix (1/rad^2, 1/m^2) so the noise "
         "model is invertible; it makes unconstrained directions cost about nothing (sigma about 1000 m)."
@@ -89,6 +93,8 @@ class BackendConfig(_Section):
     relative_error_tol: float = Field(
         1e-7, gt=0, description="Stop when an iteration lowers the cost by less than this fraction."
     )
+    lm_initial_lambda: float = Field(1e-5, gt=0, description="Initial Levenberg-Marquardt damping (lambda, unitless).")
+    lm_max_lambda: float = Field(1e8, gt=0, description="Give up raising the damping beyond this (no step lowers the cost).")
     absolute_error_tol: float = Field(1e-9, ge=0, description="Stop when an iteration lowers the cost by less than this.")
     # --- reporting
     outlier_probability: float = Field(

@@ -98,20 +98,23 @@ def pose_sigmas(sigma_rotation_rad: float, sigma_translation_m: float) -> gtsam.
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rotation_rad] * 3 + [sigma_translation_m] * 3))
 
 
-def point_as_bearing_range(p_camera: np.ndarray, cov_p_camera: np.ndarray) -> tuple[gtsam.Unit3, float, np.ndarray]:
-    """A 3D point measurement as (bearing, range) with the first-order covariance of BearingRangeFactor3D.
+def qr_point_factors(
+    aux_key: int, camera_key: int, landmark_key: int, p_camera: np.ndarray, cov_p_camera: np.ndarray,
+    tie_sigma_m: float, kernel: str, k: float,
+) -> tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor, gtsam.noiseModel.Gaussian]:
+    """A QR centre measured in the camera frame, with exact Jacobians and only built-in factors.
 
-    The factor's bearing error lives in the 2D tangent of the measured Unit3 (its ``basis()``
-    B, 3x2); to first order d(bearing)/dp = B^T / r and d(range)/dp = u^T, so the 3x3 point
-    covariance maps to J cov J^T. Exact to first order: the squared whitened error equals the
-    point's Mahalanobis distance for small errors (tested).
+    The auxiliary camera-frame point ``q`` (key ``aux_key``) is tied to ``W^-1 L`` by a
+    ReferenceFrameFactorPoint3Pose3(q, W, L), which is zero when q = W^-1 L (FACTS.md: the
+    factor's zero is global = trans^-1 local), with a tight isotropic sigma; a (robust)
+    PriorFactorPoint3 measures ``q`` with the 3x3 covariance. Eliminating ``q`` leaves the
+    point factor ``W^-1 L - p`` with covariance ``cov + tie_sigma^2 I``. Returns (tie, prior,
+    the prior's un-robust noise model).
     """
-    p = np.asarray(p_camera, dtype=float)
-    r = float(np.linalg.norm(p))
-    u = gtsam.Unit3(p / r)
-    B = u.basis()
-    J = np.vstack([B.T / r, (p / r)[None, :]])
-    return u, r, J @ cov_p_camera @ J.T
+    tie = gtsam.ReferenceFrameFactorPoint3Pose3(aux_key, camera_key, landmark_key, gtsam.noiseModel.Isotropic.Sigma(3, tie_sigma_m))
+    base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_p_camera, dtype=float))
+    prior = gtsam.PriorFactorPoint3(aux_key, np.asarray(p_camera, dtype=float), robust(base, kernel, k))
+    return tie, prior, base
 
 
 def icp_noise(information: np.ndarray, epsilon: float) -> gtsam.noiseModel.Gaussian:

@@ -32,7 +32,7 @@ from scipy.stats import chi2
 
 from posegraph_map.backend.association import LandmarkGroup, associate
 from posegraph_map.backend.config import BackendConfig
-from posegraph_map.backend.factors import arm_prior_factor, icp_noise, point_as_bearing_range, pose_sigmas, robust
+from posegraph_map.backend.factors import arm_prior_factor, icp_noise, pose_sigmas, qr_point_factors, robust
 from posegraph_map.datatypes import IcpEdge, QRObservation
 from posegraph_map.errors import InputError
 
@@ -114,6 +114,17 @@ class _Record:
     noise: gtsam.noiseModel.Base
     dof: int
     ids: dict
+    residual: Callable[[gtsam.Values], np.ndarray] | None = None  # unwhitened error; default the factor's
+
+    def unwhitened(self, values: gtsam.Values) -> np.ndarray:
+        return self.factor.unwhitenedError(values) if self.residual is None else self.residual(values)
+
+
+def _point_residual(camera_key: int, landmark_key: int, p_measured: np.ndarray):
+    def residual(values: gtsam.Values) -> np.ndarray:
+        return values.atPose3(camera_key).transformTo(values.atPoint3(landmark_key)) - p_measured
+
+    return residual
 
 
 def C(capture_id: int) -> int:
@@ -126,6 +137,11 @@ def S(station_id: int) -> int:
 
 def L(landmark_index: int) -> int:
     return gtsam.symbol("l", landmark_index)
+
+
+def Q(observation_index: int) -> int:
+    """Auxiliary camera-frame point of one QR observation."""
+    return gtsam.symbol("q", observation_index)
 
 
 H = gtsam.symbol("h", 0)
@@ -216,11 +232,17 @@ def _build(
                 )
                 add(_Record("qr_bearing", factor, base, 2, ids))
             else:
+                # p_camera = W^-1 L with exact Jacobians (factors.qr_point_factors); GTSAM's
+                # BearingRangeFactor3D has an approximate bearing Jacobian away from zero error,
+                # with which LM stalled short of the minimum (measured: cost 9746.7 vs 9744.6).
                 cov = floor + (config.qr_default_sigma_m**2 * np.eye(3) if obs.cov_p_camera is None else np.asarray(obs.cov_p_camera, float))
-                u, r, cov_br = point_as_bearing_range(obs.p_camera, cov)
-                base = gtsam.noiseModel.Gaussian.Covariance(cov_br)
-                factor = gtsam.BearingRangeFactor3D(C(obs.capture_id), L(j), u, r, robust(base, config.robust_kernel, config.qr_robust_k))
-                add(_Record("qr_point", factor, base, 3, ids))
+                p_measured = np.asarray(obs.p_camera, float)
+                values.insert(Q(index), p_measured)  # at the measurement: robust kernels see small errors at the start
+                tie, factor, base = qr_point_factors(
+                    Q(index), C(obs.capture_id), L(j), p_measured, cov, config.qr_tie_sigma_m, config.robust_kernel, config.qr_robust_k
+                )
+                graph.add(tie)
+                add(_Record("qr_point", factor, base, 3, ids, _point_residual(C(obs.capture_id), L(j), p_measured)))
 
     # ICP edges
     known = {cap.id for cap in captures}
@@ -239,23 +261,60 @@ def _build(
 
 
 def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig, progress, stage: str):
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.max_iterations)
-    params.setRelativeErrorTol(config.relative_error_tol)
-    params.setAbsoluteErrorTol(config.absolute_error_tol)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
-    costs = [float(optimizer.error())]
+    """Levenberg-Marquardt from ``initial``; returns the values and the cost after every accepted step.
+
+    Driven from Python (linearize, damp with lambda*I, solve, accept or raise lambda): GTSAM's
+    own optimizer calls back into the Python CustomFactors from C++ threads and ran about 10x
+    slower per iteration here (1000 captures: 1.0 s vs 0.1-0.2 s); the arithmetic is the same.
+    """
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    dims = {key: (3 if gtsam.Symbol(key).chr() in (ord("l"), ord("q")) else 6) for key in initial.keys()}
+    damping_cache: dict[int, gtsam.GaussianFactorGraph] = {}
+
+    def damping(exponent: int) -> gtsam.GaussianFactorGraph:  # lambda = 10**exponent
+        if exponent not in damping_cache:
+            g = gtsam.GaussianFactorGraph()
+            root = np.sqrt(10.0**exponent)
+            for key, d in dims.items():
+                g.add(gtsam.JacobianFactor(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d)))
+            damping_cache[exponent] = g
+        return damping_cache[exponent]
+
+    values = initial
+    cost = float(graph.error(values))
+    costs = [cost]
+    exponent = int(round(np.log10(config.lm_initial_lambda)))
+    max_exponent = int(round(np.log10(config.lm_max_lambda)))
     for iteration in range(config.max_iterations):
-        optimizer.iterate()
-        costs.append(float(optimizer.error()))
+        linear = graph.linearize(values)
+        accepted = converged = False
+        while exponent <= max_exponent:
+            damped = linear.clone()
+            damped.push_back(damping(exponent))
+            delta = damped.optimize(ordering)
+            candidate = values.retract(delta)
+            candidate_cost = float(graph.error(candidate))
+            if candidate_cost < cost:
+                accepted = True
+                break
+            predicted = linear.error(gtsam.VectorValues.Zero(delta)) - linear.error(delta)
+            if predicted <= config.absolute_error_tol or predicted <= config.relative_error_tol * cost:
+                converged = True  # the model promises nothing more: at the minimum
+                break
+            exponent += 1
         if progress is not None:
             progress(stage, (iteration + 1) / config.max_iterations)
-        decrease = costs[-2] - costs[-1]
+        if not accepted or converged:
+            break
+        decrease = cost - candidate_cost
+        values, cost = candidate, candidate_cost
+        costs.append(cost)
+        exponent = max(exponent - 1, -12)
         if decrease <= config.absolute_error_tol or decrease <= config.relative_error_tol * costs[-2]:
             break
     if progress is not None:
         progress(stage, 1.0)
-    return optimizer.values(), costs
+    return values, costs
 
 
 # --------------------------------------------------------------------------- observability
@@ -331,11 +390,12 @@ def _lock_prior(T_hand_camera_nominal, cov_prior, directions, config) -> gtsam.P
 def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConfig):
     by_type: dict[str, list[tuple[float, int]]] = defaultdict(list)
     outliers = []
+    gates = {dof: chi2.ppf(config.outlier_probability, dof) for dof in {rec.dof for rec in records}}
     for rec in records:
-        w = rec.noise.whiten(rec.factor.unwhitenedError(values))
+        w = rec.noise.whiten(rec.unwhitened(values))
         sq = float(w @ w)
         by_type[rec.type].append((sq, rec.dof))
-        if sq > chi2.ppf(config.outlier_probability, rec.dof):
+        if sq > gates[rec.dof]:
             outliers.append({"type": rec.type, **rec.ids, "whitened_error": float(np.sqrt(sq)), "dof": rec.dof})
     stats = {}
     for kind, rows in by_type.items():
