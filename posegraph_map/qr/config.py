@@ -70,6 +70,13 @@ class LocateConfig(BaseModel):
     region_scale: float = Field(
         0.9, gt=0.0, le=1.6, description="Depth pixels are taken inside the quad scaled by this about its centre."
     )
+    normal_region_scale: float = Field(
+        2.0, ge=0.0, le=6.0,
+        description="The normal comes from the wall inside the quad scaled by this (0 or <= region_scale: same fit as the centre).",
+    )
+    normal_max_disagreement_deg: float = Field(
+        15.0, gt=0.0, description="The wider fit's normal is used only within this angle of the code's own, degrees."
+    )
     min_depth_pixels: int = Field(30, ge=3, description="Fewer valid depth pixels than this -> bearing-only.")
     min_depth_m: float = Field(0.1, ge=0.0, description="Depth below this is treated as invalid, metres.")
     max_depth_m: float = Field(10.0, gt=0.0, description="Depth above this is treated as invalid, metres.")
@@ -79,15 +86,23 @@ class LocateConfig(BaseModel):
     depth_subpixel: float = Field(0.08, gt=0.0, description="Stereo sub-pixel disparity noise of the depth camera, pixels.")
     depth_baseline_m: float = Field(0.050, gt=0.0, description="Stereo baseline of the depth camera, metres (D435: 50 mm).")
     depth_focal_px: float = Field(
-        644.9, gt=0.0, description="Focal length of the depth imager at its native resolution, pixels (D435 1280x720: 644.9)."
+        427.3, gt=0.0,
+        description="Focal length of the depth imager in its streaming mode, pixels (D435 848x480: 427.3; 1280x720: 644.9).",
+    )
+    depth_correlated_fraction: float = Field(
+        0.85, ge=0.0, le=1.0, description="Share of the per-pixel depth noise variance that is spatially correlated."
     )
     depth_correlation_px: float = Field(
-        6.0, ge=0.0, description="Correlation length of the depth noise in the colour image, pixels (sets N_eff)."
+        24.0, ge=0.0,
+        description="Correlation length (Gaussian sigma) of the correlated depth noise in the colour image, pixels; "
+        "N pixels then average like N / (1 + N / (4 pi L^2)) ... i.e. never better than one patch of 4 pi L^2 pixels.",
     )
     depth_sigma_floor_m: float = Field(
-        0.0002, ge=0.0, description="Systematic depth error per observation that no averaging removes, metres."
+        0.0001, ge=0.0, description="Systematic depth error per observation that no averaging removes, metres."
     )
-    center_sigma_px: float = Field(0.3, gt=0.0, description="1-sigma of the centre pixel (from the corners), pixels.")
+    center_sigma_px: float = Field(
+        0.06, gt=0.0, description="1-sigma of the centre pixel from the (edge-refined) corners, pixels (measured: 0.03 px median on synthetic views)."
+    )
 
 
 class QRConfig(BaseModel):

@@ -88,7 +88,7 @@ def _edge_points(
     n_samples = int(np.clip(length / 1.0, 8, 160))
     t = np.linspace(0.03, 0.97, n_samples)
     base = a[None, :] + t[:, None] * (b - a)[None, :]
-    step = 0.2
+    step = 0.25
     s = np.arange(-search_px, search_px + step / 2, step)
     pts = base[:, None, :] + s[None, :, None] * outward[None, None, :]
     profile = _sample(image, pts) * polarity
@@ -168,7 +168,7 @@ def refine_corners_by_edges(
         trusted_end = side in (0, 1)  # TL->TR ends at TR; TR->BR starts at TR
         line = None
         search = max(1.5, 0.6 * module_px) + 1.0
-        for iteration in range(3):
+        for iteration in range(2):
             pts, strength, t = _edge_points(image, a, b, outward, search, polarity=1.0)
             if len(pts) < 6:
                 break

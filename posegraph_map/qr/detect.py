@@ -7,11 +7,11 @@ Stages (each timed, each can be switched off in ``QRConfig.decode``):
 2. ``mask_retry``: every decoded code is painted white and zxing-cpp runs again (a code
    next to another is often missed while both are there), also with the GlobalHistogram
    binarizer; small images are also tried upscaled 2x.
-3. ``candidates``: quads located but not decoded (from zxing-cpp's invalid results and
-   OpenCV's Aruco-based detector) are cropped, rectified to a square, denoised and
-   upscaled, then decoded again; corners map back through the homography.
-4. ``opencv``: OpenCV's QRCodeDetectorAruco decodes what is left; it may only add codes
-   where no zxing result lies, so it never overrides zxing's text.
+3. ``opencv``: OpenCV's QRCodeDetectorAruco runs once on the masked image.
+4. ``candidates``: quads located but not decoded (zxing-cpp's invalid results and every
+   OpenCV quad) are cropped, rectified to a square, denoised and upscaled, then decoded by
+   zxing-cpp again; corners map back through the homography. Then OpenCV's own texts are
+   added, only where no zxing result lies, so OpenCV never overrides zxing's text.
 
 Then the corners are refined (``corners``), implausible quads dropped, and with depth each
 code is located in 3D (``locate``).
@@ -207,22 +207,23 @@ def decode_image(gray: np.ndarray, config: QRConfig | None = None) -> tuple[list
 
     t0 = time.perf_counter()
     masked = _masked(gray, found.codes, d.mask_grow)
+    # one OpenCV pass serves both: its undecoded quads are candidates, its texts the fallback
+    opencv_results = opencv_decoder.detect_and_decode(masked) if (d.opencv_candidates or d.opencv_fallback) else []
+    timings["opencv"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     if d.recover_candidates:
         if d.opencv_candidates:
-            for quad in opencv_decoder.detect_quads(masked):
-                found.add_candidate(quad)
+            for r in opencv_results:
+                found.add_candidate(r.corners_px)
         for quad in list(found.candidates)[: d.max_candidates]:
             if not any(quads_overlap(c.corners_px, quad) for c in found.codes):
                 _rectify_and_decode(gray, quad, found, cfg)
-    timings["candidates"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     if d.opencv_fallback:
-        masked = _masked(gray, found.codes, d.mask_grow)
-        for r in opencv_decoder.detect_and_decode(masked):
+        for r in opencv_results:
             if r.text:
                 found.add(r.text, r.corners_px, "opencv", None)
-    timings["opencv"] = time.perf_counter() - t0
+    timings["candidates"] = time.perf_counter() - t0
     return found.codes, timings
 
 

@@ -7,9 +7,11 @@ plane, and the centre ray (x_c, y_c, 1) meets it at Z_c = 1 / (a x_c + b y_c + c
 
 Noise model (D435, Intel's tuning guide): per-pixel depth sigma
 ``sigma_z = Z^2 * subpixel / (f_depth_px * baseline)`` plus the depth unit's quantisation.
-The noise is spatially correlated (the stereo matcher's window), so N pixels average like
-N_eff = N / (4 pi L^2) independent ones for a correlation length L pixels, never fewer than
-one; a floor covers what averaging never removes. The centre pixel's noise adds lateral
+A share rho of its variance is spatially correlated over L pixels (the stereo matcher's
+window, the projector pattern): that part averages over N pixels like over
+N / (1 + N / (4 pi L^2)) independent ones, so a code smaller than one correlation patch
+gets no averaging at all; the white part averages as 1/N. A floor covers what averaging
+never removes. The centre pixel's noise adds lateral
 uncertainty.
 """
 
@@ -69,6 +71,22 @@ def _region_pixels(corners_px: np.ndarray, scale: float, shape: tuple[int, int])
     return u + x0, v + y0
 
 
+def _depth_points(
+    corners_px: np.ndarray, scale: float, depth: np.ndarray, intr: CameraIntrinsics, cfg: LocateConfig,
+    max_points: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates (Nx2) and depths (N, metres) of the valid pixels in the scaled quad."""
+    u, v = _region_pixels(corners_px, scale, depth.shape[:2])
+    if max_points is not None and len(u) > max_points:
+        stride = int(np.ceil(len(u) / max_points))
+        u, v = u[::stride], v[::stride]
+    raw = depth[v, u]
+    z = raw.astype(float) * intr.depth_scale
+    ok = (raw > 0) & (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
+    u, v, z = u[ok], v[ok], z[ok]
+    return _normalised(np.column_stack([u, v]).astype(float), intr)[:, :2], z
+
+
 def _fit_inverse_depth_plane(
     xy: np.ndarray, w: np.ndarray, tol_w: float, cfg: LocateConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -120,17 +138,13 @@ def locate_code(
     if depth is None:
         return loc
 
-    u, v = _region_pixels(corners_px, cfg.region_scale, depth.shape[:2])
-    z = depth[v, u].astype(float) * intrinsics.depth_scale
-    ok = (z > cfg.min_depth_m) & (z < cfg.max_depth_m) & (depth[v, u] > 0)
-    u, v, z = u[ok], v[ok], z[ok]
+    xy, z = _depth_points(corners_px, cfg.region_scale, depth, intrinsics, cfg)
     if len(z) < cfg.min_depth_pixels:
         logger.debug("only %d valid depth pixels: bearing-only", len(z))
         return loc
 
     z_med = float(np.median(z))
     sigma_pixel = float(np.hypot(depth_sigma_m(z_med, cfg), intrinsics.depth_scale / np.sqrt(12.0)))
-    xy = _normalised(np.column_stack([u, v]).astype(float), intrinsics)[:, :2]
     w = 1.0 / z
     tol_w = cfg.outlier_sigmas * max(sigma_pixel, intrinsics.depth_scale) / z_med**2
     theta, inliers = _fit_inverse_depth_plane(xy, w, tol_w, cfg)
@@ -145,9 +159,20 @@ def locate_code(
 
     # plane n . p = 1 with n = theta: unit normal towards the camera is -theta/|theta|
     n_away = theta / np.linalg.norm(theta)
+    if cfg.normal_region_scale > cfg.region_scale:
+        # the wall around the code gives a better tilt (a symmetric region on a curved wall
+        # still yields the tangent plane's slope at the centre)
+        xy_n, z_n = _depth_points(corners_px, cfg.normal_region_scale, depth, intrinsics, cfg, max_points=6000)
+        if len(z_n) >= 3 * cfg.min_depth_pixels:
+            theta_n, _ = _fit_inverse_depth_plane(xy_n, 1.0 / z_n, tol_w, cfg)
+            if np.all(np.isfinite(theta_n)) and np.linalg.norm(theta_n) > 0:
+                candidate = theta_n / np.linalg.norm(theta_n)
+                if candidate @ n_away > np.cos(np.deg2rad(cfg.normal_max_disagreement_deg)):
+                    n_away = candidate
     normal = -n_away
+    plane = n_away / float(n_away @ p)  # through the centre, n . X = 1
     corners_cam = _normalised(corners_px, intrinsics)
-    corners_cam = corners_cam / (corners_cam @ theta)[:, None]
+    corners_cam = corners_cam / (corners_cam @ plane)[:, None]
     sides = np.linalg.norm(np.roll(corners_cam, -1, axis=0) - corners_cam, axis=1)
     size = float(sides.mean())
     x_axis = (corners_cam[1] - corners_cam[0]) + (corners_cam[2] - corners_cam[3])
@@ -159,12 +184,20 @@ def locate_code(
     # --- covariance of the centre
     resid = (xy @ theta[:2] + theta[2] - w)[inliers] * z_med**2  # metres, roughly
     resid_sigma = float(1.4826 * np.median(np.abs(resid - np.median(resid))))
-    sigma_z = max(sigma_pixel, resid_sigma)
     A = np.column_stack([xy[inliers], np.ones(n_in)])
     g = np.array([ray_h[0], ray_h[1], 1.0])
     leverage = float(g @ np.linalg.solve(A.T @ A, g))  # ~ 1/N at the centroid
+    # the stereo noise: a share rho correlated over L pixels, which N pixels average like
+    # N / (1 + N / n_corr) independent ones (never better than one patch); the rest and the
+    # depth unit's quantisation are white. Residuals larger than the model scale both up.
+    var_model = float(depth_sigma_m(z_med, cfg)) ** 2
+    var_quant = intrinsics.depth_scale**2 / 12.0
+    inflate = max(1.0, resid_sigma**2 / (var_model + var_quant))
     n_corr = max(1.0, 4.0 * np.pi * cfg.depth_correlation_px**2)
-    var_z_fit = sigma_z**2 * min(1.0, leverage * n_corr)
+    rho = cfg.depth_correlated_fraction
+    var_corr = rho * var_model * n_corr * leverage / (1.0 + n_corr * leverage)
+    var_white = ((1.0 - rho) * var_model + var_quant) * leverage
+    var_z_fit = inflate * (var_corr + var_white)
     var_z = var_z_fit + cfg.depth_sigma_floor_m**2
     # Z_c's variance along the (unnormalised) centre ray; depth error moves p along the ray
     J_z = ray_h

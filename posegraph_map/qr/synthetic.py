@@ -45,15 +45,23 @@ def look_at_code(distance_m: float, tilt_x_rad: float = 0.0, tilt_y_rad: float =
     return T
 
 
-def _plane_points(uv: np.ndarray, T_camera_code: np.ndarray, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Intersect pixel rays with the code plane: (code-frame XY ..x2, camera depth Z ...)."""
+def _plane_xy(us: np.ndarray, vs: np.ndarray, T_camera_code: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
+    """Code-frame XY (len(vs) x len(us) x 2) where the rays of pixels (us x vs grid) meet the code plane."""
     R, t = T_camera_code[:3, :3], T_camera_code[:3, 3]
-    rays = np.stack([(uv[..., 0] - intr.cx) / intr.fx, (uv[..., 1] - intr.cy) / intr.fy, np.ones(uv.shape[:-1])], -1)
+    H = intr.K @ np.column_stack([R[:, 0], R[:, 1], t])  # plane (X, Y, 1) -> pixel
+    H_inv = np.linalg.inv(H)
+    q = H_inv[:, 0][None, None, :] * us[None, :, None] + H_inv[:, 1][None, None, :] * vs[:, None, None] + H_inv[:, 2]
+    return q[..., :2] / q[..., 2:3]
+
+
+def _plane_depth(T_camera_code: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
+    """Camera depth Z (HxW) of the code's plane at every pixel centre (inf/negative where not seen)."""
+    R, t = T_camera_code[:3, :3], T_camera_code[:3, 3]
     n = R[:, 2]
-    z = (n @ t) / (rays @ n)
-    p = rays * z[..., None]
-    xy = (p - t) @ R[:, :2]
-    return xy, z
+    a = n[0] * (np.arange(intr.width) - intr.cx) / intr.fx
+    b = n[1] * (np.arange(intr.height) - intr.cy) / intr.fy + n[2]
+    with np.errstate(divide="ignore"):
+        return (n @ t) / (b[:, None] + a[None, :])
 
 
 def render_view(
@@ -63,12 +71,13 @@ def render_view(
     intrinsics: CameraIntrinsics = D435_COLOR_1280,
     rng: np.random.Generator | None = None,
     *,
-    supersample: int = 4,
+    supersample: int = 3,
     blur_sigma_px: float = 0.6,
     image_noise: float = 3.0,
-    depth_correlation_px: float = 6.0,
+    depth_correlation_px: float = 24.0,
+    depth_correlated_fraction: float = 0.85,
     depth_sigma_scale: float = 1.0,
-    depth_focal_px: float = 644.9,
+    depth_focal_px: float = 427.3,
     min_depth_m: float = 0.17,
     dark: float = 30.0,
     paper: float = 230.0,
@@ -96,8 +105,7 @@ def render_view(
         offs = (np.arange(supersample) + 0.5) / supersample - 0.5
         us = (np.arange(x0, x1 + 1)[:, None] + offs[None, :]).ravel()
         vs = (np.arange(y0, y1 + 1)[:, None] + offs[None, :]).ravel()
-        uu, vv = np.meshgrid(us, vs)
-        xy, _ = _plane_points(np.stack([uu, vv], -1), T_camera_code, intrinsics)
+        xy = _plane_xy(us, vs, T_camera_code, intrinsics)
         col = np.floor(xy[..., 0] / module_m + n / 2).astype(int)
         row = np.floor(xy[..., 1] / module_m + n / 2).astype(int)
         inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
@@ -115,16 +123,20 @@ def render_view(
     color = np.repeat(gray[..., None], 3, axis=2)
 
     # depth of the wall plane with D435-like, spatially correlated noise, in depth units
-    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-    _, z = _plane_points(np.stack([uu, vv], -1), T_camera_code, intrinsics)
-    field = rng.normal(0.0, 1.0, (h, w))
+    z = _plane_depth(T_camera_code, intrinsics)
+    white = rng.normal(0.0, 1.0, (h, w))
+    field = white
     if depth_correlation_px > 0:
-        field = cv2.GaussianBlur(field, (0, 0), depth_correlation_px)
-        field /= field.std()
+        # a smooth field: blur white noise at a quarter of the resolution, then upsample
+        small = rng.normal(0.0, 1.0, ((h + 3) // 4, (w + 3) // 4))
+        small = cv2.GaussianBlur(small, (0, 0), depth_correlation_px / 4.0)
+        correlated = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+        correlated /= correlated.std()
+        field = np.sqrt(depth_correlated_fraction) * correlated + np.sqrt(1.0 - depth_correlated_fraction) * white
     sigma = depth_sigma_scale * z**2 * 0.08 / (depth_focal_px * 0.05)
     z_noisy = z + sigma * field
     depth = np.round(z_noisy / intrinsics.depth_scale)
-    depth[(z < min_depth_m) | ~np.isfinite(z) | (z <= 0)] = 0
+    depth[~np.isfinite(z) | (z < min_depth_m)] = 0
     depth = np.clip(depth, 0, 65535).astype(np.uint16)
 
     R = T_camera_code[:3, :3]
