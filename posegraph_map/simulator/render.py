@@ -56,45 +56,48 @@ class Renderer:
         xs = (np.arange(W) - camera.cx) / camera.fx
         ys = (np.arange(H) - camera.cy) / camera.fy
         X, Y = np.meshgrid(xs, ys)
-        self.dirs_camera = np.stack([X, Y, np.ones_like(X)], axis=-1).reshape(-1, 3)
+        self.dirs_camera = np.stack([X, Y, np.ones_like(X)], axis=-1).reshape(-1, 3).astype(np.float32)
+        self._rays = np.empty((H * W, 6), np.float32)
         r2 = (X**2 + Y**2) / (xs.max() ** 2 + ys.max() ** 2)
         self.vignette = (1.0 - 0.15 * r2).astype(np.float32)
         tri_normals = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
         self.tri_normals = tri_normals / np.linalg.norm(tri_normals, axis=1, keepdims=True)
 
     # -- rays ---------------------------------------------------------------------------
-    def _cast(self, T_world_camera: np.ndarray, dirs_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _cast(self, T_world_camera: np.ndarray, dirs_camera: np.ndarray):
+        """(t_hit = depth Z, triangle ids, world ray directions, camera centre) for camera-frame rays with z = 1."""
         o3d = self._o3d
-        R, c = T_world_camera[:3, :3], T_world_camera[:3, 3]
-        d = dirs_camera @ R.T
-        rays = np.empty((len(d), 6), np.float32)
-        rays[:, :3] = c
-        rays[:, 3:] = d
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays))
-        t = ans["t_hit"].numpy().astype(np.float64)
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
-        return t, prim, d, c
+        R = T_world_camera[:3, :3].astype(np.float32)
+        if self._rays.shape[0] < len(dirs_camera):
+            self._rays = np.empty((len(dirs_camera), 6), np.float32)
+        rays = self._rays[: len(dirs_camera)]  # reused: fresh big allocations are slow (page faults)
+        rays[:, :3] = T_world_camera[:3, 3]
+        np.matmul(dirs_camera, R.T, out=rays[:, 3:])
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t = ans["t_hit"].numpy()
+        prim = ans["primitive_ids"].numpy()
+        return t, prim, rays[:, 3:], T_world_camera[:3, 3]
 
-    def _radiance(self, T_world_camera: np.ndarray, dirs_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Linear RGB (N x 3) and depth Z (N, inf = miss) along camera-frame rays with z = 1."""
+    def _radiance(self, T_world_camera: np.ndarray, dirs_camera: np.ndarray, codes: list[PrintedCode]) -> tuple[np.ndarray, np.ndarray]:
+        """Linear RGB (N x 3 float32) and depth Z (N, inf = miss) along camera-frame rays with z = 1."""
         t, prim, d, c = self._cast(T_world_camera, dirs_camera)
         hit = np.isfinite(t)
-        out = np.full((len(t), 3), BACKGROUND)
+        out = np.full((len(t), 3), BACKGROUND, np.float32)
         if np.any(hit):
-            p = c + t[hit, None] * d[hit]
-            u, v = self.wall.uv_of_hits(p, prim[hit])
-            albedo = self.texture.albedo(u, v)
-            dn = d[hit] / np.linalg.norm(d[hit], axis=1, keepdims=True)
-            cos = np.abs(np.einsum("ij,ij->i", dn, self.tri_normals[prim[hit]]))
-            light = 0.72 + 0.28 * cos  # ambient plus a soft light near the camera
+            th, ph, dh = t[hit].astype(np.float64), prim[hit].astype(np.int64), d[hit]
+            p = c + th[:, None] * dh
+            u, v = self.wall.uv_of_hits(p, ph)
+            albedo = self.texture.albedo(u, v, codes)
+            cos = np.abs(np.einsum("ij,ij->i", dh, self.tri_normals[ph])) / np.linalg.norm(dh, axis=1)
+            light = (0.72 + 0.28 * cos).astype(np.float32)  # ambient plus a soft light near the camera
             out[hit] = albedo * light[:, None]
         return out, t
 
-    def _code_mask(self, T_world_camera: np.ndarray) -> np.ndarray:
-        """Pixels (H x W bool) where some QR code (with quiet zone) may be in view."""
+    def _codes_in_view(self, T_world_camera: np.ndarray) -> list[tuple[PrintedCode, tuple[int, int, int, int], float]]:
+        """Codes whose printed square (with quiet zone) may be in view: (code, pixel box x0 y0 x1 y1, module size in px)."""
         cam = self.camera
-        mask = np.zeros((cam.height, cam.width), bool)
         T_cw = invert(T_world_camera)
+        out = []
         for code in self.texture.codes:
             h = code.half_extent_m * 1.05
             us = code.u_center_m + np.array([-h, h, h, -h, 0.0])
@@ -107,28 +110,41 @@ class Renderer:
             x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 2
             if x1 < 0 or y1 < 0 or x0 >= cam.width or y0 >= cam.height:
                 continue
-            mask[max(y0, 0) : min(y1, cam.height), max(x0, 0) : min(x1, cam.width)] = True
-        return mask
+            side_px = 0.5 * (np.linalg.norm(uv[1] - uv[0]) + np.linalg.norm(uv[2] - uv[1]))
+            module_px = side_px / (code.modules.shape[0] + 8)
+            out.append((code, (max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)), float(module_px)))
+        return out
 
     def render_linear(self, T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H x W x 3 linear radiance, H x W depth Z in metres, inf = no surface)."""
+        """(H x W x 3 linear radiance, H x W depth Z in metres, inf = no surface).
+
+        One ray per pixel everywhere; where a code is in view, S x S subpixel rays
+        (S = imaging.supersample for modules under 6 px, 2 for bigger ones) anti-alias it.
+        """
         cam = self.camera
-        rad, z = self._radiance(T_world_camera, self.dirs_camera)
-        mask = self._code_mask(T_world_camera).reshape(-1)
-        S = self.imaging.supersample
-        n_mask = int(mask.sum())
-        if S > 1 and n_mask:
-            S = max(2, min(S, int(math.sqrt(6e6 / n_mask))))  # bound the work on huge code areas
-            offs = (np.arange(S) + 0.5) / S - 0.5
-            ox, oy = np.meshgrid(offs / cam.fx, offs / cam.fy)
-            base = self.dirs_camera[mask]
-            acc = np.zeros((n_mask, 3))
-            for dx, dy in zip(ox.ravel(), oy.ravel()):
-                sub = base + np.array([dx, dy, 0.0])
-                r, _ = self._radiance(T_world_camera, sub)
-                acc += r
-            rad[mask] = acc / (S * S)
-        return rad.reshape(cam.height, cam.width, 3), z.reshape(cam.height, cam.width)
+        visible = self._codes_in_view(T_world_camera)
+        codes = [v[0] for v in visible]
+        rad, z = self._radiance(T_world_camera, self.dirs_camera, codes)
+        S_max = self.imaging.supersample
+        if S_max > 1 and visible:
+            factor = np.zeros((cam.height, cam.width), np.int8)
+            for _code, (x0, y0, x1, y1), module_px in visible:
+                S = S_max if module_px < 6 else min(2, S_max)
+                region = factor[y0:y1, x0:x1]
+                np.maximum(region, S, out=region)
+            flat = factor.reshape(-1)
+            for S in sorted(set(np.unique(flat).tolist()) - {0, 1}):
+                idx = np.flatnonzero(flat == S)
+                offs = (np.arange(S) + 0.5) / S - 0.5
+                base = self.dirs_camera[idx]
+                acc = np.zeros((len(idx), 3), np.float32)
+                for dy in offs:
+                    for dx in offs:
+                        sub = base + np.array([dx / cam.fx, dy / cam.fy, 0.0], np.float32)
+                        r, _ = self._radiance(T_world_camera, sub, codes)
+                        acc += r
+                rad[idx] = acc / (S * S)
+        return rad.reshape(cam.height, cam.width, 3), z.reshape(cam.height, cam.width).astype(np.float64)
 
     # -- image formation ------------------------------------------------------------------
     def colour_image(self, radiance: np.ndarray, rng: np.random.Generator, job: RenderJob) -> np.ndarray:

@@ -92,15 +92,15 @@ class WallTexture:
         d = np.minimum(np.abs(u - lo), np.abs(u - hi))
         return np.clip(1.0 - d / (0.5 * self.paint.seam_width_m), 0.0, 1.0)
 
-    def albedo(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """M x 3 linear RGB albedo at wall coordinates (metres)."""
+    def albedo(self, u: np.ndarray, v: np.ndarray, codes: list[PrintedCode] | None = None) -> np.ndarray:
+        """M x 3 linear RGB albedo (float32) at wall coordinates (metres); ``codes`` limits the codes looked at."""
         u = np.asarray(u, float)
         v = np.asarray(v, float)
         p = self.paint
         grey = 1.0 + p.shading_amplitude * self._shading(u, v) + p.grain_amplitude * self._grain(u, v)
         grey *= 1.0 - p.seam_darkening * self._seam(u)
-        out = grey[:, None] * self.rgb[None, :]
-        for code in self.codes:
+        out = (grey[:, None] * self.rgb[None, :]).astype(np.float32)
+        for code in self.codes if codes is None else codes:
             self._print_code(code, u, v, out)
         return out
 

@@ -1,0 +1,304 @@
+"""The simulator: rendered codes decode where the truth says, depth matches, kinematics is
+exact, arm errors look like a real arm's, output is deterministic and readable."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+import zxingcpp
+
+from posegraph_map.errors import InputError
+from posegraph_map.geometry import invert, pose_error, transform_points
+from posegraph_map.kinematics import load_arm
+from posegraph_map.session import load_session, load_truth, validate_session
+from posegraph_map.simulator import ScenarioConfig, load_scenario, simulate
+from posegraph_map.simulator.config import RobotConfig
+from posegraph_map.simulator.plan import plan_scan
+from posegraph_map.simulator.render import DEPTH_MODES
+from posegraph_map.simulator.robot import FastChain, GravitySag, body_jacobian, true_arm
+
+TINY = {
+    "name": "tiny",
+    "wall": {"height_m": 1.2, "bottom_z_m": -0.3, "sections": [{"kind": "flat", "length_m": 0.8}, {"kind": "arc", "radius_m": 1.0, "angle_deg": 30}]},
+    "stations": [{"u_m": 0.7}],
+    "codes": [{"size_mm": 60, "u_m": 0.55, "v_m": 0.6}, {"size_mm": 30, "u_m": 0.8, "v_m": 0.75}, {"size_mm": 20, "u_m": 0.9, "v_m": 0.45}],
+    "robot": {"wall_distance_m": 0.65},
+    "captures": {"far_per_station": 2, "far_standoff_m": [0.6, 0.8], "near_per_code": 1},
+    "imaging": {"resolution": "640x480", "jpeg_fraction": 0.5},
+}
+
+
+def tiny_config(**changes) -> ScenarioConfig:
+    return ScenarioConfig.model_validate(TINY).with_overrides(**changes)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "tiny"
+    summary = simulate(tiny_config(), out, seed=3, workers=1)
+    return out, summary
+
+
+def zxing_quads(rgb: np.ndarray) -> dict[str, np.ndarray]:
+    """Decoded text -> 4x2 corners on OpenCV's pixel-centre convention (zxing is +0.5 px)."""
+    out = {}
+    for r in zxingcpp.read_barcodes(rgb, formats=zxingcpp.BarcodeFormat.QRCode):
+        if r.valid:
+            p = r.position
+            corners = [p.top_left, p.top_right, p.bottom_right, p.bottom_left]
+            out[r.text] = np.array([[c.x, c.y] for c in corners], np.float32) - 0.5
+    return out
+
+
+def file_hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+# --------------------------------------------------------------------------- images vs truth
+
+
+def test_true_qr_centre_lands_inside_the_decoded_code_and_depth_agrees(tiny):
+    out, _ = tiny
+    session = load_session(out)
+    truth = load_truth(out)
+    codes = {q.text: q for q in truth.qr_codes}
+    cam = session.camera
+    f_depth, _, _ = DEPTH_MODES["848x480"]
+    decoded, depth_checked = set(), 0
+    for capture in session.captures:
+        rgb = session.read_color(capture)
+        depth = session.read_depth(capture)
+        T_camera_world = invert(truth.T_world_camera[capture.id])
+        for text, quad in zxing_quads(rgb).items():
+            assert text in codes, f"decoded an unknown text {text!r}"
+            p_camera = transform_points(T_camera_world, codes[text].center_world)
+            uv = cam.project(p_camera[None])[0]
+            assert cv2.pointPolygonTest(quad, (float(uv[0]), float(uv[1])), True) > 1.0, (capture.id, text)
+            decoded.add(text)
+            iu, iv = int(round(uv[0])), int(round(uv[1]))
+            if depth[iv, iu] == 0:  # below the minimum range, in the left band or a dropout
+                continue
+            z = depth[iv, iu] * cam.depth_scale
+            p_measured = cam.ray(np.array([[iu, iv]]))[0] / cam.ray(np.array([[iu, iv]]))[0][2] * z
+            sigma = p_camera[2] ** 2 * 0.08 / (f_depth * 0.05)
+            lateral = 0.75 * p_camera[2] / cam.fx  # the centre pixel is up to ~0.7 px off the true centre
+            assert np.linalg.norm(p_measured - p_camera) < 4 * sigma + 0.001 + 2 * lateral, (capture.id, text)
+            depth_checked += 1
+    assert decoded == set(codes), f"codes never decoded: {set(codes) - decoded}"
+    assert depth_checked >= 3
+
+
+def test_depth_is_z_not_ray_length_and_invalid_where_a_d435_has_none(tiny):
+    out, summary = tiny
+    session = load_session(out)
+    truth = load_truth(out)
+    import open3d as o3d
+
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(truth.wall_ply)))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    capture = next(c for c in session.captures if c.id in {i for i, k in _kinds(out).items() if k == "far"})
+    depth = session.read_depth(capture).astype(float) * session.camera.depth_scale
+    T = truth.T_world_camera[capture.id]
+    cam = session.camera
+    # A few pixels away from the left band: depth equals the z of the true hit.
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(200):
+        u, v = int(rng.integers(cam.width // 3, cam.width)), int(rng.integers(0, cam.height))
+        if depth[v, u] == 0:
+            continue
+        d_cam = np.array([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0])
+        d_world = T[:3, :3] @ d_cam
+        ray = np.concatenate([T[:3, 3], d_world]).astype(np.float32)[None]
+        t = scene.cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0]
+        z_true = t  # d_cam has z = 1, so t is the z coordinate
+        sigma = z_true**2 * 0.08 / (427.3 * 0.05)
+        assert abs(depth[v, u] - z_true) < 5 * sigma + 0.0006
+        checked += 1
+    assert checked > 100
+    assert np.all(depth[:, :5] == 0), "the left-edge band must be invalid"
+    assert 0.5 < np.count_nonzero(depth) / depth.size < 0.99
+
+
+def _kinds(out: Path) -> dict[int, str]:
+    with open(out / "truth" / "joints.csv") as fh:
+        return {int(r["id"]): r["kind"] for r in csv.DictReader(fh)}
+
+
+# --------------------------------------------------------------------------- kinematics
+
+
+def test_fk_of_true_joints_with_true_arm_reproduces_true_camera_to_1e9(tiny):
+    out, summary = tiny
+    truth = load_truth(out)
+    arm = load_arm(out / "truth" / "arm_true.yaml")
+    with open(out / "truth" / "joints.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == summary.captures
+    session = load_session(out)
+    station_of = {c.id: c.station for c in session.captures}
+    for r in rows:
+        q = np.array([float(r[f"q{k}"]) for k in range(1, 7)])
+        T = truth.stations[station_of[int(r["id"])]].T_world_base @ arm.forward(q) @ truth.T_hand_camera
+        assert np.max(np.abs(T - truth.T_world_camera[int(r["id"])])) < 1e-9
+    # and the Python API agrees with the files
+    for cid, q in summary.q_true_rad.items():
+        T = summary.T_world_base_true[summary.capture_station[cid]] @ summary.true_arm.forward(q) @ summary.T_hand_camera_true
+        assert np.max(np.abs(T - summary.T_world_camera_true[cid])) < 1e-9
+
+
+def test_reported_pose_is_fk_of_reported_joints_with_the_nominal_arm(tiny):
+    out, _ = tiny
+    session = load_session(out)
+    nominal = load_arm("kinova-j2n6s300")
+    for c in session.captures:
+        assert np.max(np.abs(nominal.forward(c.joints_rad) - c.T_base_hand)) < 1e-9
+
+
+def test_analytic_jacobians_match_numerical():
+    arm = load_arm("kinova-j2n6s300")
+    chain = FastChain(arm)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        q = rng.uniform(0, 2 * math.pi, 6)
+        J_num = arm.jacobian(q)
+        assert np.max(np.abs(body_jacobian(arm, q) - J_num)) < 1e-7
+        _, J_fast = chain.error_and_jacobian(q, arm.forward(q))
+        assert np.max(np.abs(J_fast - J_num)) < 1e-7
+        assert np.max(np.abs(chain.frames(q)[-1] - arm.forward(q))) < 1e-12
+
+
+def test_arm_error_has_the_size_and_correlation_of_a_real_arm():
+    nominal = load_arm("kinova-j2n6s300")
+    config = RobotConfig()
+    rng = np.random.default_rng(5)
+    arm = true_arm(nominal, config, rng)
+    sag = GravitySag.from_config(arm, config)
+
+    def error_vector(q_link):
+        q_enc = q_link - sag.deflection_rad(arm, q_link)
+        T_rep, T_true = nominal.forward(q_enc), arm.forward(q_link)
+        return T_rep[:3, 3] - T_true[:3, 3]
+
+    base = np.array([4.8, 2.92, 1.0, 4.2, 1.45, 1.32])
+    errs, diffs = [], []
+    for _ in range(30):
+        q = base + rng.uniform(-0.6, 0.6, 6)
+        e = error_vector(q)
+        e_near = error_vector(q + rng.normal(0, 0.03, 6))  # a nearby pose, ~2 deg per joint away
+        errs.append(np.linalg.norm(e))
+        diffs.append(np.linalg.norm(e - e_near))
+    errs, diffs = np.array(errs), np.array(diffs)
+    assert 0.002 < np.median(errs) < 0.012
+    assert np.max(errs) < 0.02
+    assert np.median(diffs) < 0.2 * np.median(errs), "nearby poses must have similar (correlated) errors"
+
+
+def test_session_arm_error_magnitude(tiny):
+    _, summary = tiny
+    t = summary.hand_error_translation_m
+    assert 0.001 < np.median(t) < 0.012 and np.max(t) < 0.02
+    assert 0.02 < np.degrees(np.median(summary.hand_error_rotation_rad)) < 1.5
+
+
+def test_station_zero_is_exact_and_hand_eye_is_off_by_mm_and_a_degree(tiny):
+    out, _ = tiny
+    session = load_session(out)
+    truth = load_truth(out)
+    assert session.stations[0].fixed and np.allclose(truth.stations[0].T_world_base, np.eye(4))
+    dt, dr = pose_error(session.T_hand_camera, truth.T_hand_camera)
+    assert 0.003 < dt < 0.01 and 0.5 < math.degrees(dr) < 1.5
+
+
+# --------------------------------------------------------------------------- files
+
+
+def test_load_session_and_truth_read_what_is_written(tiny):
+    out, summary = tiny
+    session = load_session(out)
+    info = validate_session(session)
+    truth = load_truth(out)
+    assert info["captures"] == summary.captures == len(truth.T_world_camera)
+    assert session.has_joints and session.orientation == "kinova-euler-xyz"
+    assert {c.color.rsplit(".", 1)[1] for c in session.captures} <= {"png", "jpg"}
+    assert len(truth.qr_codes) == 3 and len({q.text for q in truth.qr_codes}) == 3
+    for q in truth.qr_codes:  # normals point towards the robot (station 0 at the origin)
+        assert np.dot(q.normal_world, -q.center_world) > 0 and abs(np.linalg.norm(q.normal_world) - 1) < 1e-9
+    assert (out / "truth" / "wall.ply").stat().st_size > 0
+    assert yaml.safe_load((out / "truth" / "faults.yaml").read_text()) == {}
+
+
+def test_refuses_a_non_empty_out_and_leaves_nothing_half_written(tmp_path):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "x.txt").write_text("keep")
+    with pytest.raises(InputError, match="not empty"):
+        simulate(tiny_config(), out)
+    assert [p.name for p in out.iterdir()] == ["x.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["busy"]
+
+
+def test_bad_scenario_yaml_names_the_field(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    data = dict(TINY, captures={"far_per_station": -1})
+    bad.write_text(yaml.safe_dump(data))
+    with pytest.raises(InputError, match="captures.far_per_station"):
+        load_scenario(bad)
+    with pytest.raises(InputError, match="no such scenario"):
+        load_scenario("does-not-exist")
+
+
+@pytest.mark.parametrize("name", ["paper", "large", "faults", "degenerate"])
+def test_shipped_scenarios_validate(name):
+    config = load_scenario(name)
+    assert config.name == name and config.description
+
+
+@pytest.mark.slow
+def test_same_seed_same_bytes_regardless_of_workers(tmp_path, tiny):
+    out1, _ = tiny
+    out2 = tmp_path / "again"
+    simulate(tiny_config(), out2, seed=3, workers=2)
+    assert file_hashes(out1) == file_hashes(out2)
+    out3 = tmp_path / "other-seed"
+    simulate(tiny_config(), out3, seed=4, workers=1)
+    assert file_hashes(out3)["captures.csv"] != file_hashes(out1)["captures.csv"]
+
+
+def test_pcd_layout_round_trips_through_the_pcd_reader(tmp_path):
+    from posegraph_map.importers.pcd import read_organized_pcd
+
+    config = tiny_config(**{"captures.far_per_station": 1, "captures.near_per_code": 0})
+    out = tmp_path / "pcd"
+    summary = simulate(config, out, seed=1, layout="pcd", workers=1)
+    clouds = sorted(out.glob("scan_*.pcd"))
+    assert len(clouds) == summary.captures >= 1
+    pts, rgb = read_organized_pcd(clouds[0])
+    assert pts.shape == (480, 640, 3) and rgb.shape == (480, 640, 3)
+    valid = np.isfinite(pts[..., 2])
+    assert 0.3 < valid.mean() < 1.0 and np.all(pts[valid, 2] > 0.1)
+    pose = np.array(clouds[0].with_suffix(".txt").read_text().split(), float)
+    assert pose.shape == (6,)
+    assert (out / "truth" / "cameras.csv").is_file() and (out / "stations.yaml").is_file()
+
+
+def test_planned_faults_are_listed_and_present(tmp_path):
+    config = tiny_config(**{"faults.empty_depth": 1, "faults.corrupted_pose": 1, "faults.motion_blur": 1, "faults.duplicate_texts": 1,
+                            "captures.far_per_station": 3})
+    plan = plan_scan(config, seed=2)
+    f = plan.faults
+    assert len(f["empty_depth"]) == 1 and len(f["corrupted_pose"]) == 1 and len(f["motion_blur"]) == 1
+    assert len(f["duplicate_texts"]) == 1 and len(f["duplicate_texts"][0]["centres_world"]) == 2
+    bad = plan.captures[f["corrupted_pose"][0]["id"]]
+    dt, dr = pose_error(bad.T_base_hand_reported, bad.T_base_hand_true)
+    assert 0.04 < dt < 0.06 and 4.0 < math.degrees(dr) < 6.0
+    ids = {f["empty_depth"][0], f["corrupted_pose"][0]["id"], f["motion_blur"][0]["id"]}
+    assert len(ids) == 3
