@@ -63,6 +63,10 @@ def test_gauge_station_is_exactly_fixed_and_cost_decreases(scene, result):
     t_err, _ = pose_error(result.T_world_base[1], scene.truth_T_world_base[1])
     t_nom, _ = pose_error(scene.stations[1].T_world_base, scene.truth_T_world_base[1])
     assert t_err < 0.3 * t_nom
+    np.testing.assert_array_equal(result.cov_world_base[0], np.zeros((6, 6)))
+    sigma_t = np.sqrt(np.diag(result.cov_world_base[1])[3:])
+    assert np.all(sigma_t < 0.2 * scene.stations[1].sigma_translation_m)
+    assert t_err < 4 * np.linalg.norm(sigma_t)
     costs = result.cost_per_iteration
     assert len(costs) >= 2 and costs[-1] < 0.1 * costs[0]
     assert all(b <= a + 1e-9 for a, b in zip(costs, costs[1:]))
@@ -174,3 +178,17 @@ def test_no_fixed_station_is_an_input_error():
         refine_graph([cap], [StationInput(0, np.eye(4), 0.05, 0.02)], np.eye(4), [], [], BackendConfig())
     with pytest.raises(InputError, match="unknown station"):
         refine_graph([CaptureInput(0, 3, np.eye(4), np.eye(6) * 1e-6)], [StationInput(0, np.eye(4), 0, 0)], np.eye(4), [], [])
+
+
+@pytest.mark.slow
+def test_scale_300_captures_converges_without_stalling():
+    scene = make_scene(seed=7, n_stations=3, captures_per_station=100, n_landmarks=40, icp_neighbours=1,
+                       bearing_only_fraction=0.2)
+    assert len(scene.qr) > 1000 and len(scene.edges) > 250
+    result = _refine(scene)
+    assert len(result.cost_per_iteration) - 1 <= 10
+    t_err, r_err = pose_error(result.T_hand_camera, scene.truth_T_hand_camera)
+    assert t_err < 0.0015 and np.degrees(r_err) < 0.1
+    assert np.mean(_landmark_errors_m(scene, result.landmarks)) < 0.003
+    assert result.residuals["qr_bearing"]["count"] > 100
+    assert len(result.outliers) <= 0.003 * len(scene.qr) + 3  # only chance exceedances of the 99.9 % gate

@@ -103,6 +103,7 @@ class GraphResult:
     cost_per_iteration: list[float]
     warnings: list[str]
     timings: dict[str, float] = field(default_factory=dict)
+    cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per station (zeros when fixed)
 
 
 @dataclass
@@ -505,6 +506,12 @@ def refine_graph(
         cost_per_iteration=costs,
         warnings=warnings,
         timings=timings,
+        cov_world_base={
+            st.id: np.zeros((6, 6)) if st.fixed else (
+                np.full((6, 6), np.nan) if marginals is None else marginals.marginalCovariance(S(st.id))
+            )
+            for st in stations
+        },
     )
 
 
