@@ -34,7 +34,7 @@ def test_corners_follow_opencv_convention_and_code_orientation() -> None:
     raw = read_qr(gray)
     assert len(raw) == 1
     raw_err = np.linalg.norm(raw[0].corners_px - view.corners_px, axis=1)
-    assert raw_err[:3].max() < 1.5  # zxing's integer finder corners, shifted by -0.5 px
+    assert raw_err[[0, 1, 3]].max() < 1.5  # zxing's integer finder corners (TL, TR, BL), shifted by -0.5 px
     refined = refine_corners_by_edges(gray, raw[0].corners_px, 17 + 4 * raw[0].version)
     err = np.linalg.norm(refined - view.corners_px, axis=1)
     assert err.max() < 0.3, err
