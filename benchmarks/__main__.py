@@ -2,4 +2,5 @@ import sys
 
 from benchmarks.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # the simulator spawns workers, which re-import the main module
+    sys.exit(main())

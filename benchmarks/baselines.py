@@ -90,17 +90,19 @@ def seed_outcome(result, front_end_s: float) -> MethodOutcome:
 
 
 def opencv_outcomes(
-    result, T_base_hand: dict[int, np.ndarray], front_end_s: float, target_source: cvhe.TargetSource = "pnp",
+    result, T_base_hand: dict[int, np.ndarray], front_end_s: float, target_source: cvhe.TargetSource = "board",
     methods=cvhe.ALL_METHODS,
 ) -> list[MethodOutcome]:
     """Calibrate with each OpenCV method on the best (station, code) target, then merge."""
     session: Session = result.session
     front = result.front_end
     t = time.perf_counter()
-    views = cvhe.collect_target_views(
-        {cid: fe.observations for cid, fe in front.items()},
-        {c.id: c.station for c in session.captures}, T_base_hand, session.camera, target_source,
-    )
+    observations = {cid: fe.observations for cid, fe in front.items()}
+    stations = {c.id: c.station for c in session.captures}
+    if target_source == "board":
+        views = cvhe.collect_board_views(observations, stations, T_base_hand, result.seed_T_world_camera, session.camera)
+    else:
+        views = cvhe.collect_target_views(observations, stations, T_base_hand, session.camera, target_source)
     collect_s = time.perf_counter() - t
     out = []
     if not views or len(views[0]) < 3:
@@ -143,7 +145,7 @@ def multiway_outcome(result, front_end_s: float) -> MethodOutcome:
     mw = multiway_registration(clouds, init, pairs, reference_id=session.captures[0].id)
     codes = depth_qr_centres(front, mw.T_world_camera)
     merged = _merged(front, mw.T_world_camera)
-    detail = {"pairs": mw.pairs_tried, "odometry_edges": mw.odometry_edges, "loop_edges": mw.loop_edges,
+    detail = {"pairs": mw.pairs_tried, "nodes_optimised": mw.nodes_optimised, "odometry_edges": mw.odometry_edges, "loop_edges": mw.loop_edges,
               "edges_kept": mw.edges_after_pruning, **mw.timings}
     return MethodOutcome("open3d-multiway", "open3d", session.T_hand_camera, mw.T_world_camera, codes, merged, merged,
                          front_end_s + time.perf_counter() - t, detail)

@@ -43,7 +43,7 @@ class BenchOptions:
     scenario_scale: float = 1.0
     scenario_overrides: dict = field(default_factory=dict)
     end_to_end_scenario: str | None = "paper"
-    scaling_scenario: str = "large"
+    scaling_scenario: str = "paper"
     scaling_captures: tuple[int, ...] = (25, 100, 400, 1000)
     scaling_overrides: dict = field(default_factory=dict)
     methods: tuple[str, ...] | None = None  # None = every method
@@ -142,27 +142,36 @@ def floor_point(session_dir: Path, json_path: Path, opts: BenchOptions) -> dict:
 # --------------------------------------------------------------------------- scaling sessions
 
 
-def scale_for_captures(scenario: str, captures: int, seed: int, overrides: dict) -> float:
-    """The simulator's scale that gives about ``captures`` captures (planned, nothing rendered)."""
-    from posegraph_map import simulator as sim
+def planned_captures(config, scale: float) -> int:
+    """Captures the simulator plans at ``scale`` before dropping unreachable poses.
+
+    Per station ``ceil(far_per_station * scale)`` far shots, per code ``ceil(near_per_code * scale)``
+    near shots (``posegraph_map.simulator.plan``); counted, not planned (planning solves IK).
+    """
+    cc = config.captures
+    n_codes = len(config.codes) + config.random_codes.count
+    far = math.ceil(cc.far_per_station * scale) if cc.far_per_station else 0
+    near = math.ceil(cc.near_per_code * scale) if cc.near_per_code else 0
+    return len(config.stations) * far + n_codes * near
+
+
+def scale_for_captures(scenario: str, captures: int, overrides: dict | None = None) -> float:
+    """The smallest simulator scale (to 0.01) planning at least ``captures`` captures."""
     from posegraph_map.simulator.config import load_scenario
 
     config = load_scenario(scenario).with_overrides(**overrides) if overrides else load_scenario(scenario)
-    counter = getattr(sim, "count_captures", None)
-    if counter is None:
-        raise RuntimeError("posegraph_map.simulator has no count_captures(config, seed, scale)")
-    lo, hi = 0.01, 1.0
-    while counter(config, seed=seed, scale=hi) < captures and hi < 1e4:
-        hi *= 2
-    for _ in range(30):  # counts are integers, monotone in scale: bisect on the scale
-        mid = math.sqrt(lo * hi)
-        if counter(config, seed=seed, scale=mid) < captures:
+    if planned_captures(config, 1.0) == 0:
+        raise RuntimeError(f"scenario {scenario!r} plans no capture")
+    lo, hi = 0, 1
+    while planned_captures(config, hi / 100) < captures:
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:  # integer hundredths: monotone count, bisect
+        mid = (lo + hi) // 2
+        if planned_captures(config, mid / 100) < captures:
             lo = mid
         else:
             hi = mid
-        if hi / lo < 1.002:
-            break
-    return round(hi, 4)
+    return hi / 100
 
 
 # --------------------------------------------------------------------------- the whole benchmark
@@ -194,7 +203,7 @@ def run_benchmark(opts: BenchOptions) -> dict:
         e2e["scenario"] = opts.end_to_end_scenario
         results["end_to_end"] = e2e
     for n in opts.scaling_captures:
-        scale = scale_for_captures(opts.scaling_scenario, n, opts.seed, opts.scaling_overrides)
+        scale = scale_for_captures(opts.scaling_scenario, n, opts.scaling_overrides)
         _say(f"simulating {opts.scaling_scenario} at scale {scale} (~{n} captures)")
         folder = ensure_session(opts.scaling_scenario, opts.cache, opts.seed, scale, opts.scaling_overrides)
         _say(f"scaling point {n}: {capture_count(folder)} captures")

@@ -171,10 +171,91 @@ def bench_3dmatch(cfg_root: CloudConfig) -> None:
               f" {np.degrees(eo[:, 1].max()):.2f} deg)")
 
 
+def read_truth_cameras(path: Path) -> dict[int, np.ndarray]:
+    import csv
+
+    from posegraph_map.geometry import T_from_xyz_quat
+
+    with path.open() as fh:
+        return {
+            int(r["id"]): T_from_xyz_quat(
+                np.array([float(r["x"]), float(r["y"]), float(r["z"])]),
+                np.array([float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])]),  # x, y, z, w
+            )
+            for r in csv.DictReader(fh)
+        }
+
+
+def bench_session(root: Path, workers: int) -> None:
+    """Prepare, pair and register a simulated session; errors of kept edges against truth/."""
+    from posegraph_map.clouds import candidate_pairs
+    from posegraph_map.session import load_session
+
+    cfg = CloudConfig()
+    session = load_session(root)
+    t = time.perf_counter()
+    clouds, nominal = {}, {}
+    for c in session.captures:
+        depth = session.read_depth(c)
+        if not np.any(depth):
+            continue
+        clouds[c.id] = prepare_cloud(depth, session.camera, session.read_color(c), cfg)
+        nominal[c.id] = session.T_world_camera_nominal(c)
+    t_prep = time.perf_counter() - t
+    t = time.perf_counter()
+    pairs = candidate_pairs(nominal, session.camera, cfg, {k: v.median_depth_m for k, v in clouds.items()})
+    t_pairs = time.perf_counter() - t
+    t = time.perf_counter()
+    results = register_all(clouds, pairs, nominal, cfg, workers=workers)
+    t_icp = time.perf_counter() - t
+    truth = read_truth_cameras(root / "truth" / "cameras.csv")
+    kept = [r.edge for r in results if r.edge is not None]
+    reasons: dict[str, int] = {}
+    for r in results:
+        if r.edge is None:
+            key = r.rejected.split(" ")[0] if r.rejected else "?"
+            reasons[key] = reasons.get(key, 0) + 1
+    z_max, t_err, r_err, t_prior, r_prior, ranks = [], [], [], [], [], []
+    for e in kept:
+        T_true = invert(truth[e.i]) @ truth[e.j]
+        err = se3_log(invert(T_true) @ e.T_i_j)
+        prior = se3_log(invert(T_true) @ (invert(nominal[e.i]) @ nominal[e.j]))
+        w, V = np.linalg.eigh(e.information)
+        keep = w > 1e-9 * w.max()
+        z_max.append(float(np.max(np.abs(np.sqrt(w[keep]) * (V[:, keep].T @ err)))))
+        P = V[:, keep] @ V[:, keep].T
+        t_err.append(1000 * np.linalg.norm((P @ err)[3:]))
+        r_err.append(np.degrees(np.linalg.norm((P @ err)[:3])))
+        t_prior.append(1000 * np.linalg.norm((P @ prior)[3:]))
+        r_prior.append(np.degrees(np.linalg.norm((P @ prior)[:3])))
+        ranks.append(e.rank)
+    n = len(session.captures)
+    print(f"\nsession {root} ({n} captures, {len(clouds)} clouds, {session.camera.width}x{session.camera.height}):")
+    print(f"  prepare {t_prep:.1f} s ({1000 * t_prep / max(len(clouds), 1):.0f} ms/capture, "
+          f"{np.mean([len(c) for c in clouds.values()]):.0f} points/capture); pairs {t_pairs:.2f} s")
+    print(f"  pairs tried {len(pairs)}, kept {len(kept)}; rejected by {reasons}")
+    print(f"  ICP {t_icp:.1f} s total with {workers} workers = {1000 * t_icp / max(len(pairs), 1):.0f} ms/pair wall, "
+          f"{1000 * np.median([r.seconds for r in results]):.0f} ms/pair median in a worker")
+    if kept:
+        print(f"  ranks {dict(zip(*np.unique(ranks, return_counts=True)))}")
+        print(f"  kept edges, constrained directions vs truth: translation median {np.median(t_err):.2f} mm, "
+              f"p95 {np.percentile(t_err, 95):.2f} mm; rotation median {np.median(r_err):.3f} deg, "
+              f"p95 {np.percentile(r_err, 95):.3f} deg")
+        print(f"  (arm prior in the same directions: {np.median(t_prior):.2f} mm, {np.median(r_prior):.3f} deg median)")
+        print(f"  whitened error within 3 sigma in every constrained direction: {np.mean(np.array(z_max) < 3):.1%} of edges")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pairs", type=int, default=20, help="synthetic pairs per surface")
+    parser.add_argument("--session", type=Path, action="append", help="also run over a simulated session (repeatable)")
+    parser.add_argument("--only-sessions", action="store_true", help="skip the synthetic and 3DMatch parts")
+    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    if args.only_sessions:
+        for root in args.session or []:
+            bench_session(root, args.workers)
+        return
     cfg = CloudConfig()
     print(f"load average at start {os.getloadavg()[0]:.1f} (2 cores)")
     plane = synthetic_pairs(args.pairs, PlaneWall(), cfg, 5000)
@@ -183,6 +264,8 @@ def main() -> None:
     report(f"cylinder r=0.5 m, {args.pairs} pairs", bench_engines(cyl, cfg))
     bench_parallel(plane, cfg)
     bench_3dmatch(cfg)
+    for root in args.session or []:
+        bench_session(root, args.workers)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,6 @@ import logging
 import shutil
 from pathlib import Path
 
-import yaml
-
 log = logging.getLogger(__name__)
 
 MARKER = ".complete"
@@ -43,13 +41,11 @@ def ensure_session(
     if folder.exists():
         shutil.rmtree(folder)
     cache.mkdir(parents=True, exist_ok=True)
-    source: str | Path = scenario
+    config = load_scenario(scenario)
     if overrides:
-        config = load_scenario(scenario).with_overrides(**overrides)
-        source = cache / f"{folder.name}.yaml"
-        source.write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
+        config = config.with_overrides(**overrides)
     log.info("simulating %s (seed %d, scale %g) into %s", scenario, seed, scale, folder)
-    simulate(str(source), folder, seed=seed, scale=scale)
+    simulate(config, folder, seed=seed, scale=scale)
     (folder / MARKER).write_text("ok\n")
     return folder
 

@@ -197,8 +197,12 @@ def test_multiway_registration_pulls_perturbed_cameras_back_together():
         p_cam = p_cam[keep][rng.choice(int(keep.sum()), 4000, replace=False)]
         clouds[k] = (p_cam + rng.normal(0, 0.001, p_cam.shape), None)
     pairs = [(i, j) for i in range(8) for j in range(i + 1, min(8, i + 3))]
+    # a capture with no partner: Open3D refuses a disconnected graph, so it must keep its pose
+    clouds[99], init[99] = clouds[7], init[7] @ make_T(t=[0.5, 0, 0])
     res = multiway_registration(clouds, init, pairs, reference_id=0)
-    assert res.reference_id == 0 and res.pairs_tried == len(pairs)
+    assert res.reference_id == 0 and res.pairs_tried == len(pairs) and res.nodes_optimised == 8
+    assert np.array_equal(res.T_world_camera[99], init.pop(99))
+    res.T_world_camera.pop(99)
     assert res.odometry_edges == 7 and res.loop_edges == 6
     assert np.allclose(res.T_world_camera[0], truth[0])
 
@@ -207,3 +211,28 @@ def test_multiway_registration_pulls_perturbed_cameras_back_together():
 
     assert worst(init) > 0.01
     assert worst(res.T_world_camera) < 0.004
+
+
+def test_board_of_all_codes_recovers_the_hand_eye_from_exact_views():
+    X, T_base_target, hands, _ = _exact_views(seed=13, n=9)
+    # three codes on a "wall" (the board frame is the base frame here: station pose = identity)
+    codes = {t: T_base_target @ make_T(matrix_from_rotvec([0, 0.1 * k, 0]), [0.12 * k, 0.03 * k, 0]) for k, t in enumerate("ABC")}
+    observations, stations, T_bh, T_nominal = {}, {}, {}, {}
+    for k, T in enumerate(hands):
+        T_camera_base = invert(X) @ invert(T)
+        seen = "ABC" if k % 3 == 0 else ("AB" if k % 3 == 1 else "C")
+        observations[k] = [_observation(T_camera_base @ codes[t], 0.05, k, t) for t in seen]
+        stations[k], T_bh[k], T_nominal[k] = 0, T, T @ X
+    board = he.board_from_merge(observations, T_nominal)
+    assert set(board) == set("ABC")
+    for t in "ABC":
+        assert np.allclose(board[t].T_board_code, codes[t], atol=1e-9)
+        assert board[t].size_m == pytest.approx(0.05)
+    views = he.collect_board_views(observations, stations, T_bh, T_nominal, CAMERA)
+    assert len(views) == 1 and len(views[0]) == 9 and views[0].text == "board"
+    for T_bh_k, T_cb in zip(views[0].T_base_hand, views[0].T_camera_target):
+        assert np.allclose(T_cb, invert(X) @ invert(T_bh_k), atol=1e-6)  # board frame = base frame
+    for m in ("park", "rw-shah"):
+        X_est = he.calibrate(views[0].T_base_hand, views[0].T_camera_target, m)
+        assert np.linalg.norm(X_est[:3, 3] - X[:3, 3]) < 1e-5, m
+        assert angle_between_rad(X_est[:3, :3], X[:3, :3]) < 1e-5, m

@@ -54,6 +54,7 @@ class MultiwayResult:
     loop_edges: int
     edges_after_pruning: int
     timings: dict[str, float] = field(default_factory=dict)
+    nodes_optimised: int = 0
 
 
 def to_open3d(points: np.ndarray, normals: np.ndarray | None) -> o3d.geometry.PointCloud:
@@ -94,31 +95,42 @@ def multiway_registration(
     ids = [cid for cid in T_world_camera_init if cid in clouds]
     if not ids:
         return MultiwayResult({k: v.copy() for k, v in T_world_camera_init.items()}, -1, 0, 0, 0, 0)
-    node = {cid: k for k, cid in enumerate(ids)}
-    ref = ids[0] if reference_id is None or reference_id not in node else reference_id
     pcds = {cid: to_open3d(*clouds[cid]) for cid in ids}
     for cid, p in pcds.items():
         if not p.has_normals():
             p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
-    graph = reg.PoseGraph()
-    for cid in ids:
-        graph.nodes.append(reg.PoseGraphNode(np.asarray(T_world_camera_init[cid], dtype=np.float64)))
+    order = {cid: k for k, cid in enumerate(ids)}
 
     t = time.perf_counter()
-    tried = odo = loop = 0
+    tried = 0
+    edges: list[tuple[int, int, np.ndarray, np.ndarray]] = []
     for i, j in pairs:
-        if i not in node or j not in node:
+        if i not in order or j not in order:
             continue
         tried += 1
         T_init = invert(T_world_camera_init[i]) @ T_world_camera_init[j]
         T_i_j, info, fitness = pairwise_icp(pcds[j], pcds[i], T_init, cfg)
-        if fitness < cfg.min_fitness or not np.all(np.isfinite(info)):
+        if fitness >= cfg.min_fitness and np.all(np.isfinite(info)):
+            edges.append((i, j, T_i_j, info))
+    icp_s = time.perf_counter() - t
+
+    # Open3D refuses a graph that is not connected: optimise the component of the reference
+    # (the largest one when the reference has no edge); the other captures keep their poses.
+    component = _component(ids, [(i, j) for i, j, _, _ in edges], ids[0] if reference_id not in order else reference_id)
+    nodes = [cid for cid in ids if cid in component]
+    node = {cid: k for k, cid in enumerate(nodes)}
+    ref = reference_id if reference_id in node else nodes[0]
+    graph = reg.PoseGraph()
+    for cid in nodes:
+        graph.nodes.append(reg.PoseGraphNode(np.asarray(T_world_camera_init[cid], dtype=np.float64)))
+    odo = loop = 0
+    for i, j, T_i_j, info in edges:
+        if i not in node or j not in node:
             continue
-        sequential = node[j] == node[i] + 1
+        sequential = order[j] == order[i] + 1
         graph.edges.append(reg.PoseGraphEdge(node[j], node[i], T_i_j, info, uncertain=not sequential))
         odo += int(sequential)
         loop += int(not sequential)
-    icp_s = time.perf_counter() - t
 
     t = time.perf_counter()
     option = reg.GlobalOptimizationOption(
@@ -135,7 +147,32 @@ def multiway_registration(
     opt_s = time.perf_counter() - t
 
     out = {k: np.asarray(v, dtype=np.float64).copy() for k, v in T_world_camera_init.items()}
-    for cid in ids:
+    for cid in nodes:
         out[cid] = np.asarray(graph.nodes[node[cid]].pose).copy()
     log.info("multiway: %d pairs, %d odometry + %d loop edges, %d after pruning", tried, odo, loop, len(graph.edges))
-    return MultiwayResult(out, ref, tried, odo, loop, len(graph.edges), {"icp_s": icp_s, "optimise_s": opt_s})
+    return MultiwayResult(out, ref, tried, odo, loop, len(graph.edges), {"icp_s": icp_s, "optimise_s": opt_s},
+                          nodes_optimised=len(nodes))
+
+
+def _component(ids: list[int], edges: list[tuple[int, int]], start: int) -> set[int]:
+    """Connected component of ``start`` in the edge graph (the largest one if ``start`` is isolated)."""
+    nb: dict[int, set[int]] = {cid: set() for cid in ids}
+    for i, j in edges:
+        nb[i].add(j)
+        nb[j].add(i)
+    seen: set[int] = set()
+    best: set[int] = set()
+    for root in [start] + ids:
+        if root in seen:
+            continue
+        comp, stack = {root}, [root]
+        while stack:
+            for m in nb[stack.pop()] - comp:
+                comp.add(m)
+                stack.append(m)
+        seen |= comp
+        if root == start and len(comp) > 1:
+            return comp
+        if len(comp) > len(best):
+            best = comp
+    return best

@@ -10,11 +10,17 @@ Eye in hand, the target fixed in the arm's base frame. Frames follow the project
   "world" is the calibration target, so world2cam is ``T_camera_target`` and base2gripper is
   ``T_hand_base``; it returns base2world = ``T_target_base`` and gripper2cam = ``T_camera_hand``.
 
-With no chessboard on the wall the target is a QR code: its pose in each capture comes from
-``solvePnP(IPPE_SQUARE)`` on the refined corners with the side length measured from depth
-(``target_source="pnp"``), or from the front-end's depth-plane frame (``"depth"``). The code
-seen in the most captures of one station is the target (one base, one rigid target, as
-AX = XB needs). OpenCV reports no uncertainty; none is made up here.
+With no chessboard on the wall the target is built from the QR codes, in one of three ways:
+
+* ``"board"``: every code is part of one rigid board whose geometry comes from a first merge
+  (reported poses, nominal hand-eye); a capture's board pose is PnP on the corners of every
+  board code it sees (most views: every capture that sees any code);
+* ``"pnp"``: the code seen in the most captures of one station; its pose per capture from
+  ``solvePnP(IPPE_SQUARE)`` on the refined corners with the side length measured from depth;
+* ``"depth"``: the same code, its pose from the front-end's depth-plane frame.
+
+One station's captures are used (one base, one rigid target, as AX = XB needs). OpenCV
+reports no uncertainty; none is made up here.
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ ROBOT_WORLD_METHODS: dict[str, int] = {
 # every method by its benchmark name: "tsai" ... "daniilidis", "rw-shah", "rw-li"
 ALL_METHODS: tuple[str, ...] = tuple(HAND_EYE_METHODS) + tuple(f"rw-{m}" for m in ROBOT_WORLD_METHODS)
 
-TargetSource = Literal["pnp", "depth"]
+TargetSource = Literal["pnp", "depth", "board"]
 
 
 class HandEyeError(RuntimeError):
@@ -218,6 +224,100 @@ def collect_target_views(
             v.T_base_hand.append(T_base_hand[cid])
             v.T_camera_target.append(T)
     return sorted(views.values(), key=lambda v: (-len(v), v.station, v.text))
+
+
+@dataclass
+class BoardCode:
+    """One code of a QR "board": its pose in the board frame and its side length."""
+
+    T_board_code: np.ndarray
+    size_m: float
+
+    def corners_board(self) -> np.ndarray:
+        """4x3 corners TL, TR, BR, BL in the board frame (code frame: x along the top edge, y down)."""
+        h = self.size_m / 2.0
+        c = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+        return c @ self.T_board_code[:3, :3].T + self.T_board_code[:3, 3]
+
+
+def board_from_merge(
+    observations: Mapping[int, Sequence[QRObservation]], T_board_camera: Mapping[int, np.ndarray]
+) -> dict[str, BoardCode]:
+    """Every code as part of one rigid board, placed by a first merge.
+
+    ``T_board_camera`` are first-guess camera poses (the reported arm poses and nominal
+    hand-eye); each code's centre is the mean of its depth centres moved by them, its frame the
+    chordal mean of its depth-plane frames, its size the median measured size. Texts seen
+    twice in one capture are left out (ambiguous).
+    """
+    acc: dict[str, list[tuple[np.ndarray, np.ndarray, float | None]]] = {}
+    bad: set[str] = set()
+    for cid, obs_list in observations.items():
+        if cid not in T_board_camera:
+            continue
+        texts = [o.text for o in obs_list]
+        bad.update(t for t in texts if texts.count(t) > 1)
+        T = T_board_camera[cid]
+        for o in obs_list:
+            if o.p_camera is None or o.R_camera_code is None:
+                continue
+            acc.setdefault(o.text, []).append((T[:3, :3] @ o.R_camera_code, T[:3, :3] @ o.p_camera + T[:3, 3], o.size_m))
+    board = {}
+    for text, items in acc.items():
+        sizes = [s for _, _, s in items if s is not None and np.isfinite(s)]
+        if text in bad or not sizes:
+            continue
+        U, _, Vt = np.linalg.svd(sum(R for R, _, _ in items))
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        board[text] = BoardCode(make_T(R, np.mean([p for _, p, _ in items], axis=0)), float(np.median(sizes)))
+    return board
+
+
+def board_pose(obs_list: Sequence[QRObservation], board: Mapping[str, BoardCode], camera: CameraIntrinsics) -> np.ndarray | None:
+    """``T_camera_board`` from every board code a capture sees (None when it sees none).
+
+    The largest code's IPPE_SQUARE pose gives the first guess; with more codes, iterative PnP
+    on all their corners refines it.
+    """
+    seen = [(o, board[o.text]) for o in obs_list if o.text in board]
+    if not seen:
+        return None
+    o0, b0 = max(seen, key=lambda ob: ob[1].size_m)
+    T_camera_code = code_pose_pnp(o0, camera, b0.size_m)
+    if T_camera_code is None:
+        return None
+    T = T_camera_code @ invert(b0.T_board_code)
+    if len(seen) == 1:
+        return T
+    obj = np.concatenate([b.corners_board() for _, b in seen])
+    img = np.concatenate([np.asarray(o.corners_px, float).reshape(4, 2) for o, _ in seen]).reshape(-1, 1, 2)
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, np.asarray(camera.distortion, float), rvec, T[:3, 3].reshape(3, 1).copy(),
+                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return T
+    return make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+
+
+def collect_board_views(
+    observations: Mapping[int, Sequence[QRObservation]],
+    stations: Mapping[int, int],
+    T_base_hand: Mapping[int, np.ndarray],
+    T_board_camera: Mapping[int, np.ndarray],
+    camera: CameraIntrinsics,
+) -> list[TargetViews]:
+    """Views of the all-codes board per station, most views first (text ``"board"``)."""
+    board = board_from_merge(observations, T_board_camera)
+    views: dict[int, TargetViews] = {}
+    for cid in sorted(observations):
+        T = board_pose(observations[cid], board, camera)
+        if T is None:
+            continue
+        v = views.setdefault(stations[cid], TargetViews("board", stations[cid]))
+        v.capture_ids.append(cid)
+        v.T_base_hand.append(T_base_hand[cid])
+        v.T_camera_target.append(T)
+    return sorted(views.values(), key=lambda v: (-len(v), v.station))
 
 
 @dataclass

@@ -1,0 +1,70 @@
+"""The benchmark harness on a tiny simulated scan, every method and ablation: it cannot rot."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+TINY = {"imaging.resolution": "640x480"}
+TINY_SCALE = 0.2
+
+
+@pytest.fixture(scope="module")
+def tiny_session(tmp_path_factory):
+    from benchmarks.sessions import ensure_session
+
+    cache = tmp_path_factory.mktemp("bench-cache")
+    return ensure_session("paper", cache, seed=0, scale=TINY_SCALE, overrides=TINY)
+
+
+def test_sessions_are_cached(tiny_session):
+    from benchmarks.sessions import MARKER, capture_count, ensure_session
+
+    assert (tiny_session / MARKER).is_file()
+    assert capture_count(tiny_session) >= 3
+    again = ensure_session("paper", tiny_session.parent, seed=0, scale=TINY_SCALE, overrides=TINY)
+    assert again == tiny_session
+
+
+def test_every_method_runs_and_is_scored(tiny_session, tmp_path):
+    from benchmarks.baselines import ABLATIONS
+    from benchmarks.harness import run_accuracy
+    from benchmarks.point import measure_floor
+    from benchmarks.report import write_report
+    from posegraph_map.baselines.opencv_handeye import ALL_METHODS
+
+    acc = run_accuracy(tiny_session, workers=1)
+    names = [r["method"] for r in acc["rows"]]
+    expected = ["posegraph-map", "seed (paper)", *(f"opencv-{m}" for m in ALL_METHODS), "open3d-multiway",
+                *(f"posegraph-map {v}" for v in ABLATIONS.values())]
+    assert names == expected
+    rows = {r["method"]: r for r in acc["rows"]}
+    for name in ("posegraph-map", "seed (paper)", "open3d-multiway"):
+        r = rows[name]
+        assert r["codes_found"] >= 1, name
+        assert 0 < r["qr_rmse_mm"] < 200, name
+        assert 0 < r["map_p95_mm"] < 200, name
+        assert r["seconds"] > 0
+    # the seed keeps the nominal hand-eye; posegraph-map with it fixed must report the same error
+    seed, fixed = rows["seed (paper)"], rows["posegraph-map hand-eye fixed at nominal"]
+    assert fixed["hand_eye_mm"] == pytest.approx(seed["hand_eye_mm"], abs=0.05)
+    # every OpenCV method either answered or says why not
+    for m in ALL_METHODS:
+        r = rows[f"opencv-{m}"]
+        assert math.isfinite(r["hand_eye_mm"]) or r["error"]
+
+    floor = measure_floor(tiny_session, workers=1)
+    assert floor["captures"] == acc["captures"] and floor["floor_s"] > 0
+    point = {"captures": acc["captures"], "target_captures": acc["captures"], "scenario": "paper", "total_s": 2 * floor["floor_s"],
+             "timings_s": acc["refine_timings_s"], "floor": floor, "peak_rss_mb": 100.0, "self_mb": 1.0, "children_mb": 1.0,
+             "stages": [], "process_wall_s": 1.0}
+    results = {"meta": {"date_utc": "now", "commit": "x", "machine": "m", "python": "3", "opencv": "5", "open3d": "0",
+                        "gtsam": "4", "options": {"quick": True, "seed": 0}},
+               "accuracy": {"paper": acc}, "end_to_end": {**point, "scenario": "paper"}, "scaling": [point]}
+    write_report(results, tmp_path / "BENCH.md", tmp_path / "docs" / "benchmarks")
+    text = (tmp_path / "BENCH.md").read_text()
+    assert "## Accuracy: `paper`" in text and "opencv-park" in text and "open3d-multiway" in text
+    assert (tmp_path / "docs" / "benchmarks" / "accuracy-paper.png").is_file()
