@@ -45,6 +45,10 @@ class BackendConfig(_Section):
         0.0002, gt=0, description="Floor (metres) added in quadrature to every QR centre covariance (guards against "
         "over-confident front-end covariances)."
     )
+    bearing_min_sigma_rad: float = Field(
+        0.0005, gt=0, description="Floor (radians) added in quadrature to every bearing-only observation's sigma "
+        "(about 0.5 px at 900 px focal length: calibration and rolling shutter, not just centre detection)."
+    )
     qr_tie_sigma_m: float = Field(
         1e-5, gt=0, description="Sigma (metres) of the tie between a QR observation's auxiliary camera-frame point "
         "and the landmark seen from the camera; adds this in quadrature to the measurement sigma."

@@ -226,7 +226,7 @@ def _build(
             obs = qr[index]
             ids = {"capture": obs.capture_id, "observation": index, "landmark": group.key}
             if obs.bearing_only or obs.p_camera is None:
-                base = gtsam.noiseModel.Isotropic.Sigma(2, float(obs.bearing_sigma_rad))
+                base = gtsam.noiseModel.Isotropic.Sigma(2, float(np.hypot(obs.bearing_sigma_rad, config.bearing_min_sigma_rad)))
                 factor = gtsam.BearingFactor3D(
                     C(obs.capture_id), L(j), gtsam.Unit3(np.asarray(obs.ray_camera, float)),
                     robust(base, config.robust_kernel, config.qr_robust_k),
@@ -292,7 +292,12 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
         while exponent <= max_exponent:
             damped = linear.clone()
             damped.push_back(damping(exponent))
-            delta = damped.optimize(ordering)
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError as err:  # GTSAM's indeterminant-system check: damp harder
+                log.debug("LM step at lambda 1e%d failed (%s); raising lambda", exponent, str(err).strip()[:80])
+                exponent += 1
+                continue
             candidate = values.retract(delta)
             candidate_cost = float(graph.error(candidate))
             if candidate_cost < cost:
