@@ -159,8 +159,11 @@ def test_bearing_only_landmarks_triangulated_or_reported_weak():
     assert good.bearing_only and not good.weakly_determined and good.views == counts[many]
     assert np.linalg.norm(good.p_world - scene.truth_landmarks[many]) < 0.005
     weak = by_key["LONELY"]
-    assert weak.weakly_determined and np.sqrt(np.max(np.linalg.eigvalsh(weak.cov_world))) > 0.1
+    assert weak.weakly_determined and np.sqrt(np.max(np.linalg.eigvalsh(weak.cov_world))) > 0.02
     assert any("LONELY" in w and "weakly determined" in w for w in result.warnings)
+    # ...but the plane of its neighbours (the wall) puts it where the code really is.
+    assert np.linalg.norm(weak.p_world - scene.truth_landmarks[lonely.text]) < 0.01
+    assert any("LONELY" in w and "placed on the plane" in w for w in result.warnings)
     assert result.residuals["qr_bearing"]["count"] == counts[many] + 1
 
 
@@ -192,3 +195,16 @@ def test_scale_300_captures_converges_without_stalling():
     assert np.mean(_landmark_errors_m(scene, result.landmarks)) < 0.003
     assert result.residuals["qr_bearing"]["count"] > 100
     assert len(result.outliers) <= 0.003 * len(scene.qr) + 3  # only chance exceedances of the 99.9 % gate
+
+
+def test_lonely_ray_without_neighbours_keeps_the_weak_default_prior():
+    scene = make_scene(seed=5, n_stations=1, captures_per_station=5, n_landmarks=3)
+    o = scene.qr[0]
+    lonely = type(o)(o.capture_id, "LONELY", o.corners_px, o.center_px, o.ray_camera, True)
+    config = BackendConfig()
+    groups, warnings = associate([lonely], _nominal_T_world_camera(scene), config)
+    assert len(groups) == 1 and groups[0].bearing_only and groups[0].prior_sigma_m is None
+    T = _nominal_T_world_camera(scene)[o.capture_id]
+    depth = np.linalg.norm(groups[0].p_world_init - T[:3, 3])
+    assert depth == pytest.approx(config.bearing_default_depth_m)
+    assert any("weakly determined" in w for w in warnings)

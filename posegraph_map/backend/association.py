@@ -33,6 +33,7 @@ class LandmarkGroup:
     p_world_init: np.ndarray
     bearing_only: bool  # True when no observation of it has depth
     parallax_rad: float = 0.0  # largest angle between its bearing rays (bearing-only landmarks)
+    prior_sigma_m: float | None = None  # weak position prior (bearing-only landmarks), metres
     notes: list[str] = field(default_factory=list)
 
 
@@ -107,7 +108,46 @@ def associate(
             groups.extend(_point_groups(text, point_idx, bearing_idx, qr, T_world_camera_nominal, config, warnings))
         else:
             groups.append(_bearing_group(text, bearing_idx, qr, T_world_camera_nominal, config, warnings))
+    for group in groups:
+        if group.bearing_only and group.notes:
+            _depth_from_neighbour_plane(group, groups, qr, T_world_camera_nominal, config, warnings)
     return groups, warnings
+
+
+def _depth_from_neighbour_plane(group: LandmarkGroup, groups: list[LandmarkGroup], qr, T_wc, config, warnings) -> None:
+    """Place a ray-only landmark on the plane of nearby landmarks that have depth (the wall is locally flat).
+
+    Without parallax the data say nothing about the depth along the ray; the plane through
+    neighbouring codes (within ``neighbour_plane_radius_m`` of the ray, at least 3, not
+    collinear) is a far better guess than a fixed depth. Its prior sigma becomes
+    ``neighbour_plane_sigma_m`` and the landmark stays reported as weakly determined.
+    """
+    obs = qr[group.observation_indices[0]]
+    T = T_wc[obs.capture_id]
+    origin, u = T[:3, 3], T[:3, :3] @ obs.ray_camera
+    near = [g.p_world_init for g in groups if not g.bearing_only and _ray_distance(g.p_world_init, origin, u) < config.neighbour_plane_radius_m]
+    if len(near) < 3:
+        return
+    P = np.array(near)
+    centre = P.mean(axis=0)
+    _, sv, Vt = np.linalg.svd(P - centre)
+    if sv[1] < 0.2 * sv[0] or sv[1] < 0.02:  # collinear or clustered: no plane
+        return
+    n = Vt[2]
+    denom = float(n @ u)
+    if abs(denom) < 0.2:  # ray almost parallel to the plane
+        return
+    depth = float(n @ (centre - origin)) / denom
+    if not 0.05 < depth < 3.0:
+        return
+    group.p_world_init = origin + depth * u
+    group.prior_sigma_m = config.neighbour_plane_sigma_m
+    note = (
+        f"QR text {group.text!r} (seen only without depth) placed on the plane of {len(near)} neighbouring codes, "
+        f"{depth:.3f} m along its ray (prior sigma {config.neighbour_plane_sigma_m:.3f} m)"
+    )
+    group.notes.append(note)
+    warnings.append(note)
 
 
 def _point_groups(text, point_idx, bearing_idx, qr, T_wc, config, warnings) -> list[LandmarkGroup]:

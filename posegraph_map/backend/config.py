@@ -88,6 +88,14 @@ class BackendConfig(_Section):
         1.0, gt=0, description="Weak prior (metres, per axis) on a landmark seen only bearing-only, at its initial "
         "guess, so that the system stays solvable; reported as weakly determined when the data do not beat it."
     )
+    neighbour_plane_radius_m: float = Field(
+        0.6, gt=0, description="A ray-only landmark without parallax is placed on the plane of the landmarks with "
+        "depth that lie within this distance (metres) of its ray (at least 3, not collinear)."
+    )
+    neighbour_plane_sigma_m: float = Field(
+        0.03, gt=0, description="Prior sigma (metres, per axis) of a ray-only landmark placed on its neighbours' plane "
+        "(the wall is only locally flat)."
+    )
     weak_landmark_sigma_m: float = Field(
         0.02, gt=0, description="A landmark whose largest posterior 1-sigma exceeds this (metres) is reported as "
         "weakly determined."

@@ -220,7 +220,7 @@ def _build(
     for j, group in enumerate(groups):
         values.insert(L(j), group.p_world_init)
         if group.bearing_only:
-            noise = gtsam.noiseModel.Isotropic.Sigma(3, config.bearing_landmark_prior_sigma_m)
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, group.prior_sigma_m or config.bearing_landmark_prior_sigma_m)
             add(_Record("landmark_prior", gtsam.PriorFactorPoint3(L(j), group.p_world_init, noise), noise, 3, {"landmark": group.key}))
         for index in group.observation_indices:
             obs = qr[index]
