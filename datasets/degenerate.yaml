@@ -15,7 +15,7 @@ codes:
   - {size_mm: 30,  u_m: 1.1,  v_m: 1.2}
   - {size_mm: 60,  u_m: 1.5,  v_m: 1.15}
   - {size_mm: 20,  u_m: 0.8,  v_m: 0.8}
-  - {size_mm: 40,  u_m: 1.2,  v_m: 0.85}
+  - {size_mm: 40,  u_m: 1.3,  v_m: 1.0}
   - {size_mm: 15,  u_m: 1.6,  v_m: 0.8}
   - {size_mm: 80,  u_m: 0.9,  v_m: 0.45}
   - {size_mm: 25,  u_m: 1.45, v_m: 0.5}

@@ -140,7 +140,8 @@ def station_frame(wall: WallModel, u_m: float, distance_m: float) -> np.ndarray:
 # --------------------------------------------------------------------------- codes
 
 
-def place_codes(config: ScenarioConfig, wall: WallModel, stations_u: list[float], seed: int) -> list[PrintedCode]:
+def place_codes(config: ScenarioConfig, wall: WallModel, stations_u: list[float], seed: int, reachable=None) -> list[PrintedCode]:
+    """Explicit codes, then random ones near a station (``reachable(station, code)`` vets each), then planted duplicates."""
     rng = rng_for(seed, "codes")
     specs = [(c.size_mm * 1e-3, c.u_m, c.v_m, c.text) for c in config.codes]
     placed: list[tuple[float, float, float]] = []  # u, v, half extent with quiet zone
@@ -166,12 +167,14 @@ def place_codes(config: ScenarioConfig, wall: WallModel, stations_u: list[float]
         mods = qr_modules(text)
         h = half(size, mods.shape[0])
         for _attempt in range(500):
-            su = stations_u[int(rng.integers(len(stations_u)))]
-            u = su + rng.uniform(-0.55, 0.55)
+            station = int(rng.integers(len(stations_u)))
+            u = stations_u[station] + rng.uniform(-0.55, 0.55)
             v = rng.uniform(max(reach_v[0], h + 0.02), min(reach_v[1], wall.height_m - h - 0.02))
             if not (h + 0.02 < u < wall.length_m - h - 0.02):
                 continue
-            if all(abs(u - pu) > h + ph + rc.min_gap_m or abs(v - pv) > h + ph + rc.min_gap_m for pu, pv, ph in placed):
+            if not all(abs(u - pu) > h + ph + rc.min_gap_m or abs(v - pv) > h + ph + rc.min_gap_m for pu, pv, ph in placed):
+                continue
+            if reachable is None or reachable(station, PrintedCode(text, size, float(u), float(v), mods)):
                 break
         else:
             log.warning("could not place random code %d without overlap; skipped", j)
@@ -288,7 +291,6 @@ def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0) -> Scan
     first_u = config.stations[0].u_m
     wall = build_wall(config.wall, first_u, config.robot.wall_distance_m)
     stations_u = [s.u_m for s in config.stations]
-    codes = place_codes(config, wall, stations_u, seed)
 
     nominal = load_arm("kinova-j2n6s300")
     arm_true = true_arm(nominal, config.robot, rng_for(seed, "arm"))
@@ -309,7 +311,19 @@ def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0) -> Scan
         st_nom[sid] = Station(sid, T_nom, config.robot.station_sigma_translation_m, config.robot.station_sigma_rotation_rad)
         st_true[sid] = Station(sid, perturbed_station(T_nom, config.robot, rng_st), 0.0, 0.0)
 
-    plan = ScanPlan(config, seed, camera, wall, codes, nominal, arm_true, sag, X_nom, X_true, st_nom, st_true, [], {})
+    plan = ScanPlan(config, seed, camera, wall, [], nominal, arm_true, sag, X_nom, X_true, st_nom, st_true, [], {})
+    solvers: dict[int, _Solver] = {}
+
+    def reachable(station: int, code: PrintedCode) -> bool:
+        """A frontal near shot of the code at its decoding distance is reachable from the station."""
+        solver = solvers.setdefault(station, _Solver(plan, station, seed + 7919))
+        p = wall.point([code.u_center_m], [code.v_center_m])[0]
+        n = wall.normal([code.u_center_m])[0]
+        lo, hi = config.captures.near_standoff_m
+        standoff = float(np.clip(camera.fx * code.module_m / np.mean(config.captures.near_px_per_module), lo, hi))
+        return any(solver.solve(look_at(p + standoff * n, p, r)) is not None for r in (0.0, 0.5, -0.5))
+
+    plan.codes = place_codes(config, wall, stations_u, seed, reachable)
     _plan_captures(plan, stations_u, scale)
     _plant_faults(plan)
     return plan

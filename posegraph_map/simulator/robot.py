@@ -94,8 +94,11 @@ class FastChain:
         R, p = F[-1, :3, :3], F[-1, :3, 3]
         err = np.concatenate([_rotvec(R.T @ T_target[:3, :3]), R.T @ (T_target[:3, 3] - p)])
         w = F[:-1, :3, 2]  # joint axes in base
-        o = F[:-1, :3, 3]
-        lin = np.cross(w, p - o)
+        r = p - F[:-1, :3, 3]
+        lin = np.empty_like(w)  # w x r, written out: np.cross is slow on small arrays
+        lin[:, 0] = w[:, 1] * r[:, 2] - w[:, 2] * r[:, 1]
+        lin[:, 1] = w[:, 2] * r[:, 0] - w[:, 0] * r[:, 2]
+        lin[:, 2] = w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]
         J = np.vstack([(w @ R).T, (lin @ R).T]) * self.sign
         return err, J
 
@@ -142,7 +145,7 @@ def solve_ik(
             if e < tol:
                 ok = True
                 break
-            if it == 40 and e > 1e-2:  # stuck far away: next seed
+            if (it == 25 and e > 3e-2) or (it == 60 and e > 1e-4):  # stuck: next seed
                 break
             lam2 = (damping * min(1.0, 10 * e)) ** 2
             dq = J.T @ np.linalg.solve(J @ J.T + lam2 * eye, err)
@@ -205,10 +208,11 @@ class GravitySag:
 def _stretched_horizontal(arm: DHArm, q_guess: np.ndarray) -> np.ndarray:
     """Find q2, q3 that put the wrist at the shoulder's height, farthest out (numerically)."""
     best, best_r = q_guess, -1.0
+    chain = FastChain(arm)
     for q2 in np.linspace(0.9, 5.4, 46):
         for q3 in np.linspace(0.4, 5.9, 56):
             q = np.array([0.0, q2, q3, 0.0, math.pi, 0.0])
-            Ts, _ = frame_origins(arm, q)
+            Ts = chain.frames(q)
             p = Ts[4][:3, 3]
             if abs(p[2] - Ts[1][2, 3]) < 0.03:
                 r = float(np.hypot(p[0], p[1]))
