@@ -108,6 +108,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
 def _subprocess(args: list[str], json_path: Path, timeout_s: float) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    load_before = os.getloadavg()[0]
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", *args, "--json", str(json_path)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout_s)
@@ -117,6 +118,8 @@ def _subprocess(args: list[str], json_path: Path, timeout_s: float) -> dict:
         raise RuntimeError(f"{' '.join(args)} failed (exit {proc.returncode}):\n{tail}")
     data = json.loads(json_path.read_text())
     data["process_wall_s"] = wall
+    # other processes on the machine slow every figure down: keep the 1-minute load average
+    data["load_average"] = [load_before, os.getloadavg()[0]]
     return data
 
 
@@ -162,6 +165,8 @@ def scale_for_captures(scenario: str, captures: int, overrides: dict | None = No
     config = load_scenario(scenario).with_overrides(**overrides) if overrides else load_scenario(scenario)
     if planned_captures(config, 1.0) == 0:
         raise RuntimeError(f"scenario {scenario!r} plans no capture")
+    if abs(planned_captures(config, 1.0) - captures) <= 0.1 * captures:
+        return 1.0  # the scenario as shipped (shares its session with the accuracy runs)
     lo, hi = 0, 1
     while planned_captures(config, hi / 100) < captures:
         lo, hi = hi, hi * 2

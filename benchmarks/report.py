@@ -242,14 +242,17 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
                f"included; {e2e['process_wall_s']:.1f} s with interpreter start and imports), peak RSS "
                f"{e2e['peak_rss_mb']:.0f} MB. Decode floor (read every colour and depth image and run the QR "
                f"decoder, {e2e['floor']['workers']} processes): {e2e['floor']['floor_s']:.1f} s, so the pipeline "
-               f"costs {e2e['total_s'] / e2e['floor']['floor_s']:.1f}× the floor.", ""]
+               f"costs {e2e['total_s'] / e2e['floor']['floor_s']:.1f}× the floor. 1-minute load average of the "
+               f"machine before → after: {_load(e2e)} (2 cores: above 2 other processes were competing).", ""]
         md += [stage_table([e2e]), ""]
 
     pts = sorted(results.get("scaling", []), key=lambda p: p["captures"])
     if pts:
         md += [f"## Scaling: `{pts[0]['scenario']}` at several sizes", "",
                "Each point is `posegraph-map run` in its own process (peaks separate); memory is the resident set "
-               "of the process and its worker processes, sampled every 50 ms (psutil) — `ru_maxrss` is given too.", ""]
+               "of the process and its worker processes, sampled every 50 ms (psutil) — `ru_maxrss` is given too. "
+               "'machine load' is the 1-minute load average before → after the point: on 2 cores anything above 2 "
+               "means other processes were competing and every time is inflated.", ""]
         md += [scaling_table(pts), ""]
         ns = [p["captures"] for p in pts]
         slopes = {label: loglog_slope(ns, [_stage_s(p, key) for p in pts]) for key, label in STAGES}
@@ -282,7 +285,8 @@ def stage_table(points: list[dict]) -> str:
 
 def scaling_table(points: list[dict]) -> str:
     header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "decode floor s",
-              "total / floor", "peak RSS MB", "ru_maxrss self / child MB", "ICP edges", "QR RMSE mm", "hand-eye mm"]
+              "total / floor", "peak RSS MB", "ru_maxrss self / child MB", "ICP edges", "QR RMSE mm", "hand-eye mm",
+              "machine load"]
     rows = []
     for p in points:
         acc = p.get("accuracy", {}).get("posegraph_map", {})
@@ -291,8 +295,14 @@ def scaling_table(points: list[dict]) -> str:
             _f(p["floor"]["floor_s"], 1), _f(p["total_s"] / p["floor"]["floor_s"], 1), _f(p["peak_rss_mb"], 0),
             f"{p['self_mb']:.0f} / {p['children_mb']:.0f}", str(p.get("icp_edges", "–")),
             _f(acc.get("qr", {}).get("rmse_mm"), 2), _f(acc.get("hand_eye", {}).get("translation_mm"), 2),
+            _load(p),
         ])
     return table(header, rows)
+
+
+def _load(point: dict) -> str:
+    la = point.get("load_average")
+    return f"{la[0]:.1f} → {la[1]:.1f}" if la else "–"
 
 
 def stage_memory_table(points: list[dict]) -> str:

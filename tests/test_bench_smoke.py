@@ -3,13 +3,27 @@
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 
 pytestmark = pytest.mark.slow
 
-TINY = {"imaging.resolution": "640x480"}
-TINY_SCALE = 0.2
+def _tiny_scenario(folder):
+    """The paper wall with its 4 largest codes and 4 far shots at 640x480: 8 captures."""
+    import yaml
+
+    from posegraph_map.simulator.config import load_scenario
+
+    cfg = load_scenario("paper")
+    data = cfg.model_dump(mode="json")
+    data["name"] = "bench-tiny"
+    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 80]
+    data["captures"]["far_per_station"] = 4
+    data["imaging"]["resolution"] = "640x480"
+    path = folder / "bench-tiny.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -17,7 +31,7 @@ def tiny_session(tmp_path_factory):
     from benchmarks.sessions import ensure_session
 
     cache = tmp_path_factory.mktemp("bench-cache")
-    return ensure_session("paper", cache, seed=0, scale=TINY_SCALE, overrides=TINY)
+    return ensure_session(str(_tiny_scenario(cache)), cache, seed=0)
 
 
 def test_sessions_are_cached(tiny_session):
@@ -25,8 +39,9 @@ def test_sessions_are_cached(tiny_session):
 
     assert (tiny_session / MARKER).is_file()
     assert capture_count(tiny_session) >= 3
-    again = ensure_session("paper", tiny_session.parent, seed=0, scale=TINY_SCALE, overrides=TINY)
-    assert again == tiny_session
+    t = time.perf_counter()
+    again = ensure_session(str(tiny_session.parent / "bench-tiny.yaml"), tiny_session.parent, seed=0)
+    assert again == tiny_session and time.perf_counter() - t < 1.0
 
 
 def test_every_method_runs_and_is_scored(tiny_session, tmp_path):
