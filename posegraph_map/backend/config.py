@@ -144,7 +144,10 @@ class FusionConfig(_Section):
     )
     max_repeats: int = Field(4, ge=1, description="Most integrations (count) of one frame under 'near-repeat'.")
     weight_threshold: float = Field(
-        1.0, gt=0, description="Voxels with less accumulated weight (integrations) are not extracted."
+        0.5, ge=0, description="Only voxels with accumulated weight strictly above this (integrations) are extracted; "
+        "0.5 keeps every observed surface (coverage), 1.5 or more drops surfaces seen once (accuracy). Measured on the "
+        "simulated 'paper' session with true poses: 0.5 -> 213k points, median 0.72 mm, p95 2.8 mm from the wall; 3.0 -> "
+        "153k points, 0.61 / 2.1 mm; the seed paper's merge: 239k points, 1.05 / 4.05 mm."
     )
     block_count: int | None = Field(
         None, ge=16, description="Initial hash-map capacity (blocks); None = estimated from the first frame."
