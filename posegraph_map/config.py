@@ -63,6 +63,9 @@ class PipelineConfig(BaseModel):
     cache_dir: Path | None = Field(
         None, description="Folder for the per-capture cloud cache (keyed by image content); None = no cache."
     )
+    bearing_radius_m: float = Field(
+        0.004, gt=0, description="Map points within this distance (metres) of a bearing-only code's ray give its range."
+    )
     arm: ArmPriorConfig = Field(default_factory=ArmPriorConfig)
     qr: QRConfig = Field(default_factory=QRConfig)
     clouds: CloudConfig = Field(default_factory=CloudConfig)

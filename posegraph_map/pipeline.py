@@ -282,6 +282,9 @@ def refine(
             fused = fuse(frames(advance), session.camera, cfg.fusion)
         points, colors = np.asarray(fused.points, dtype=np.float64), _as_uint8(fused.colors)
         timings["fusion_s"] = time.perf_counter() - t
+        placed = place_bearing_landmarks(graph, observations, points, cfg.bearing_radius_m)
+        if placed:
+            log.info("placed %d bearing-only landmark(s) on the fused map: %s", len(placed), placed)
 
     return RunResult(
         session=session, config=cfg, graph=graph, front_end=front, edges=edges,
@@ -289,6 +292,66 @@ def refine(
         seed_T_world_camera=seed_T, seed_qr=seed_qr, timings=timings, warnings=warnings,
         report={"hand_pose_source": source},
     )
+
+
+def place_bearing_landmarks(graph, observations: list[QRObservation], map_points: np.ndarray, radius_m: float) -> list[str]:
+    """Put bearing-only landmarks where their rays meet the fused wall.
+
+    A code seen only without depth (closer than the sensor's minimum range) is placed along
+    the graph's refined rays: the map points within ``radius_m`` of each ray give its range.
+    Its covariance: lateral from the bearing sigma, along the ray from the spread of those
+    points and of the ranges of the different views. Returns the keys that were placed.
+    """
+    if len(map_points) == 0:
+        return []
+    from scipy.spatial import cKDTree
+
+    tree = None
+    placed = []
+    by_capture_text: dict[tuple[int, str], QRObservation] = {(o.capture_id, o.text): o for o in observations}
+    for lm in graph.landmarks:
+        if not lm.bearing_only:
+            continue
+        if tree is None:
+            tree = cKDTree(map_points)
+        hits, dirs = [], []
+        for cid in lm.capture_ids:
+            o = by_capture_text.get((cid, lm.text))
+            T = graph.T_world_camera.get(cid)
+            if o is None or T is None or not np.all(np.isfinite(o.ray_camera)):
+                continue
+            origin, d = T[:3, 3], T[:3, :3] @ o.ray_camera
+            # sample the ray over the working range and gather nearby map points
+            samples = origin + np.outer(np.arange(0.05, 2.5, radius_m), d)
+            idx = sorted({k for ks in tree.query_ball_point(samples, radius_m) for k in ks})
+            if not idx:
+                continue
+            P = map_points[idx]
+            along = (P - origin) @ d
+            lateral = np.linalg.norm(P - origin - np.outer(along, d), axis=1)
+            near = along[lateral < radius_m]
+            if near.size < 3:
+                continue
+            first = near[near <= np.min(near) + 4 * radius_m]  # the first surface the ray meets
+            rng = float(np.median(first))
+            hits.append((origin + rng * d, rng, float(np.std(first)), o.bearing_sigma_rad))
+            dirs.append(d)
+        if not hits:
+            continue
+        p = np.mean([h[0] for h in hits], axis=0)
+        rng = float(np.mean([h[1] for h in hits]))
+        d = np.mean(dirs, axis=0)
+        d /= np.linalg.norm(d)
+        spread = float(np.std([h[1] for h in hits])) if len(hits) > 1 else 0.0
+        sigma_along = max(float(np.mean([h[2] for h in hits])) / np.sqrt(len(hits)), spread, 0.002)
+        sigma_lat = max(rng * float(np.mean([h[3] for h in hits])), 0.0005)
+        sigma_pose = np.sqrt(max(np.trace(lm.cov_world) if np.all(np.isfinite(lm.cov_world)) else 0.0, 0.0) / 3)
+        sigma_lat = max(sigma_lat, min(sigma_pose, 0.01))
+        basis = np.linalg.svd(np.eye(3) - np.outer(d, d))[0][:, :2]
+        cov = sigma_along**2 * np.outer(d, d) + sigma_lat**2 * (basis @ basis.T)
+        lm.p_world, lm.cov_world, lm.weakly_determined = p, cov, False
+        placed.append(lm.key)
+    return placed
 
 
 def _as_uint8(colors) -> np.ndarray:
@@ -318,15 +381,20 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
     d_he = invert(nominal) @ g.T_hand_camera
     sig = np.sqrt(np.clip(np.diag(g.cov_hand_eye), 0, None))
     obs_count = sum(len(fe.observations) for fe in result.front_end.values())
+    outlier_counts: dict[str, int] = {}
+    for o in g.outliers:
+        outlier_counts[o.get("type", "?")] = outlier_counts.get(o.get("type", "?"), 0) + 1
+    residuals = {k: {**v, "outliers": outlier_counts.get(k, 0)} for k, v in g.residuals.items()}
     report = {
         "session": s.name,
-        "captures": len(s.captures),
+        "captures": {"total": len(s.captures), "used": len(g.T_world_camera),
+                     "with_depth": sum(fe.cloud is not None for fe in result.front_end.values())},
         "stations": len(s.stations),
         **result.report,
-        "qr": {
+        "codes": {
+            "found": len(g.landmarks),
             "observations": obs_count,
             "bearing_only": sum(o.bearing_only for fe in result.front_end.values() for o in fe.observations),
-            "codes": len(g.landmarks),
             "rejected": {str(cid): fe.qr_rejected for cid, fe in result.front_end.items() if fe.qr_rejected},
         },
         "icp": {"pairs_tried": int(result.timings.get("icp_pairs_tried", 0)), "edges_kept": len(result.edges),
@@ -334,16 +402,19 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
         "hand_eye": {
             "change_translation_mm": float(np.linalg.norm(d_he[:3, 3]) * 1e3),
             "change_rotation_deg": float(np.degrees(angle_between_rad(np.eye(3), d_he[:3, :3]))),
-            "sigma_rotation_deg": [float(v) for v in np.degrees(sig[:3])],
-            "sigma_translation_mm": [float(v) for v in sig[3:] * 1e3],
+            "sigma_translation_mm": float(np.linalg.norm(sig[3:]) * 1e3),
+            "sigma_rotation_deg": float(np.degrees(np.linalg.norm(sig[:3]))),
+            "sigma_rotation_deg_xyz": [float(v) for v in np.degrees(sig[:3])],
+            "sigma_translation_mm_xyz": [float(v) for v in sig[3:] * 1e3],
             "observability": g.hand_eye_observability,
         },
-        "residuals": g.residuals,
+        "residuals": residuals,
         "outliers": g.outliers,
         "flagged_captures": g.flagged_captures,
         "optimizer": {"cost_per_iteration": [float(c) for c in g.cost_per_iteration]},
         "map_points": int(len(result.map_points)),
-        "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s")},
+        "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s") and k != "total_s"},
+        "total_s": float(result.timings.get("total_s", 0.0)),
         "front_end_per_capture_s": {
             k: _stats(fe.timings[k] for fe in result.front_end.values()) for k in ("read_s", "qr_s", "cloud_s")
         },
@@ -367,7 +438,26 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
                 "map": ev.map_accuracy(seed_pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
             },
         }
+        report["truth"] = truth_summary(report["accuracy"])
     return report
+
+
+def truth_summary(accuracy: dict) -> dict:
+    """The headline figures, each beside the seed method's (``seed_`` prefix), for the summary table."""
+    out: dict = {}
+    for prefix, key in (("", "posegraph_map"), ("seed_", "seed_method")):
+        a = accuracy[key]
+        q, he, cam, m = a["qr"], a["hand_eye"], a["cameras"], a.get("map", {})
+        out[f"{prefix}qr_error_mm"] = {k: q.get(f"{k}_mm") for k in ("median", "rmse", "max") if f"{k}_mm" in q}
+        out[f"{prefix}qr_codes_found"] = q.get("codes_found")
+        out[f"{prefix}hand_eye_translation_error_mm"] = he["translation_mm"]
+        out[f"{prefix}hand_eye_rotation_error_deg"] = he["rotation_deg"]
+        out[f"{prefix}camera_position_error_mm"] = {k: cam.get(f"position_{k}_mm") for k in ("median", "max")}
+        out[f"{prefix}camera_rotation_error_deg"] = {k: cam.get(f"rotation_{k}_deg") for k in ("median", "max")}
+        if m.get("points"):
+            out[f"{prefix}map_to_wall_mm"] = {"median": m["median_mm"], "p95": m["p95_mm"]}
+    # order: each metric followed by its seed counterpart
+    return {k: out[k] for name in [k for k in out if not k.startswith("seed_")] for k in (name, f"seed_{name}")}
 
 
 def _rank_histogram(edges: list[IcpEdge]) -> dict[str, int]:

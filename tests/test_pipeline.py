@@ -48,8 +48,9 @@ def test_run_writes_every_spec_output_with_the_spec_columns(tiny_run):
     assert cov.shape == (6, 6) and np.allclose(cov, cov.T, atol=1e-12)
     assert np.all(np.linalg.eigvalsh(cov) > -1e-12)
     report = json.loads((out / "report.json").read_text())
-    assert report["captures"] == 5
-    assert set(report["timings_s"]) >= {"front_end_s", "graph_s", "fusion_s", "total_s"}
+    assert report["captures"]["total"] == 5 and report["captures"]["used"] == 5
+    assert set(report["timings_s"]) >= {"front_end_s", "graph_s", "fusion_s"}
+    assert report["total_s"] >= sum(report["timings_s"].values()) * 0.5
     resolved = yaml.safe_load((out / "config.yaml").read_text())
     assert PipelineConfig.model_validate(resolved) == result.config
     assert not any(p.name.startswith(".out.tmp") for p in out.parent.iterdir())
