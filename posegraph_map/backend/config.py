@@ -153,7 +153,8 @@ class FusionConfig(_Section):
         None, ge=16, description="Initial hash-map capacity (blocks); None = estimated from the first frame."
     )
     max_block_count: int = Field(
-        60000, ge=16, description="Memory bound (blocks; a block of 8^3 voxels with colour takes about 10 KB, 16^3 about 80 KB): beyond it no new blocks are "
+        60000, ge=16, description="Memory bound (blocks; a block of 8^3 voxels with colour takes about 10 KB, "
+        "16^3 about 80 KB): beyond it no new blocks are "
         "allocated and a warning is given."
     )
     extract_mesh: bool = Field(False, description="Also extract a triangle mesh (marching cubes).")

@@ -31,7 +31,8 @@ from posegraph_map.geometry import invert, transform_points
 
 log = logging.getLogger(__name__)
 
-Frame = tuple[np.ndarray | None, np.ndarray, np.ndarray]  # (colour RGB uint8 HxWx3 or None, depth uint16 HxW, T_world_camera)
+# (colour RGB uint8 HxWx3 or None, depth uint16 HxW, T_world_camera 4x4)
+Frame = tuple[np.ndarray | None, np.ndarray, np.ndarray]
 
 
 @dataclass
@@ -138,10 +139,15 @@ def fuse(
             progress(n_frames)
 
     if n_integrations == 0:
-        return FusionResult(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), stats={"frames": n_frames, "integrations": 0}, warnings=warnings + ["no frame had valid depth in range"])
+        warnings.append("no frame had valid depth in range")
+        return FusionResult(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), stats={"frames": n_frames, "integrations": 0},
+                            warnings=warnings)
     pcd = vbg.extract_point_cloud(config.weight_threshold)
     points = pcd.point.positions.numpy().astype(np.float64) if "positions" in pcd.point else np.zeros((0, 3))
-    colors = _to_uint8(pcd.point.colors.numpy()) if with_color and "colors" in pcd.point else np.zeros((len(points), 3), np.uint8)
+    if with_color and "colors" in pcd.point:
+        colors = _to_uint8(pcd.point.colors.numpy())
+    else:
+        colors = np.zeros((len(points), 3), np.uint8)
     result = FusionResult(points, colors, warnings=warnings)
     if config.extract_mesh and len(points):
         mesh = vbg.extract_triangle_mesh(config.weight_threshold)
@@ -214,4 +220,5 @@ def merge_clouds(
     merged = merged.voxel_down_sample(voxel_m)
     points = np.asarray(merged.points)
     colors = _to_uint8(np.asarray(merged.colors)) if merged.has_colors() else np.zeros((len(points), 3), np.uint8)
-    return FusionResult(points, colors, stats={"frames": n_frames, "points": len(points), "seconds": time.perf_counter() - t_start})
+    stats = {"frames": n_frames, "points": len(points), "seconds": time.perf_counter() - t_start}
+    return FusionResult(points, colors, stats=stats)

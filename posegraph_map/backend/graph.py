@@ -191,14 +191,17 @@ def _build(
     # hand-eye
     values.insert(H, gtsam.Pose3(T_hand_camera_nominal))
     he_noise = pose_sigmas(config.hand_eye_sigma_rotation_rad, config.hand_eye_sigma_translation_m)
-    he_index = add(_Record("hand_eye", gtsam.PriorFactorPose3(H, gtsam.Pose3(T_hand_camera_nominal), he_noise), he_noise, 6, {}))
+    he_prior = gtsam.PriorFactorPose3(H, gtsam.Pose3(T_hand_camera_nominal), he_noise)
+    he_index = add(_Record("hand_eye", he_prior, he_noise, 6, {}))
 
     # stations
     for st in stations.values():
         if st.fixed:
             continue
         values.insert(S(st.id), gtsam.Pose3(st.T_world_base))
-        noise = pose_sigmas(max(st.sigma_rotation_rad, config.station_min_sigma), max(st.sigma_translation_m, config.station_min_sigma))
+        noise = pose_sigmas(
+            max(st.sigma_rotation_rad, config.station_min_sigma), max(st.sigma_translation_m, config.station_min_sigma)
+        )
         factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
         add(_Record("station", factor, noise, 6, {"station": st.id}))
 
@@ -221,7 +224,8 @@ def _build(
         values.insert(L(j), group.p_world_init)
         if group.bearing_only:
             noise = gtsam.noiseModel.Isotropic.Sigma(3, group.prior_sigma_m or config.bearing_landmark_prior_sigma_m)
-            add(_Record("landmark_prior", gtsam.PriorFactorPoint3(L(j), group.p_world_init, noise), noise, 3, {"landmark": group.key}))
+            prior = gtsam.PriorFactorPoint3(L(j), group.p_world_init, noise)
+            add(_Record("landmark_prior", prior, noise, 3, {"landmark": group.key}))
         for index in group.observation_indices:
             obs = qr[index]
             ids = {"capture": obs.capture_id, "observation": index, "landmark": group.key}
@@ -236,7 +240,8 @@ def _build(
                 # p_camera = W^-1 L with exact Jacobians (factors.qr_point_factors); GTSAM's
                 # BearingRangeFactor3D has an approximate bearing Jacobian away from zero error,
                 # with which LM stalled short of the minimum (measured: cost 9746.7 vs 9744.6).
-                cov = floor + (config.qr_default_sigma_m**2 * np.eye(3) if obs.cov_p_camera is None else np.asarray(obs.cov_p_camera, float))
+                own = config.qr_default_sigma_m**2 * np.eye(3) if obs.cov_p_camera is None else obs.cov_p_camera
+                cov = floor + np.asarray(own, dtype=float)
                 p_measured = np.asarray(obs.p_camera, float)
                 values.insert(Q(index), p_measured)  # at the measurement: robust kernels see small errors at the start
                 tie, factor, base = qr_point_factors(
