@@ -38,6 +38,18 @@ class ArmPriorConfig(BaseModel):
     sigma_joint_rad: float = Field(
         0.004, gt=0, description="1-sigma of each joint angle (encoder + model error) for the 'fk' source, radians."
     )
+    self_calibrate: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Estimate the arm's systematic DH errors (joint offsets 2-5, a2, d3-d5) from the scan by "
+        "alternating the graph with a DH fit: 'auto' = when the session has joint columns q1..q6.",
+    )
+    calibration_rounds: int = Field(5, ge=1, description="Graph / DH-fit alternations at most (count).")
+    calibration_sigma_offset_rad: float = Field(
+        0.01, gt=0, description="Prior 1-sigma of each joint-offset correction, radians (~0.6 deg)."
+    )
+    calibration_sigma_length_m: float = Field(
+        0.005, gt=0, description="Prior 1-sigma of each link-length correction, metres."
+    )
 
 
 class OutputConfig(BaseModel):

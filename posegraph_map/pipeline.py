@@ -165,6 +165,32 @@ def hand_poses(session: Session, config: PipelineConfig) -> tuple[dict[int, np.n
     return poses, covs, source
 
 
+def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray], config: PipelineConfig, solve):
+    """Alternate the graph and a DH-correction fit (``arm_calibration``) until the cost settles."""
+    from posegraph_map import arm_calibration as ac
+
+    if not session.has_joints:
+        raise InputError(session.root / "captures.csv", "arm.self_calibrate is 'on' but the session has no joint columns q1..q6")
+    arm = session.load_arm()
+    joints = {c.id: c.joints_rad for c in session.captures}
+    sigma = ac.prior_sigmas(config.arm.calibration_sigma_offset_rad, config.arm.calibration_sigma_length_m)
+    delta = np.zeros(len(ac.PARAMETERS))
+    history = []
+    correction = None
+    for _ in range(config.arm.calibration_rounds):
+        Y_inv = invert(graph.T_hand_camera)
+        target = {c.id: invert(graph.T_world_base[c.station]) @ graph.T_world_camera[c.id] @ Y_inv for c in session.captures}
+        correction = ac.fit_corrections(arm, joints, target, cov_hand, sigma, delta)
+        step = np.max(np.abs((correction.values - delta) / sigma))
+        delta = correction.values
+        corrected = ac.corrected_arm(arm, delta)
+        graph = solve({c.id: corrected.forward(joints[c.id]) for c in session.captures})
+        history.append(correction.cost_after)
+        if step < 0.05:  # the corrections moved by less than 5 % of their prior sigma
+            break
+    return graph, {"parameters": correction.as_dict() if correction else {}, "fit_cost_per_round": history}
+
+
 def seed_method(
     session: Session, front: dict[int, CaptureFrontEnd], T_base_hand: dict[int, np.ndarray]
 ) -> tuple[dict[int, np.ndarray], dict[str, np.ndarray]]:
@@ -256,11 +282,18 @@ def refine(
     timings["icp_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    captures_in = [CaptureInput(c.id, c.station, T_base_hand[c.id], cov_hand[c.id]) for c in session.captures]
     stations_in = [StationInput(s.id, s.T_world_base, s.sigma_translation_m, s.sigma_rotation_rad) for s in session.stations.values()]
     observations = [o for fe in front.values() for o in fe.observations] if cfg.use_qr_factors else []
+
+    def solve(priors: dict[int, np.ndarray]):
+        captures_in = [CaptureInput(c.id, c.station, priors[c.id], cov_hand[c.id]) for c in session.captures]
+        return refine_graph(captures_in, stations_in, session.T_hand_camera, observations, edges, cfg.backend)
+
     with progress.stage("factor graph", total=None):
-        graph = refine_graph(captures_in, stations_in, session.T_hand_camera, observations, edges, cfg.backend)
+        graph = solve(T_base_hand)
+        calibration = None
+        if cfg.arm.self_calibrate == "on" or (cfg.arm.self_calibrate == "auto" and session.has_joints):
+            graph, calibration = self_calibrate_arm(session, graph, cov_hand, cfg, solve)
     timings["graph_s"] = time.perf_counter() - t
     warnings.extend(graph.warnings)
 
@@ -290,7 +323,7 @@ def refine(
         session=session, config=cfg, graph=graph, front_end=front, edges=edges,
         map_points=points, map_colors=colors,
         seed_T_world_camera=seed_T, seed_qr=seed_qr, timings=timings, warnings=warnings,
-        report={"hand_pose_source": source},
+        report={"hand_pose_source": source, "arm_calibration": calibration},
     )
 
 
