@@ -53,6 +53,8 @@ ESTIMATE_COLOR = (255, 140, 0)
 HAND_AXIS_LENGTH_M = 0.05
 STATION_AXIS_LENGTH_M = 0.2
 IMAGE_PLANE_DISTANCE_M = 0.08
+DEPTH_RANGE_M = (0.2, 3.0)  # D435 working range: the depth colormap spans it
+MAP_POINT_RADIUS_M = 0.005  # about the spacing of a 5 mm fused map: the wall looks solid from afar
 
 
 def build_blueprint() -> rrb.Blueprint:
@@ -66,20 +68,19 @@ def build_blueprint() -> rrb.Blueprint:
     camera = rrb.Spatial2DView(
         name="Camera", origin="/world/camera/image", contents=["$origin/**", "- /world/camera/image/depth"]
     )
-    plots = rrb.Tabs(
-        rrb.BarChartView(name="Cost per iteration (log10)", origin="/optimizer/cost_bars"),
-        rrb.TimeSeriesView(name="Codes per capture", origin="/stats"),
-        rrb.TimeSeriesView(name="Optimizer (iteration timeline)", origin="/optimizer"),
-    )
     summary = rrb.TextDocumentView(name="Summary", origin="/summary")
+    cost = rrb.BarChartView(name="Cost per iteration (log10)", origin="/optimizer/cost_bars")
+    per_capture = rrb.TimeSeriesView(name="Codes per capture", origin="/stats")
+    per_iteration = rrb.TimeSeriesView(name="Optimizer (iteration timeline)", origin="/optimizer")
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Tabs(scene_refined, scene_reported),
-            rrb.Vertical(camera, rrb.Tabs(summary, plots), row_shares=[1, 1]),
+            rrb.Tabs(scene_refined, scene_reported, name="3D"),
+            rrb.Vertical(camera, rrb.Tabs(summary, cost, per_capture, per_iteration, name="Run"), row_shares=[1, 1]),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="capture"),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="capture", state="collapsed"),
     )
 
 
@@ -210,7 +211,14 @@ class RerunRecorder:
             depth_small = cv2.resize(
                 np.ascontiguousarray(depth_u16, dtype=np.uint16), (d.width, d.height), interpolation=cv2.INTER_NEAREST
             )
-            rec.log("world/camera/image/depth", rr.DepthImage(depth_small, meter=1.0 / float(depth_scale)))
+            rec.log(
+                "world/camera/image/depth",
+                rr.DepthImage(
+                    depth_small,
+                    meter=1.0 / float(depth_scale),
+                    depth_range=(DEPTH_RANGE_M[0] / depth_scale, DEPTH_RANGE_M[1] / depth_scale),  # stable colours
+                ),
+            )
         sx, sy = d.width / color_rgb.shape[1], d.height / color_rgb.shape[0]
         strips, labels = [], []
         for text, corners_px in qr_quads:
@@ -272,7 +280,7 @@ class RerunRecorder:
         if len(points) > self.max_map_points:
             keep = np.sort(self._rng.choice(len(points), self.max_map_points, replace=False))
             points, colors = points[keep], colors[keep]
-        self.rec.log(f"world/map/{name}", rr.Points3D(points, colors=colors, radii=0.002), static=True)
+        self.rec.log(f"world/map/{name}", rr.Points3D(points, colors=colors, radii=MAP_POINT_RADIUS_M), static=True)
 
     def log_edges(
         self,
