@@ -72,17 +72,22 @@ class Renderer:
             self._rays = np.empty((len(dirs_camera), 6), np.float32)
         rays = self._rays[: len(dirs_camera)]  # reused: fresh big allocations are slow (page faults)
         rays[:, :3] = T_world_camera[:3, 3]
-        np.matmul(dirs_camera, R.T, out=rays[:, 3:])
+        for i in range(3):  # d_world = R @ d_camera, column by column (faster than matmul on N x 3)
+            rays[:, 3 + i] = dirs_camera[:, 0] * R[i, 0] + dirs_camera[:, 1] * R[i, 1] + dirs_camera[:, 2] * R[i, 2]
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy()
         return t, prim, rays[:, 3:], T_world_camera[:3, 3]
 
-    def _radiance(self, T_world_camera: np.ndarray, dirs_camera: np.ndarray, codes: list[PrintedCode]) -> tuple[np.ndarray, np.ndarray]:
-        """Linear RGB (N x 3 float32) and depth Z (N, inf = miss) along camera-frame rays with z = 1."""
+    def _radiance(self, T_world_camera: np.ndarray, dirs_camera: np.ndarray, codes: list[PrintedCode]):
+        """Linear RGB (N x 3 float32), depth Z (N, inf = miss), and per ray u, v (NaN = miss) and light factor."""
         t, prim, d, c = self._cast(T_world_camera, dirs_camera)
         hit = np.isfinite(t)
-        out = np.full((len(t), 3), BACKGROUND, np.float32)
+        n = len(t)
+        out = np.full((n, 3), BACKGROUND, np.float32)
+        u_all = np.full(n, np.nan)
+        v_all = np.full(n, np.nan)
+        light_all = np.zeros(n, np.float32)
         if np.any(hit):
             th, ph, dh = t[hit].astype(np.float64), prim[hit].astype(np.int64), d[hit]
             p = c + th[:, None] * dh
@@ -91,7 +96,8 @@ class Renderer:
             cos = np.abs(np.einsum("ij,ij->i", dh, self.tri_normals[ph])) / np.linalg.norm(dh, axis=1)
             light = (0.72 + 0.28 * cos).astype(np.float32)  # ambient plus a soft light near the camera
             out[hit] = albedo * light[:, None]
-        return out, t
+            u_all[hit], v_all[hit], light_all[hit] = u, v, light
+        return out, t, u_all, v_all, light_all
 
     def _codes_in_view(self, T_world_camera: np.ndarray) -> list[tuple[PrintedCode, tuple[int, int, int, int], float]]:
         """Codes whose printed square (with quiet zone) may be in view: (code, pixel box x0 y0 x1 y1, module size in px)."""
@@ -118,33 +124,51 @@ class Renderer:
     def render_linear(self, T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H x W x 3 linear radiance, H x W depth Z in metres, inf = no surface).
 
-        One ray per pixel everywhere; where a code is in view, S x S subpixel rays
-        (S = imaging.supersample for modules under 6 px, 2 for bigger ones) anti-alias it.
+        One ray per pixel everywhere. Where a code is in view, the texture is averaged over
+        S x S subpixel samples (S = imaging.supersample for modules under 6 px, 2 for
+        bigger ones): the subpixel (u, v) come from the pixel's own hit and the local
+        derivatives of (u, v) across the image, which is exact for a flat facet and avoids
+        casting more rays. Pixels at the wall's silhouette are cast again per subpixel.
         """
         cam = self.camera
+        H, W = cam.height, cam.width
         visible = self._codes_in_view(T_world_camera)
         codes = [v[0] for v in visible]
-        rad, z = self._radiance(T_world_camera, self.dirs_camera, codes)
+        rad, z, u, v, light = self._radiance(T_world_camera, self.dirs_camera, codes)
         S_max = self.imaging.supersample
         if S_max > 1 and visible:
-            factor = np.zeros((cam.height, cam.width), np.int8)
+            factor = np.zeros((H, W), np.int8)
             for _code, (x0, y0, x1, y1), module_px in visible:
                 S = S_max if module_px < 6 else min(2, S_max)
                 region = factor[y0:y1, x0:x1]
                 np.maximum(region, S, out=region)
+            U, V = u.reshape(H, W), v.reshape(H, W)
+            du_dy, du_dx = np.gradient(U)
+            dv_dy, dv_dx = np.gradient(V)
+            smooth = np.isfinite(du_dx) & np.isfinite(du_dy) & np.isfinite(dv_dx) & np.isfinite(dv_dy)
             flat = factor.reshape(-1)
+            ok = smooth.reshape(-1)
             for S in sorted(set(np.unique(flat).tolist()) - {0, 1}):
-                idx = np.flatnonzero(flat == S)
                 offs = (np.arange(S) + 0.5) / S - 0.5
-                base = self.dirs_camera[idx]
-                acc = np.zeros((len(idx), 3), np.float32)
-                for dy in offs:
-                    for dx in offs:
-                        sub = base + np.array([dx / cam.fx, dy / cam.fy, 0.0], np.float32)
-                        r, _ = self._radiance(T_world_camera, sub, codes)
-                        acc += r
-                rad[idx] = acc / (S * S)
-        return rad.reshape(cam.height, cam.width, 3), z.reshape(cam.height, cam.width).astype(np.float64)
+                idx = np.flatnonzero((flat == S) & ok)
+                if len(idx):
+                    acc = np.zeros((len(idx), 3), np.float32)
+                    ux, uy = du_dx.reshape(-1)[idx], du_dy.reshape(-1)[idx]
+                    vx, vy = dv_dx.reshape(-1)[idx], dv_dy.reshape(-1)[idx]
+                    for oy in offs:
+                        for ox in offs:
+                            acc += self.texture.albedo(u[idx] + ox * ux + oy * uy, v[idx] + ox * vx + oy * vy, codes)
+                    rad[idx] = acc / (S * S) * light[idx, None]
+                edge = np.flatnonzero((flat == S) & ~ok)  # silhouette: cast subpixel rays
+                if len(edge):
+                    acc = np.zeros((len(edge), 3), np.float32)
+                    base = self.dirs_camera[edge]
+                    for oy in offs:
+                        for ox in offs:
+                            sub = base + np.array([ox / cam.fx, oy / cam.fy, 0.0], np.float32)
+                            acc += self._radiance(T_world_camera, sub, codes)[0]
+                    rad[edge] = acc / (S * S)
+        return rad.reshape(H, W, 3), z.reshape(H, W).astype(np.float64)
 
     # -- image formation ------------------------------------------------------------------
     def colour_image(self, radiance: np.ndarray, rng: np.random.Generator, job: RenderJob) -> np.ndarray:

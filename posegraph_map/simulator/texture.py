@@ -96,16 +96,20 @@ class WallTexture:
         """M x 3 linear RGB albedo (float32) at wall coordinates (metres); ``codes`` limits the codes looked at."""
         u = np.asarray(u, float)
         v = np.asarray(v, float)
-        p = self.paint
-        grey = 1.0 + p.shading_amplitude * self._shading(u, v) + p.grain_amplitude * self._grain(u, v)
-        grey *= 1.0 - p.seam_darkening * self._seam(u)
-        out = (grey[:, None] * self.rgb[None, :]).astype(np.float32)
+        out = np.empty((len(u), 3), np.float32)
+        painted = np.ones(len(u), bool)
         for code in self.codes if codes is None else codes:
-            self._print_code(code, u, v, out)
+            self._print_code(code, u, v, out, painted)
+        idx = np.flatnonzero(painted) if not painted.all() else slice(None)
+        up, vp = u[idx], v[idx]
+        p = self.paint
+        grey = 1.0 + p.shading_amplitude * self._shading(up, vp) + p.grain_amplitude * self._grain(up, vp)
+        grey *= 1.0 - p.seam_darkening * self._seam(up)
+        out[idx] = grey[:, None] * self.rgb[None, :]
         return out
 
     @staticmethod
-    def _print_code(code: PrintedCode, u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    def _print_code(code: PrintedCode, u: np.ndarray, v: np.ndarray, out: np.ndarray, painted: np.ndarray) -> None:
         h = code.half_extent_m
         inside = (np.abs(u - code.u_center_m) < h) & (np.abs(v - code.v_center_m) < h)
         if not np.any(inside):
@@ -118,3 +122,4 @@ class WallTexture:
         ok = (col >= 0) & (col < n) & (row >= 0) & (row < n)
         dark[ok] = code.modules[row[ok], col[ok]]
         out[idx] = np.where(dark[:, None], INK_BLACK, PAPER_WHITE)
+        painted[idx] = False
