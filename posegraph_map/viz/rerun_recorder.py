@@ -30,6 +30,7 @@ one, so several recorders can live in one process (tests do this).
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -116,6 +117,7 @@ class RerunRecorder:
         jpeg_quality: int = 80,
         max_map_points: int = MAX_MAP_POINTS,
         seed: int = 0,
+        serve_bind_ip: str = "127.0.0.1",
     ):
         if not 0 < image_scale <= 1:
             raise ValueError(f"image_scale must be in (0, 1], got {image_scale}")
@@ -127,6 +129,7 @@ class RerunRecorder:
         self._display: CameraIntrinsics | None = None
         self._closed = False
         self.path = path
+        self.serve_bind_ip = serve_bind_ip  # 'serve' mode: "0.0.0.0" to let other machines connect
         self.rec = rr.RecordingStream(application_id)
         self._connect(mode, path, url)
 
@@ -140,15 +143,16 @@ class RerunRecorder:
         if mode == "save":
             self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         elif mode == "spawn":
-            rr.spawn(connect=False)
+            beside_python = Path(sys.executable).with_name("rerun")  # the venv's viewer, even off PATH
+            rr.spawn(connect=False, executable_path=str(beside_python) if beside_python.exists() else None)
             self.rec.set_sinks(rr.GrpcSink(), *sinks, default_blueprint=blueprint)
         elif mode == "connect":
             self.rec.set_sinks(rr.GrpcSink(url), *sinks, default_blueprint=blueprint)
         elif mode == "serve":
-            server = rr.GrpcServerSink()
+            server = rr.GrpcServerSink(bind_ip=self.serve_bind_ip)
             self.rec.set_sinks(server, *sinks, default_blueprint=blueprint)
-            rr.serve_web_viewer(open_browser=False, connect_to=server.uri())
-            log.info("rerun web viewer serving %s", server.uri())
+            rr.serve_web_viewer(open_browser=False, connect_to=server.uri)
+            log.info("rerun gRPC server at %s; web viewer on http://127.0.0.1:9090", server.uri)
         else:
             raise ValueError(f"unknown recorder mode {mode!r}")
         log.info("rerun recording: mode %s, file %s", mode, path)
