@@ -288,6 +288,27 @@ def test_pcd_layout_round_trips_through_the_pcd_reader(tmp_path):
     pose = np.array(clouds[0].with_suffix(".txt").read_text().split(), float)
     assert pose.shape == (6,)
     assert (out / "truth" / "cameras.csv").is_file() and (out / "stations.yaml").is_file()
+    # the other engineer's importer turns it into a session with the same intrinsics and poses
+    from posegraph_map.importers.pcd_folder import import_pcd_folder
+
+    session = import_pcd_folder(out, tmp_path / "imported", station_yaml=out / "stations.yaml")
+    assert len(session.captures) == summary.captures
+    assert abs(session.camera.fx - 612.4) < 0.5 and abs(session.camera.cx - 314.3) < 0.5
+    nominal = load_arm("kinova-j2n6s300")
+    for c in session.captures:
+        assert np.max(np.abs(c.T_base_hand - nominal.forward(summary.q_reported_rad[c.id]))) < 1e-9
+
+
+def test_cli_refuses_non_empty_out_and_unknown_scenario(tmp_path):
+    from posegraph_map.cli import main
+
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "f").write_text("x")
+    assert main(["simulate", "paper", str(busy)]) == 2
+    assert main(["simulate", "no-such-scenario", str(tmp_path / "new")]) == 2
+    assert main(["simulate", "paper", str(tmp_path / "new2"), "--resolution", "800x600"]) == 2
+    assert not (tmp_path / "new").exists() and not (tmp_path / "new2").exists()
 
 
 def test_planned_faults_are_listed_and_present(tmp_path):
