@@ -4,8 +4,9 @@
 
 Logs N captures of 1280x720 colour + depth, two 300k-point maps, landmarks, edges and
 the optimizer trace to a .rrd file, then renders the wall map of the same cloud, and
-prints the seconds each part took (JSON on stdout). Rerun's import is timed apart: a run
-pays it once.
+prints the seconds each part took (JSON on stdout), plus the CPU seconds of the whole (on
+a busy machine the wall time inflates, the CPU time much less). Rerun's import is timed
+apart: a run pays it once.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ def run_benchmark(out_dir: Path, n_captures: int = 25, n_points: int = 300_000) 
     rng = np.random.default_rng(1)
     quad = np.array([[600.0, 300.0], [680.0, 300.0], [680.0, 380.0], [600.0, 380.0]])
 
+    cpu0 = time.process_time()
     t = time.perf_counter()
     recorder = make_recorder("save", out_dir / "recording.rrd")
     recorder.log_setup("benchmark", D435, {0: np.eye(4)})
@@ -80,11 +82,12 @@ def run_benchmark(out_dir: Path, n_captures: int = 25, n_points: int = 300_000) 
     codes = [WallCode(f"QR-{i:02d}", p, 0.05) for i, p in enumerate(codes_p)]
     info = render_wall_map(data["points"], data["colors"], codes, out_dir / "wall_map.png")
     wall_map_s = time.perf_counter() - t
+    cpu_s = time.process_time() - cpu0  # CPU seconds: close to the wall time of an idle machine
     return {
         "captures": n_captures, "points": n_points, "rerun_import_s": round(import_s, 3),
         "recording_captures_s": round(captures_s, 3), "recording_results_s": round(results_s, 3),
         "wall_map_s": round(wall_map_s, 3),
-        "total_s": round(captures_s + results_s + wall_map_s, 3),
+        "total_s": round(captures_s + results_s + wall_map_s, 3), "total_cpu_s": round(cpu_s, 3),
         "recording_mb": round((out_dir / "recording.rrd").stat().st_size / 1e6, 2),
         "wall_map_px": [info.width_px, info.height_px], "mm_per_px": info.mm_per_px,
     }

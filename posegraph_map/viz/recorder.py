@@ -85,30 +85,30 @@ class Recorder(Protocol):
 class NullRecorder:
     """A recorder that records nothing (every call is accepted and ignored)."""
 
-    def log_setup(self, session_name, intrinsics, stations) -> None:  # noqa: D102
+    def log_setup(self, session_name, intrinsics, stations) -> None:
         pass
 
     def log_capture(
         self, capture_id, T_world_camera, T_world_hand, color_rgb, depth_u16, depth_scale, qr_quads
-    ) -> None:  # noqa: D102
+    ) -> None:
         pass
 
-    def log_landmarks(self, texts, p_world, cov_world, truth_p_world=None) -> None:  # noqa: D102
+    def log_landmarks(self, texts, p_world, cov_world, truth_p_world=None) -> None:
         pass
 
-    def log_map(self, name, points_world, colors_rgb) -> None:  # noqa: D102
+    def log_map(self, name, points_world, colors_rgb) -> None:
         pass
 
-    def log_edges(self, kind, segments, residual_whitened, outlier_mask) -> None:  # noqa: D102
+    def log_edges(self, kind, segments, residual_whitened, outlier_mask) -> None:
         pass
 
-    def log_optimizer(self, cost_per_iteration, residuals_by_type=None) -> None:  # noqa: D102
+    def log_optimizer(self, cost_per_iteration, residuals_by_type=None) -> None:
         pass
 
-    def log_summary(self, markdown) -> None:  # noqa: D102
+    def log_summary(self, markdown) -> None:
         pass
 
-    def close(self) -> None:  # noqa: D102
+    def close(self) -> None:
         pass
 
 

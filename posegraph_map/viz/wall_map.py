@@ -384,6 +384,8 @@ def _splat(image: np.ndarray, info: WallMapInfo, uvw: np.ndarray, colors: np.nda
     px = np.rint(info.uv_to_pixel(uvw[:, :2])).astype(np.int64) - [x0, y0]
     inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
     px, colors, depth = px[inside], colors[inside], np.abs(uvw[inside, 2])
+    if len(px) == 0:
+        return 0
     # One sort on (pixel, quantised |w|): the first entry of each pixel is nearest to the curve.
     depth_q = np.minimum(depth / max(float(depth.max()), 1e-9) * 65535.0, 65535.0).astype(np.int64)
     order = np.argsort((px[:, 1] * w + px[:, 0]) * 65536 + depth_q)
