@@ -165,3 +165,22 @@ def test_large_map_is_downsampled(tmp_path):
             batch = chunk.to_record_batch()
             n = len(np.array(batch.column(batch.schema.names.index("Points3D:positions")).to_pylist()[0]).reshape(-1, 3))
     assert n == 1000
+
+
+def test_landmarks_without_truth_match_are_left_out_of_the_truth(tmp_path):
+    path = tmp_path / "r.rrd"
+    recorder = make_recorder("save", path)
+    p = np.array([[0.0, 1.0, 1.0], [0.5, 1.0, 1.2], [1.0, 1.0, 0.8]])
+    truth = p + 0.002
+    truth[1] = np.nan  # a code the simulator does not know
+    recorder.log_landmarks(["A", "B", "C"], p, np.tile(np.eye(3) * 1e-6, (3, 1, 1)), truth)
+    recorder.close()
+    store, _, _ = _read_back(path)
+    counts = {}
+    for chunk in store.stream():
+        batch = chunk.to_record_batch()
+        for entity, column in (("/world/landmarks/truth", "Points3D:positions"),
+                               ("/world/landmarks/estimate", "Points3D:positions")):
+            if chunk.entity_path == entity and column in batch.schema.names:
+                counts[entity] = len(np.array(batch.column(batch.schema.names.index(column)).to_pylist()[0]).reshape(-1, 3))
+    assert counts == {"/world/landmarks/truth": 2, "/world/landmarks/estimate": 3}
