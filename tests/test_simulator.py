@@ -323,3 +323,14 @@ def test_planned_faults_are_listed_and_present(tmp_path):
     assert 0.04 < dt < 0.06 and 4.0 < math.degrees(dr) < 6.0
     ids = {f["empty_depth"][0], f["corrupted_pose"][0]["id"], f["motion_blur"][0]["id"]}
     assert len(ids) == 3
+
+
+def test_degenerate_scenario_keeps_one_hand_orientation():
+    config = load_scenario("degenerate").with_overrides(**{"captures.far_per_station": 4})
+    plan = plan_scan(config, seed=0)
+    R0 = plan.captures[0].T_base_hand_true[:3, :3]
+    assert len(plan.captures) >= 8
+    for c in plan.captures:
+        assert np.max(np.abs(c.T_base_hand_true[:3, :3] - R0)) < 1e-8
+    spread = np.ptp(np.array([c.T_base_hand_true[:3, 3] for c in plan.captures]), axis=0)
+    assert np.all(spread[[0, 2]] > 0.2), "the hand must still translate"

@@ -121,8 +121,8 @@ class Renderer:
             out.append((code, (max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)), float(module_px)))
         return out
 
-    def render_linear(self, T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H x W x 3 linear radiance, H x W depth Z in metres, inf = no surface).
+    def render_linear(self, T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(H x W x 3 linear radiance, H x W depth Z in metres (inf = no surface), H x W cos of the incidence angle).
 
         One ray per pixel everywhere. Where a code is in view, the texture is averaged over
         S x S subpixel samples (S = imaging.supersample for modules under 6 px, 2 for
@@ -168,14 +168,16 @@ class Renderer:
                             sub = base + np.array([ox / cam.fx, oy / cam.fy, 0.0], np.float32)
                             acc += self._radiance(T_world_camera, sub, codes)[0]
                     rad[edge] = acc / (S * S)
-        return rad.reshape(H, W, 3), z.reshape(H, W).astype(np.float64)
+        cos_incidence = ((light - 0.72) / 0.28).reshape(H, W)
+        return rad.reshape(H, W, 3), z.reshape(H, W).astype(np.float64), cos_incidence
 
     # -- image formation ------------------------------------------------------------------
     def colour_image(self, radiance: np.ndarray, rng: np.random.Generator, job: RenderJob) -> np.ndarray:
         import cv2
 
         im = self.imaging
-        img = radiance.astype(np.float32) * self.vignette[..., None] * np.float32(rng.uniform(*im.gain))
+        white_balance = rng.normal(1.0, 0.02, 3).astype(np.float32)  # per-capture auto white balance wobble
+        img = radiance.astype(np.float32) * self.vignette[..., None] * (np.float32(rng.uniform(*im.gain)) * white_balance)
         sigma = float(rng.uniform(*im.blur_sigma_px))
         img = cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
         if "motion_blur" in job.faults:
@@ -185,7 +187,7 @@ class Renderer:
         dn = dn + noise_sd * rng.standard_normal(dn.shape, dtype=np.float32)
         return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
-    def depth_image(self, z_m: np.ndarray, rng: np.random.Generator, job: RenderJob) -> np.ndarray:
+    def depth_image(self, z_m: np.ndarray, rng: np.random.Generator, job: RenderJob, cos_incidence: np.ndarray | None = None) -> np.ndarray:
         import cv2
 
         im = self.imaging
@@ -205,6 +207,8 @@ class Renderer:
         noisy = z + sigma * (math.sqrt(cf) * field + math.sqrt(1 - cf) * white)
         units = np.rint(noisy / cam.depth_scale)
         invalid = ~valid | (z < z_min) | (z > im.max_depth_m)
+        if cos_incidence is not None:  # stereo matching fails at grazing incidence (beyond ~80 deg)
+            invalid |= cos_incidence < 0.17
         # Left-edge band the right imager does not see: baseline * f / Z depth pixels, in colour pixels.
         band_px = np.where(z > 0, im.baseline_m * f_depth / np.maximum(z, 1e-3) * (W / w_depth), 0.0)
         invalid |= np.arange(W)[None, :] < band_px
@@ -221,9 +225,9 @@ class Renderer:
     def render(self, job: RenderJob) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(RGB uint8 H x W x 3, depth uint16 H x W, depth Z float H x W before noise)."""
         rng = np.random.default_rng([job.seed, 424242, job.capture_id])
-        radiance, z = self.render_linear(job.T_world_camera)
+        radiance, z, cos_incidence = self.render_linear(job.T_world_camera)
         rgb = self.colour_image(radiance, rng, job)
-        depth = self.depth_image(z, rng, job)
+        depth = self.depth_image(z, rng, job, cos_incidence)
         return rgb, depth, z
 
 
