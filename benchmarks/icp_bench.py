@@ -133,7 +133,7 @@ def bench_3dmatch(cfg_root: CloudConfig) -> None:
         prepare=PrepareConfig(voxel_size_m=0.025),
         registration=RegistrationConfig(max_correspondence_start_m=0.1, max_correspondence_end_m=0.04, huber_m=0.01,
                                         max_inlier_rmse_m=0.03, max_correction_translation_m=0.2),
-        information=InformationConfig(),
+        information=InformationConfig(normal_noise_floor_factor=0.0),  # see tests/test_clouds_registration.py
     )
     from posegraph_map.clouds.registration import orthonormalized
 

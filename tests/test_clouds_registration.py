@@ -109,7 +109,9 @@ FRAGMENT_CFG = CloudConfig(
         max_correspondence_start_m=0.1, max_correspondence_end_m=0.04, huber_m=0.01, max_inlier_rmse_m=0.03,
         max_correction_translation_m=0.2,
     ),
-    information=InformationConfig(),
+    # fused fragments at 2.5 cm: matched normals differ by geometry at corners and edges
+    # (median 8.5 deg), so the normal-noise floor (made for D435 walls) is switched off
+    information=InformationConfig(normal_noise_floor_factor=0.0),
 )
 
 

@@ -119,6 +119,11 @@ class InformationConfig(_Section):
         3e-3, gt=0, lt=1, description="Eigen-directions of the scaled information below this fraction of the largest "
         "eigenvalue are treated as unconstrained (zero information)."
     )
+    normal_noise_floor_factor: float = Field(
+        10.0, ge=0, description="A direction must also exceed this many times the eigenvalue fraction that normal "
+        "noise alone fakes (mean squared angle between matched normals / 4); 0 = off. Noisy normals make "
+        "a flat wall look weakly curved, and such weak directions are biased."
+    )
     characteristic_length_m: float | None = Field(
         None, gt=0, description="Length (metres) that makes rotation comparable to translation before the "
         "eigen-decomposition; None = the RMS radius of the matched source points."

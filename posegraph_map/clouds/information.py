@@ -95,6 +95,27 @@ def truncated_step(H: np.ndarray, g: np.ndarray, length_m: float, rank_threshold
     return D @ step_scaled, int(keep.sum())
 
 
+def normal_noise_floor(n_i: np.ndarray, n_j_in_i: np.ndarray) -> float:
+    """Eigenvalue fraction that normal noise alone puts in an unconstrained direction.
+
+    With per-axis normal tilt noise s (radians) in each cloud, a matched pair's normals
+    differ by theta with E[theta^2] = 4 s^2, and an unconstrained in-plane direction picks
+    up about s^2 of the largest eigenvalue (scaled coordinates). s comes from the median
+    theta^2, robust to matches whose normals differ by real geometry.
+    """
+    if len(n_i) == 0:
+        return 0.0
+    cos = np.abs(np.einsum("ni,ni->n", np.asarray(n_i, float), np.asarray(n_j_in_i, float)))
+    # median, not mean: matches across edges and corners differ by geometry, not noise;
+    # theta^2 of two noisy normals ~ 4 s^2 * chi2(2)/2, whose median is 4 s^2 * ln 2
+    theta2_median = 2.0 * float(np.median(1.0 - np.clip(cos, 0.0, 1.0)))
+    return theta2_median / (4.0 * np.log(2.0))
+
+
+def effective_threshold(config: InformationConfig, floor_fraction: float) -> float:
+    return max(config.rank_threshold, config.normal_noise_floor_factor * floor_fraction)
+
+
 def effective_sample_factor(n_points: int, area_m2: float, correlation_length_m: float, voxel_size_m: float) -> float:
     """How many matched points share one independent depth-noise sample (>= 1).
 
@@ -145,11 +166,14 @@ def edge_information(
     config: InformationConfig | None = None,
     voxel_size_m: float = 0.01,
     weights: np.ndarray | None = None,
+    n_j: np.ndarray | None = None,
 ) -> EdgeInformation:
     """Information of T_i_j from the inlier correspondences at the ICP solution.
 
     sigma^2 is the measured (robust, MAD-based) residual variance, floored; H is divided
     by the effective-sample factor of spatially correlated depth noise, then truncated.
+    ``n_j`` (source normals in camera j) lets the truncation threshold rise above the
+    normal-noise floor (see ``normal_noise_floor``).
     """
     cfg = config or InformationConfig()
     J = point_to_plane_jacobians(T_i_j, p_j, n_i)
@@ -163,5 +187,8 @@ def edge_information(
     H = (J * w[:, None]).T @ J / sigma**2 / factor
     p = np.asarray(p_j, float)
     length = cfg.characteristic_length_m or float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) or 1.0
-    trunc = truncate_information(H, length, cfg.rank_threshold)
+    threshold = cfg.rank_threshold
+    if n_j is not None:
+        threshold = effective_threshold(cfg, normal_noise_floor(n_i, np.asarray(n_j, float) @ T_i_j[:3, :3].T))
+    trunc = truncate_information(H, length, threshold)
     return EdgeInformation(trunc.information, trunc.rank, sigma, factor, trunc)

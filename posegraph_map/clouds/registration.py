@@ -23,6 +23,8 @@ from scipy.spatial import cKDTree
 from posegraph_map.clouds.config import CloudConfig
 from posegraph_map.clouds.information import (
     edge_information,
+    effective_threshold,
+    normal_noise_floor,
     point_to_plane_jacobians,
     point_to_plane_residuals,
     truncated_step,
@@ -41,6 +43,7 @@ class Correspondences:
     src_idx: np.ndarray  # indices into the source (j) cloud
     tgt_idx: np.ndarray  # indices into the target (i) cloud
     weights: np.ndarray
+    normal_floor: float = 0.0  # eigenvalue fraction faked by normal noise (information.normal_noise_floor)
 
 
 @dataclass
@@ -86,7 +89,7 @@ def _match(
     r = np.einsum("ni,ni->n", n_t, p[src_idx] - target.points[tgt_idx])
     a = np.abs(r)
     w = np.where(a <= huber_m, 1.0, huber_m / np.maximum(a, 1e-12))
-    return Correspondences(src_idx, tgt_idx, w)
+    return Correspondences(src_idx, tgt_idx, w, normal_noise_floor(n_t, n_s[agree]))
 
 
 def icp_gauss_newton(
@@ -124,7 +127,8 @@ def icp_gauss_newton(
         J = point_to_plane_jacobians(T, p_j, n_i)
         r = point_to_plane_residuals(T, p_j, q_i, n_i)
         Jw = J * c.weights[:, None]
-        step, _ = truncated_step(Jw.T @ J, Jw.T @ r, length, inf.rank_threshold)
+        threshold = effective_threshold(inf, c.normal_floor)
+        step, _ = truncated_step(Jw.T @ J, Jw.T @ r, length, threshold)
         T = T @ se3_exp(step)
         if (
             frac >= 1.0
@@ -225,7 +229,8 @@ def register_pair(
         reason = f"turned {np.degrees(np.linalg.norm(correction[:3])):.1f} deg from the arm prior"
     if reason is not None:
         return PairResult(i, j, None, reason, time.perf_counter() - start)
-    info = edge_information(res.T_i_j, p_j, q_i, n_i, cfg.information, cfg.prepare.voxel_size_m, c.weights)
+    n_j = cloud_j.normals[c.src_idx].astype(np.float64)
+    info = edge_information(res.T_i_j, p_j, q_i, n_i, cfg.information, cfg.prepare.voxel_size_m, c.weights, n_j)
     seconds = time.perf_counter() - start
     edge = IcpEdge(
         i=i, j=j, T_i_j=res.T_i_j, information=info.information, rank=info.rank,
