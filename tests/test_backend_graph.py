@@ -98,7 +98,11 @@ def test_glitched_arm_pose_and_wrong_qr_are_flagged():
     t_err, r_err = pose_error(result.T_hand_camera, scene.truth_T_hand_camera)
     assert t_err < 0.003 and np.degrees(r_err) < 0.2
     assert np.max(_landmark_errors_m(scene, result.landmarks)) < 0.008
-    assert pose_error(result.T_world_camera[glitch], scene.truth_T_world_camera[glitch])[0] < 0.015
+    assert pose_error(result.T_world_camera[glitch], scene.truth_T_world_camera[glitch])[0] < 0.006
+    # Both were down-weighted (noise x outlier_inflation) and the graph re-solved.
+    assert all(o["down_weighted"] for o in result.outliers)
+    assert [s["stage"] for s in result.solve_stages] == ["solve", "refit 1"]
+    assert result.solve_stages[1]["down_weighted"] == 2
     assert any("capture(s) [7]" in w for w in result.warnings)
 
 

@@ -113,6 +113,13 @@ class BackendConfig(_Section):
         0.999, gt=0, lt=1, description="A factor whose squared whitened error exceeds the chi-square quantile of this "
         "probability (its own degrees of freedom) is reported as an outlier."
     )
+    outlier_refit_rounds: int = Field(
+        2, ge=0, description="Rounds (count) of: find robust factors beyond the outlier gate, widen their noise by "
+        "outlier_inflation, re-solve. 0 = rely on the robust kernel alone."
+    )
+    outlier_inflation: float = Field(
+        10.0, gt=1, description="Sigma multiplier (unitless) of a factor found to be an outlier, for the re-fit."
+    )
     compute_marginals: bool = Field(True, description="Compute marginal covariances of hand-eye and landmarks.")
     # --- hand-eye observability
     observability_ratio: float = Field(

@@ -25,6 +25,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import gtsam
 import numpy as np
@@ -104,6 +105,7 @@ class GraphResult:
     warnings: list[str]
     timings: dict[str, float] = field(default_factory=dict)
     cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per station (zeros when fixed)
+    solve_stages: list[dict] = field(default_factory=list)  # solve, outlier re-fits, hand-eye lock: iterations, costs
 
 
 @dataclass
@@ -116,6 +118,13 @@ class _Record:
     dof: int
     ids: dict
     residual: Callable[[gtsam.Values], np.ndarray] | None = None  # unwhitened error; default the factor's
+    robust_k: float | None = None  # kernel threshold when the factor is robust (it may be down-weighted)
+    index: int = -1  # position in the graph
+    rebuild: Callable[[gtsam.noiseModel.Base], gtsam.NonlinearFactor] | None = None  # same factor, new noise
+
+    def with_noise(self, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
+        # CustomFactor cannot be cloned from Python: arm priors are rebuilt instead.
+        return self.rebuild(noise) if self.rebuild is not None else self.factor.cloneWithNewNoiseModel(noise)
 
     def unwhitened(self, values: gtsam.Values) -> np.ndarray:
         return self.factor.unwhitenedError(values) if self.residual is None else self.residual(values)
@@ -185,8 +194,9 @@ def _build(
 
     def add(record: _Record) -> int:
         graph.add(record.factor)
+        record.index = graph.size() - 1
         records.append(record)
-        return graph.size() - 1
+        return record.index
 
     # hand-eye
     values.insert(H, gtsam.Pose3(T_hand_camera_nominal))
@@ -213,10 +223,13 @@ def _build(
         base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cap.cov_hand, dtype=float))
         noise = robust(base, config.robust_kernel, config.arm_robust_k)
         if st.fixed:
-            factor = arm_prior_factor(noise, C(cap.id), H, cap.T_base_hand, T_world_base_fixed=st.T_world_base)
+            make = partial(arm_prior_factor, camera_key=C(cap.id), hand_eye_key=H, T_base_hand=cap.T_base_hand,
+                           T_world_base_fixed=st.T_world_base)
         else:
-            factor = arm_prior_factor(noise, C(cap.id), H, cap.T_base_hand, station_key=S(st.id))
-        add(_Record("arm", factor, base, 6, {"capture": cap.id, "station": st.id}))
+            make = partial(arm_prior_factor, camera_key=C(cap.id), hand_eye_key=H, T_base_hand=cap.T_base_hand,
+                           station_key=S(st.id))
+        add(_Record("arm", make(noise), base, 6, {"capture": cap.id, "station": st.id}, robust_k=config.arm_robust_k,
+                    rebuild=make))
 
     # landmarks
     floor = config.qr_min_sigma_m**2 * np.eye(3)
@@ -235,7 +248,7 @@ def _build(
                     C(obs.capture_id), L(j), gtsam.Unit3(np.asarray(obs.ray_camera, float)),
                     robust(base, config.robust_kernel, config.qr_robust_k),
                 )
-                add(_Record("qr_bearing", factor, base, 2, ids))
+                add(_Record("qr_bearing", factor, base, 2, ids, robust_k=config.qr_robust_k))
             else:
                 # p_camera = W^-1 L with exact Jacobians (factors.qr_point_factors); GTSAM's
                 # BearingRangeFactor3D has an approximate bearing Jacobian away from zero error,
@@ -248,7 +261,8 @@ def _build(
                     Q(index), C(obs.capture_id), L(j), p_measured, cov, config.qr_tie_sigma_m, config.robust_kernel, config.qr_robust_k
                 )
                 graph.add(tie)
-                add(_Record("qr_point", factor, base, 3, ids, _point_residual(C(obs.capture_id), L(j), p_measured)))
+                residual = _point_residual(C(obs.capture_id), L(j), p_measured)
+                add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k))
 
     # ICP edges
     known = {cap.id for cap in captures}
@@ -262,7 +276,7 @@ def _build(
         factor = gtsam.BetweenFactorPose3(
             C(edge.i), C(edge.j), gtsam.Pose3(np.asarray(edge.T_i_j, float)), robust(base, config.robust_kernel, config.icp_robust_k)
         )
-        add(_Record("icp", factor, base, int(edge.rank), {"edge": k, "i": edge.i, "j": edge.j}))
+        add(_Record("icp", factor, base, int(edge.rank), {"edge": k, "i": edge.i, "j": edge.j}, robust_k=config.icp_robust_k))
     return graph, values, records, he_index
 
 
@@ -398,16 +412,47 @@ def _lock_prior(T_hand_camera_nominal, cov_prior, directions, config) -> gtsam.P
 # --------------------------------------------------------------------------- residuals
 
 
-def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConfig):
+def _gates(records: list[_Record], config: BackendConfig) -> dict[int, float]:
+    """Squared whitened error beyond which a factor of each dof is an outlier (chi-square quantile)."""
+    return {dof: float(chi2.ppf(config.outlier_probability, dof)) for dof in {rec.dof for rec in records}}
+
+
+def _whitened_sq(rec: _Record, values: gtsam.Values) -> float:
+    w = rec.noise.whiten(rec.unwhitened(values))
+    return float(w @ w)
+
+
+def _down_weight(graph, records, values, config, down_weighted: set[int]) -> list[_Record]:
+    """Replace the noise of robust factors beyond the outlier gate by one ``outlier_inflation`` times wider.
+
+    A Huber kernel bounds an outlier's pull but does not remove it (a 5 cm / 5 deg arm glitch
+    still moved the hand-eye by 4 mm on the simulated 'faults' session); the re-fit after this
+    makes it harmless while keeping the variable determined.
+    """
+    gates = _gates(records, config)
+    new = [
+        rec for rec in records
+        if rec.robust_k is not None and rec.index not in down_weighted and _whitened_sq(rec, values) > gates[rec.dof]
+    ]
+    for rec in new:
+        wide = gtsam.noiseModel.Gaussian.SqrtInformation(rec.noise.R() / config.outlier_inflation)
+        graph.replace(rec.index, rec.with_noise(robust(wide, config.robust_kernel, rec.robust_k)))
+        down_weighted.add(rec.index)
+    return new
+
+
+def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConfig, down_weighted: set[int]):
     by_type: dict[str, list[tuple[float, int]]] = defaultdict(list)
     outliers = []
-    gates = {dof: chi2.ppf(config.outlier_probability, dof) for dof in {rec.dof for rec in records}}
+    gates = _gates(records, config)
     for rec in records:
-        w = rec.noise.whiten(rec.unwhitened(values))
-        sq = float(w @ w)
+        sq = _whitened_sq(rec, values)
         by_type[rec.type].append((sq, rec.dof))
         if sq > gates[rec.dof]:
-            outliers.append({"type": rec.type, **rec.ids, "whitened_error": float(np.sqrt(sq)), "dof": rec.dof})
+            outliers.append({
+                "type": rec.type, **rec.ids, "whitened_error": float(np.sqrt(sq)), "dof": rec.dof,
+                "down_weighted": rec.index in down_weighted,
+            })
     stats = {}
     for kind, rows in by_type.items():
         sq = np.array([r[0] for r in rows])
@@ -459,7 +504,21 @@ def refine_graph(
 
     t0 = time.perf_counter()
     values, costs = _solve(graph, initial, config, progress, "solve")
+    stages = [{"stage": "solve", "iterations": len(costs) - 1, "cost_start": costs[0], "cost_end": costs[-1]}]
     timings["solve"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    down_weighted: set[int] = set()
+    for round_ in range(config.outlier_refit_rounds):
+        new = _down_weight(graph, records, values, config, down_weighted)
+        if not new:
+            break
+        log.info("re-fit %d: %d outlier factor(s) down-weighted", round_ + 1, len(new))
+        values, refit_costs = _solve(graph, values, config, progress, "solve (outliers down-weighted)")
+        costs += refit_costs[1:]
+        stages.append({"stage": f"refit {round_ + 1}", "down_weighted": len(new), "iterations": len(refit_costs) - 1,
+                       "cost_start": refit_costs[0], "cost_end": refit_costs[-1]})
+    timings["refit"] = time.perf_counter() - t0
 
     cov_prior = np.diag([config.hand_eye_sigma_rotation_rad**2] * 3 + [config.hand_eye_sigma_translation_m**2] * 3)
     marginals = None
@@ -487,12 +546,14 @@ def refine_graph(
                 locked.replace(he_index, _lock_prior(T_hand_camera_nominal, cov_prior, unobservable, config))
                 values, costs_locked = _solve(locked, values, config, progress, "solve (hand-eye locked)")
                 costs += costs_locked[1:]
+                stages.append({"stage": "hand-eye locked", "iterations": len(costs_locked) - 1,
+                               "cost_start": costs_locked[0], "cost_end": costs_locked[-1]})
                 observability["locked_to_nominal"] = True
                 timings["solve_locked"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
-    residuals, outliers = _residuals(records, values, config)
+    residuals, outliers = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
         warnings.append(f"arm pose of capture(s) {flagged} disagrees with the other data beyond its covariance")
@@ -514,6 +575,7 @@ def refine_graph(
         flagged_captures=flagged,
         hand_eye_observability=observability,
         cost_per_iteration=costs,
+        solve_stages=stages,
         warnings=warnings,
         timings=timings,
         cov_world_base={
