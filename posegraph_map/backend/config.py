@@ -117,6 +117,10 @@ class BackendConfig(_Section):
         2, ge=0, description="Rounds (count) of: find robust factors beyond the outlier gate, widen their noise by "
         "outlier_inflation, re-solve. 0 = rely on the robust kernel alone."
     )
+    refit_min_whitened_error: float = Field(
+        6.0, gt=0, description="Only outliers whose whitened error norm also exceeds this (sigmas) are down-weighted: "
+        "chance exceedances of the gate (a few per thousand factors) do not trigger a re-solve."
+    )
     outlier_inflation: float = Field(
         10.0, gt=1, description="Sigma multiplier (unitless) of a factor found to be an outlier, for the re-fit."
     )

@@ -103,7 +103,7 @@ class GraphResult:
     hand_eye_observability: dict
     cost_per_iteration: list[float]
     warnings: list[str]
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)  # wall seconds per stage; "<stage>_cpu": CPU seconds
     cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per station (zeros when fixed)
     solve_stages: list[dict] = field(default_factory=list)  # solve, outlier re-fits, hand-eye lock: iterations, costs
 
@@ -432,7 +432,8 @@ def _down_weight(graph, records, values, config, down_weighted: set[int]) -> lis
     gates = _gates(records, config)
     new = [
         rec for rec in records
-        if rec.robust_k is not None and rec.index not in down_weighted and _whitened_sq(rec, values) > gates[rec.dof]
+        if rec.robust_k is not None and rec.index not in down_weighted
+        and (sq := _whitened_sq(rec, values)) > gates[rec.dof] and sq > config.refit_min_whitened_error**2
     ]
     for rec in new:
         wide = gtsam.noiseModel.Gaussian.SqrtInformation(rec.noise.R() / config.outlier_inflation)
@@ -485,7 +486,7 @@ def refine_graph(
     config = config or BackendConfig()
     timings: dict[str, float] = {}
     warnings: list[str] = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     by_station = _check_inputs(captures, stations)
     T_hand_camera_nominal = np.asarray(T_hand_camera_nominal, dtype=float)
     T_wc_nominal = {
@@ -494,20 +495,23 @@ def refine_graph(
     groups, assoc_warnings = associate(qr, T_wc_nominal, config)
     warnings += assoc_warnings
     timings["association"] = time.perf_counter() - t0
+    timings["association_cpu"] = time.process_time() - c0
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     graph, initial, records, he_index = _build(
         captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings
     )
     timings["build"] = time.perf_counter() - t0
+    timings["build_cpu"] = time.process_time() - c0
     log.info("graph: %d factors, %d variables", graph.size(), initial.size())
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     values, costs = _solve(graph, initial, config, progress, "solve")
     stages = [{"stage": "solve", "iterations": len(costs) - 1, "cost_start": costs[0], "cost_end": costs[-1]}]
     timings["solve"] = time.perf_counter() - t0
+    timings["solve_cpu"] = time.process_time() - c0
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     down_weighted: set[int] = set()
     for round_ in range(config.outlier_refit_rounds):
         new = _down_weight(graph, records, values, config, down_weighted)
@@ -519,16 +523,18 @@ def refine_graph(
         stages.append({"stage": f"refit {round_ + 1}", "down_weighted": len(new), "iterations": len(refit_costs) - 1,
                        "cost_start": refit_costs[0], "cost_end": refit_costs[-1]})
     timings["refit"] = time.perf_counter() - t0
+    timings["refit_cpu"] = time.process_time() - c0
 
     cov_prior = np.diag([config.hand_eye_sigma_rotation_rad**2] * 3 + [config.hand_eye_sigma_translation_m**2] * 3)
     marginals = None
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if config.compute_marginals:
         try:
             marginals = gtsam.Marginals(graph, values)
         except RuntimeError as err:  # indeterminant system: report, do not crash
             warnings.append(f"marginal covariances unavailable: {err}")
     timings["marginals"] = time.perf_counter() - t0
+    timings["marginals_cpu"] = time.process_time() - c0
 
     cov_hand_eye = np.full((6, 6), np.nan)
     observability: dict = {"unobservable": [], "locked_to_nominal": False}
@@ -541,7 +547,7 @@ def refine_graph(
                 + (" (kept at the nominal)" if config.lock_unobservable else " (estimate there is prior + noise)")
             )
             if config.lock_unobservable:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 locked = gtsam.NonlinearFactorGraph(graph)
                 locked.replace(he_index, _lock_prior(T_hand_camera_nominal, cov_prior, unobservable, config))
                 values, costs_locked = _solve(locked, values, config, progress, "solve (hand-eye locked)")
@@ -550,8 +556,9 @@ def refine_graph(
                                "cost_start": costs_locked[0], "cost_end": costs_locked[-1]})
                 observability["locked_to_nominal"] = True
                 timings["solve_locked"] = time.perf_counter() - t0
+                timings["solve_locked_cpu"] = time.process_time() - c0
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
     residuals, outliers = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
@@ -561,6 +568,7 @@ def refine_graph(
     if n_qr:
         warnings.append(f"{n_qr} QR observation(s) are outliers")
     timings["report"] = time.perf_counter() - t0
+    timings["report_cpu"] = time.process_time() - c0
 
     return GraphResult(
         T_world_camera={cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures},
