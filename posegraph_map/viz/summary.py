@@ -81,7 +81,7 @@ def summary_markdown(report: dict) -> str:
     timings = report.get("timings_s") or {}
     if timings:
         lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---|"]
-        lines += [f"| {stage} | {_fmt(seconds, 2)} |" for stage, seconds in timings.items()]
+        lines += [f"| {_stage_name(stage)} | {_fmt(seconds, 2)} |" for stage, seconds in timings.items()]
         lines.append(f"| **total** | {_fmt(sum(float(s) for s in timings.values()), 2)} |")
     truth = report.get("truth") or {}
     if truth:
@@ -150,7 +150,7 @@ def _timing_table(timings: dict[str, float]) -> Table:
     total = sum(float(s) for s in timings.values())
     for stage, seconds in timings.items():
         share = 100.0 * float(seconds) / total if total > 0 else 0.0
-        table.add_row(stage, _fmt(seconds, 2), f"{share:.0f}%")
+        table.add_row(_stage_name(stage), _fmt(seconds, 2), f"{share:.0f}%")
     table.add_row("[bold]total[/bold]", f"[bold]{_fmt(total, 2)}[/bold]", "")
     return table
 
@@ -182,7 +182,12 @@ def _truth_rows(truth: dict[str, Any]) -> Iterable[tuple[str, str, str, str]]:
                 label = label[: -len(suffix)]
                 break
         label = f"{label.replace('_', ' ')} ({unit})" if unit else label.replace("_", " ")
-        yield label, _stats(ours), _stats(seed), _ratio(seed, ours)
+        ratio = _ratio(seed, ours) if "error" in name else "-"  # a ratio of counts would read backwards
+        yield label, _stats(ours), _stats(seed), ratio
+
+
+def _stage_name(key: str) -> str:
+    return (key[: -len("_s")] if key.endswith("_s") else key).replace("_", " ")
 
 
 def _headline(value: Any) -> float | None:
