@@ -598,14 +598,21 @@ def run(
         result.timings["write_s"] = time.perf_counter() - t
         t = time.perf_counter()
         _record_results(result, recorder, truth, cfg)
-        recorder.close()
-        result.timings["recording_s"] = time.perf_counter() - t + result.timings.get("recording_s", 0.0)
+        recording_s = time.perf_counter() - t
         if cfg.output.wall_map:
             t = time.perf_counter()
             _write_wall_map(result, tmp / "wall_map.png")
             result.timings["wall_map_s"] = time.perf_counter() - t
+        result.timings["recording_s"] = recording_s
         result.timings["total_s"] = time.perf_counter() - t_all
         result.report = build_report(result, truth)
+        t = time.perf_counter()
+        from posegraph_map.viz.summary import summary_markdown
+
+        recorder.log_summary(summary_markdown(result.report))
+        recorder.close()
+        result.timings["recording_s"] += time.perf_counter() - t
+        result.report["timings_s"]["recording_s"] = result.timings["recording_s"]
         (tmp / "report.json").write_text(json.dumps(result.report, indent=2, default=_json_default))
         commit_out_dir(tmp, out)
     except BaseException:
@@ -663,7 +670,8 @@ def _write_wall_map(result: RunResult, path: Path) -> None:
     from posegraph_map.viz.wall_map import WallCode, render_wall_map
 
     codes = [WallCode(l.text, l.p_world, l.size_m or 0.02) for l in result.graph.landmarks]
-    render_wall_map(result.map_points, result.map_colors, codes, path)
+    viewpoint = np.mean([T[:3, 3] for T in result.graph.T_world_camera.values()], axis=0)
+    render_wall_map(result.map_points, result.map_colors, codes, path, viewpoint_world=viewpoint)
 
 
 def calibrate(session_dir: str | Path, out_file: str | Path, config: PipelineConfig | None = None, progress: Progress | None = None) -> RunResult:
