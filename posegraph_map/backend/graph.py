@@ -8,14 +8,19 @@ its boundary. The steps, as in GTSAM's examples:
    are constants: the gauge), ``h(0)`` = T_hand_camera, ``l(j)`` = landmark j's centre (Point3,
    world). Cameras are parameterised directly so that the QR and ICP factors are GTSAM's
    built-in C++ factors; only the arm priors are CustomFactors (FACTS.md: that is the fast mix).
-2. Factors: arm prior per capture (robust), station priors, hand-eye prior, QR centre
-   (BearingRangeFactor3D with the point covariance mapped to bearing/range, robust),
-   bearing-only QR (BearingFactor3D, robust), ICP edges (BetweenFactorPose3 whose noise model
-   carries information only in the constrained directions, robust).
-3. Levenberg-Marquardt from the nominal poses, one ``iterate()`` at a time (cost recorded).
-4. Marginals of the hand-eye and the landmarks; hand-eye observability check (directions the
-   data do not improve over the prior are named, and kept at the nominal by a re-solve with
-   a tight prior there); residual statistics and outliers per factor type.
+2. Factors: arm prior per capture (CustomFactor, robust), station priors, hand-eye prior, QR
+   centre in the camera frame (an auxiliary point ``q(k)`` per observation: a tight
+   ReferenceFrameFactorPoint3Pose3 ties it to W^-1 L, a robust PriorFactorPoint3 with the 3x3
+   covariance measures it; exact Jacobians, all C++), bearing-only QR (BearingFactor3D,
+   robust), ICP edges (BetweenFactorPose3 whose noise model carries information only in the
+   constrained directions, robust). Landmarks seen only without depth get a weak prior.
+3. Levenberg-Marquardt from the nominal poses, stepped from Python (cost per iteration
+   recorded); clear outliers are then down-weighted (noise x ``outlier_inflation``) and the
+   graph re-solved.
+4. Marginals of the hand-eye, stations and landmarks; hand-eye observability check
+   (directions the data do not improve over the prior are named, and kept at the nominal by
+   a re-solve with a tight prior there; the reported covariance stays the honest one);
+   residual statistics and outliers per factor type.
 """
 
 from __future__ import annotations
@@ -329,6 +334,8 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
             exponent += 1
         if progress is not None:
             progress(stage, (iteration + 1) / config.max_iterations)
+        if not accepted and not converged and iteration == 0:
+            log.warning("%s: no Levenberg-Marquardt step lowered the cost; keeping the initial values", stage)
         if not accepted or converged:
             break
         decrease = cost - candidate_cost
