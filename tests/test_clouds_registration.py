@@ -148,3 +148,16 @@ def test_3dmatch_pair_converges_from_perturbed_ground_truth():
         t_err, r_err = pose_error(result.edge.T_i_j, T_opt)
         landed += t_err < 0.01 and np.degrees(r_err) < 1.0
     assert landed == 10
+
+
+def test_register_pairs_threads_match_processes(wall_scan):
+    T_world_camera, clouds = wall_scan
+    pairs = [(10, 11), (11, 12), (12, 13), (10, 12)]
+    threaded = CloudConfig(registration=RegistrationConfig(parallel="thread"))
+    a = register_all(clouds, pairs, T_world_camera, threaded, workers=2, batch_size=1)
+    b = register_all(clouds, pairs, T_world_camera, CFG, workers=2, batch_size=1)
+    assert [(r.i, r.j) for r in a] == [(i, j) for i, j in pairs]
+    for x, y in zip(a, b):
+        assert x.edge is not None and y.edge is not None
+        np.testing.assert_allclose(x.edge.T_i_j, y.edge.T_i_j, atol=1e-12)
+        assert np.isnan(x.predicted_overlap)

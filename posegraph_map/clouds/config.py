@@ -76,6 +76,11 @@ class RegistrationConfig(_Section):
         description="'gauss-newton': this package's degeneracy-aware point-to-plane solver (moves only along "
         "constrained directions); 'open3d': Open3D's point-to-plane ICP (slides along flat walls).",
     )
+    parallel: Literal["process", "thread"] = Field(
+        "process",
+        description="How register_pairs uses its workers: forked processes (clouds shared copy-on-write) or "
+        "threads (scipy's KD-tree query releases the GIL, numpy on 2000x6 arrays mostly does not).",
+    )
     max_iterations: int = Field(30, ge=1, description="Gauss-Newton iterations (count) at most.")
     max_source_points: int = Field(
         2000, ge=50, description="The iterations use at most this many source points (a fixed-seed subset); the "

@@ -14,8 +14,9 @@ import logging
 import multiprocessing
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -249,14 +250,19 @@ def _worker_init(clouds: Mapping[int, PreparedCloud], config: CloudConfig) -> No
     _WORKER_STATE["config"] = config
 
 
-def _worker_run(batch: list[tuple[int, int, np.ndarray, float]]) -> list[PairResult]:
-    clouds, config = _WORKER_STATE["clouds"], _WORKER_STATE["config"]
+def _run_batch(
+    batch: list[tuple[int, int, np.ndarray, float]], clouds: Mapping[int, PreparedCloud], config: CloudConfig
+) -> list[PairResult]:
     out = []
     for i, j, T_init, predicted in batch:
         res = register_pair(i, j, clouds[i], clouds[j], T_init, config)
         res.predicted_overlap = predicted
         out.append(res)
     return out
+
+
+def _worker_run(batch: list[tuple[int, int, np.ndarray, float]]) -> list[PairResult]:
+    return _run_batch(batch, _WORKER_STATE["clouds"], _WORKER_STATE["config"])
 
 
 def _pose_lookup(T_world_camera: Mapping[int, np.ndarray] | Sequence[np.ndarray]) -> Callable[[int], np.ndarray]:
@@ -287,20 +293,22 @@ def register_all(
     results: list[list[PairResult] | None] = [None] * len(batches)
     done = 0
     if workers <= 1 or len(batches) <= 1:
-        _worker_init(clouds, cfg)
-        try:
-            for b, batch in enumerate(batches):
-                results[b] = _worker_run(batch)
-                done += len(batch)
-                if progress is not None:
-                    progress(done, total)
-        finally:
-            _WORKER_STATE.clear()
+        for b, batch in enumerate(batches):
+            results[b] = _run_batch(batch, clouds, cfg)
+            done += len(batch)
+            if progress is not None:
+                progress(done, total)
     else:
-        # fork: the clouds reach the workers without pickling (copy-on-write)
-        ctx = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(clouds, cfg)) as pool:
-            futures = {pool.submit(_worker_run, batch): b for b, batch in enumerate(batches)}
+        if cfg.registration.parallel == "thread":
+            pool_cm = ThreadPoolExecutor(workers)
+            run = partial(_run_batch, clouds=clouds, config=cfg)
+        else:
+            # fork: the clouds reach the workers without pickling (copy-on-write)
+            ctx = multiprocessing.get_context("fork")
+            pool_cm = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(clouds, cfg))
+            run = _worker_run
+        with pool_cm as pool:
+            futures = {pool.submit(run, batch): b for b, batch in enumerate(batches)}
             for fut in as_completed(futures):
                 b = futures[fut]
                 results[b] = fut.result()
