@@ -604,16 +604,15 @@ def refine_graph(
 
 def _landmarks(groups, qr, values, marginals, config, warnings) -> list[Landmark]:
     landmarks = []
+    weak_sigmas: dict[str, float] = {}
     for j, group in enumerate(groups):
         cov = np.full((3, 3), np.nan) if marginals is None else marginals.marginalCovariance(L(j))
         capture_ids = sorted({qr[i].capture_id for i in group.observation_indices})
         sizes = [qr[i].size_m for i in group.observation_indices if qr[i].size_m is not None]
-        weak = bool(np.isfinite(cov).all() and np.sqrt(np.max(np.linalg.eigvalsh(cov))) > config.weak_landmark_sigma_m)
+        largest_sigma_m = float(np.sqrt(np.max(np.linalg.eigvalsh(cov)))) if np.isfinite(cov).all() else float("nan")
+        weak = bool(largest_sigma_m > config.weak_landmark_sigma_m)
         if weak and not group.notes:
-            warnings.append(
-                f"landmark {group.key!r} is weakly determined: largest 1-sigma "
-                f"{np.sqrt(np.max(np.linalg.eigvalsh(cov))):.3f} m"
-            )
+            weak_sigmas[group.key] = largest_sigma_m
         landmarks.append(
             Landmark(
                 key=group.key,
@@ -626,5 +625,11 @@ def _landmarks(groups, qr, values, marginals, config, warnings) -> list[Landmark
                 bearing_only=group.bearing_only,
                 weakly_determined=weak or bool(group.notes),
             )
+        )
+    if weak_sigmas:
+        listed = ", ".join(f"{key!r} {sigma:.3f} m" for key, sigma in sorted(weak_sigmas.items()))
+        warnings.append(
+            f"{len(weak_sigmas)} landmark(s) weakly determined (largest 1-sigma above "
+            f"{config.weak_landmark_sigma_m:.3f} m): {listed}"
         )
     return landmarks
