@@ -78,7 +78,7 @@ def fuse(
 ) -> FusionResult:
     """Integrate frames into a TSDF and extract the surface; see the module docstring."""
     config = config or FusionConfig()
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     if intrinsics.has_distortion:
         log.warning("fusion ignores lens distortion %s", intrinsics.distortion)
     iterator = iter(frames)
@@ -163,6 +163,7 @@ def fuse(
         "memory_mb_estimate": blocks * config.block_resolution**3 * (20 if with_color else 8) / 1e6,
         "points": int(len(points)),
         "seconds": time.perf_counter() - t_start,
+        "cpu_seconds": time.process_time() - c_start,
     }
     log.info("TSDF: %d frames, %d blocks, %d points", n_frames, blocks, len(points))
     return result
