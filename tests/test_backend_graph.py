@@ -212,3 +212,20 @@ def test_lonely_ray_without_neighbours_keeps_the_weak_default_prior():
     depth = np.linalg.norm(groups[0].p_world_init - T[:3, 3])
     assert depth == pytest.approx(config.bearing_default_depth_m)
     assert any("weakly determined" in w for w in warnings)
+
+
+def test_station_linked_only_by_wall_icp_is_reported_not_invented():
+    # Seed 9: station 1 shares no QR code with station 0; ICP on the flat wall constrains only
+    # the tilts and the offset along the normal, so its in-plane position stays at the prior.
+    scene = make_scene(seed=9, n_stations=2, captures_per_station=40, n_landmarks=10, icp_neighbours=2)
+    result = _refine(scene)
+    [warning] = [w for w in result.warnings if w.startswith("station 1")]
+    for direction in ("rotation about base y", "translation along base x", "translation along base z"):
+        assert direction in warning
+    assert "translation along base y" not in warning  # the wall normal is constrained by ICP
+    station1 = {lm.key for lm in result.landmarks if set(lm.capture_ids) <= {c.id for c in scene.captures if c.station == 1}}
+    assert station1
+    for lm in result.landmarks:
+        error = lm.p_world - scene.truth_landmarks[lm.text]
+        assert error @ np.linalg.solve(lm.cov_world, error) < 16.3  # chi2(3) 99.9 %: the sigma is honest
+        assert lm.weakly_determined == (lm.key in station1)

@@ -567,6 +567,7 @@ def refine_graph(
 
     t0, c0 = time.perf_counter(), time.process_time()
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
+    cov_world_base = _station_covariances(stations, marginals, config, warnings)
     residuals, outliers = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
@@ -593,13 +594,32 @@ def refine_graph(
         solve_stages=stages,
         warnings=warnings,
         timings=timings,
-        cov_world_base={
-            st.id: np.zeros((6, 6)) if st.fixed else (
-                np.full((6, 6), np.nan) if marginals is None else marginals.marginalCovariance(S(st.id))
-            )
-            for st in stations
-        },
+        cov_world_base=cov_world_base,
     )
+
+
+def _station_covariances(stations, marginals, config: BackendConfig, warnings: list[str]) -> dict[int, np.ndarray]:
+    """Marginal 6x6 covariance of each station (zeros when fixed); warn where the data add nothing to its prior."""
+    out = {}
+    for st in stations:
+        if st.fixed:
+            out[st.id] = np.zeros((6, 6))
+            continue
+        if marginals is None:
+            out[st.id] = np.full((6, 6), np.nan)
+            continue
+        cov = marginals.marginalCovariance(S(st.id))
+        out[st.id] = cov
+        prior = np.array([max(st.sigma_rotation_rad, config.station_min_sigma)] * 3
+                         + [max(st.sigma_translation_m, config.station_min_sigma)] * 3)
+        ratio = np.sqrt(np.clip(np.diag(cov), 0, None)) / prior
+        weak = [name.replace("camera", "base") for name, r in zip(TANGENT_NAMES, ratio) if r > config.observability_ratio]
+        if weak:
+            warnings.append(
+                f"station {st.id} is not determined by the data beyond its prior in: {'; '.join(weak)} "
+                "(no QR code or constraining ICP edge links it to the fixed station there)"
+            )
+    return out
 
 
 def _landmarks(groups, qr, values, marginals, config, warnings) -> list[Landmark]:
