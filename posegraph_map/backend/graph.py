@@ -349,6 +349,27 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
     return values, costs
 
 
+def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings: list[str]) -> gtsam.Marginals | None:
+    """Marginals at ``values``; when GTSAM finds the system indeterminant, retry with a 1 km / 1000 rad prior
+    on every variable (it changes nothing measurable, but lets a nearly free variable report a huge sigma)."""
+    try:
+        return gtsam.Marginals(graph, values)
+    except RuntimeError as err:
+        regularised = gtsam.NonlinearFactorGraph(graph)
+        for key in values.keys():
+            if gtsam.Symbol(key).chr() in (ord("l"), ord("q")):
+                regularised.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, 1e3)))
+            else:
+                regularised.add(gtsam.PriorFactorPose3(key, values.atPose3(key), gtsam.noiseModel.Isotropic.Sigma(6, 1e3)))
+        try:
+            marginals = gtsam.Marginals(regularised, values)
+        except RuntimeError as err2:
+            warnings.append(f"marginal covariances unavailable: {str(err2).strip().splitlines()[0]}")
+            return None
+        warnings.append(f"marginals needed a weak regularising prior ({str(err).strip().splitlines()[0]})")
+        return marginals
+
+
 # --------------------------------------------------------------------------- observability
 
 
@@ -536,10 +557,7 @@ def refine_graph(
     marginals = None
     t0, c0 = time.perf_counter(), time.process_time()
     if config.compute_marginals:
-        try:
-            marginals = gtsam.Marginals(graph, values)
-        except RuntimeError as err:  # indeterminant system: report, do not crash
-            warnings.append(f"marginal covariances unavailable: {err}")
+        marginals = _marginals(graph, values, warnings)
     timings["marginals"] = time.perf_counter() - t0
     timings["marginals_cpu"] = time.process_time() - c0
 
