@@ -580,6 +580,10 @@ def refine_graph(
                 stages.append({"stage": "hand-eye locked", "iterations": len(costs_locked) - 1,
                                "cost_start": costs_locked[0], "cost_end": costs_locked[-1]})
                 observability["locked_to_nominal"] = True
+                # Covariances from the graph with the honest (unlocked) prior, in the tangent of the
+                # final estimate: the unobservable directions keep the prior's sigma.
+                marginals = _marginals(graph, values, warnings) or marginals
+                cov_hand_eye = marginals.marginalCovariance(H)
                 timings["solve_locked"] = time.perf_counter() - t0
                 timings["solve_locked_cpu"] = time.process_time() - c0
 
