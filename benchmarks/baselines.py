@@ -209,8 +209,11 @@ def refine_reusing(session: Session, config: PipelineConfig, front: dict, fuse_m
 def posegraph_outcome(result, name: str, family: str, seconds: float) -> MethodOutcome:
     g = result.graph
     codes = [MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
-    merged = _merged(result.front_end, g.T_world_camera)
     detail = {"edges": len(result.edges), "timings_s": dict(result.timings), "warnings": len(result.warnings)}
+    if not codes:  # without QR factors there are no landmarks: QR centres from depth with the refined poses
+        codes = depth_qr_centres(result.front_end, g.T_world_camera)
+        detail["qr_from"] = "depth with the refined poses"
+    merged = _merged(result.front_end, g.T_world_camera)
     return MethodOutcome(name, family, g.T_hand_camera, g.T_world_camera, codes, result.map_points, merged, seconds, detail)
 
 

@@ -48,6 +48,9 @@ class BenchOptions:
     scaling_overrides: dict = field(default_factory=dict)
     methods: tuple[str, ...] | None = None  # None = every method
     ablations: tuple[str, ...] | None = None  # None = every ablation
+    # per scenario, which ablations run (a scenario not listed runs ``ablations``): each planted
+    # difficulty gets the ablation that it tests
+    scenario_ablations: dict = field(default_factory=lambda: {"faults": ("no-robust",), "degenerate": ("fixed-hand-eye",)})
     in_process: bool = False  # run accuracy in this process (tests); scaling always in subprocesses
     timeout_s: float = 3600.0
 
@@ -123,14 +126,15 @@ def _subprocess(args: list[str], json_path: Path, timeout_s: float) -> dict:
     return data
 
 
-def accuracy_point(session_dir: Path, json_path: Path, opts: BenchOptions) -> dict:
+def accuracy_point(session_dir: Path, json_path: Path, opts: BenchOptions, scenario: str = "") -> dict:
+    ablations = opts.scenario_ablations.get(scenario, opts.ablations)
     if opts.in_process:
-        return run_accuracy(session_dir, opts.workers, opts.methods, opts.ablations)
+        return run_accuracy(session_dir, opts.workers, opts.methods, ablations)
     args = ["benchmarks.point", "accuracy", str(session_dir), "--workers", str(opts.workers)]
     if opts.methods is not None:
         args += ["--methods", ",".join(opts.methods)]
-    if opts.ablations is not None:
-        args += ["--ablations", ",".join(opts.ablations)]
+    if ablations is not None:
+        args += ["--ablations", ",".join(ablations) or ","]
     return _subprocess(args, json_path, opts.timeout_s)
 
 
@@ -199,7 +203,8 @@ def run_benchmark(opts: BenchOptions) -> dict:
         _say(f"simulating {scenario}")
         folder = ensure_session(scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
         _say(f"accuracy on {scenario} ({capture_count(folder)} captures)")
-        results["accuracy"][scenario] = accuracy_point(folder, work / f"accuracy-{scenario}.json", opts)
+        results["accuracy"][scenario] = accuracy_point(folder, work / f"accuracy-{scenario}.json", opts, scenario)
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
     if opts.end_to_end_scenario:
         folder = ensure_session(opts.end_to_end_scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
         _say(f"end to end on {opts.end_to_end_scenario}")

@@ -116,6 +116,15 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
                     "" if ok else _time_limit(e2e)))
     pts = {p["target_captures"]: p for p in results.get("scaling", [])}
     big = pts.get(1000)
+    if big is None and len(pts) >= 2:
+        ns = sorted(pts)
+        for key, label, limit, unit in (("total_s", "end to end under 5 min", 300, "s"), ("peak_rss_mb", "peak memory under 4 GB", 4096, "MB")):
+            ys = [pts[n][key] for n in ns]
+            k = loglog_slope([pts[n]["captures"] for n in ns], ys)
+            guess = ys[-1] * (1000 / pts[ns[-1]]["captures"]) ** k
+            out.append((f"1000 captures: {label}", f"not measured; extrapolated from {', '.join(map(str, ns))} captures "
+                        f"(log-log slope {k:.2f}): about {guess:.0f} {unit}", "not measured",
+                        "the 1000-capture session was not simulated in this run (see the scaling section)"))
     if big:
         ok = big["total_s"] < 300
         out.append(("1000 captures: end to end under 5 min", f"{big['total_s']:.0f} s ({big['captures']} captures)",

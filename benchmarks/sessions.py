@@ -9,7 +9,9 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
+import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -36,7 +38,10 @@ def ensure_session(
 
     cache = Path(cache)
     folder = cache / session_key(scenario, seed, scale, overrides)
-    if (folder / MARKER).is_file():
+    _wait_for_other_writer(folder)
+    # the simulator renames a finished session into place, so a folder with session.yaml is whole
+    if (folder / MARKER).is_file() or (folder / "session.yaml").is_file():
+        (folder / MARKER).write_text("ok\n")
         return folder
     if folder.exists():
         shutil.rmtree(folder)
@@ -48,6 +53,25 @@ def ensure_session(
     simulate(config, folder, seed=seed, scale=scale)
     (folder / MARKER).write_text("ok\n")
     return folder
+
+
+def _wait_for_other_writer(folder: Path, poll_s: float = 10.0) -> None:
+    """Wait while another live process is simulating into ``folder`` (its ``.NAME.partial-PID``)."""
+    while True:
+        alive = []
+        for partial in folder.parent.glob(f".{folder.name}.partial-*"):
+            try:
+                pid = int(partial.name.rsplit("-", 1)[1])
+                os.kill(pid, 0)
+                alive.append(pid)
+            except (ValueError, ProcessLookupError):
+                continue
+            except PermissionError:
+                alive.append(-1)
+        if not alive:
+            return
+        log.info("waiting for process %s to finish simulating %s", alive, folder)
+        time.sleep(poll_s)
 
 
 def capture_count(session_dir: Path) -> int:
