@@ -288,9 +288,10 @@ def _build(
 def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig, progress, stage: str):
     """Levenberg-Marquardt from ``initial``; returns the values and the cost after every accepted step.
 
-    Driven from Python (linearize, damp with lambda*I, solve, accept or raise lambda): GTSAM's
-    own optimizer calls back into the Python CustomFactors from C++ threads and ran about 10x
-    slower per iteration here (1000 captures: 1.0 s vs 0.1-0.2 s); the arithmetic is the same.
+    Driven from Python (linearize, damp with lambda*I, solve, accept or raise lambda). GTSAM's
+    own LevenbergMarquardtOptimizer calls the Python CustomFactors back from C++ and was ~14x
+    slower here: 1000 captures / 5963 QR / 999 ICP, 5 iterations each, same final cost to 1e-11:
+    21.3 s CPU vs 1.5 s CPU (measured 2026-12-13, 2 cores).
     """
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     dims = {key: (3 if gtsam.Symbol(key).chr() in (ord("l"), ord("q")) else 6) for key in initial.keys()}
