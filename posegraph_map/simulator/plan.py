@@ -36,6 +36,7 @@ from posegraph_map.simulator.wall import WallModel, build_wall
 log = logging.getLogger(__name__)
 
 SHOULDER_HEIGHT_M = 0.2755  # JACO2 D1: joint 2 above the base
+PARALLEL_PLAN_MIN_POSES = 200  # below this, starting worker processes costs more than it saves
 PURPOSE = {"arm": 1, "hand_eye": 2, "stations": 3, "codes": 4, "far": 5, "near": 6, "ik": 7, "encoder": 8, "faults": 9, "texture": 10}
 
 
@@ -286,7 +287,8 @@ def _fixed_orientation_pose(plan: ScanPlan, station: int, T_world_camera: np.nda
 # --------------------------------------------------------------------------- main
 
 
-def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0) -> ScanPlan:
+def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0, workers: int = 1) -> ScanPlan:
+    """Plan the whole scan; ``workers`` > 1 plans stations in parallel (same result)."""
     camera = load_camera(config.imaging.resolution)
     first_u = config.stations[0].u_m
     wall = build_wall(config.wall, first_u, config.robot.wall_distance_m)
@@ -324,7 +326,7 @@ def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0) -> Scan
         return any(solver.solve(look_at(p + standoff * n, p, r)) is not None for r in (0.0, 0.5, -0.5))
 
     plan.codes = place_codes(config, wall, stations_u, seed, reachable)
-    _plan_captures(plan, stations_u, scale)
+    _plan_captures(plan, stations_u, scale, workers)
     _plant_faults(plan)
     return plan
 
@@ -337,45 +339,65 @@ def _assign_codes(plan: ScanPlan, stations_u: list[float]) -> list[list[int]]:
     return order
 
 
-def _plan_captures(plan: ScanPlan, stations_u: list[float], scale: float) -> None:
+def _plan_station(plan: ScanPlan, sid: int, code_ids: list[int], n_far: int, n_near: int, u_range: tuple[float, float]):
+    """Camera poses and true joints of one station: (list of (kind, code index, T_world_camera, q_link), dropped count).
+
+    Depends only on (plan, seed, station), so stations can be planned in parallel.
+    """
+    cc = plan.config.captures
+    solver = _Solver(plan, sid, plan.seed)
+    poses: list[tuple[str, int | None, np.ndarray, np.ndarray]] = []
+    dropped = 0
+    rng_far = rng_for(plan.seed, "far", sid)
+    for u, v in _far_targets(plan, sid, n_far, u_range):
+        for attempt in range(4):
+            C = _camera_pose_far(plan, sid, u, v, rng_far, attempt)
+            if cc.fixed_orientation:
+                C = _fixed_orientation_pose(plan, sid, C)
+            q = solver.solve(C)
+            if q is not None:
+                poses.append(("far", None, C, q))
+                break
+        else:
+            dropped += 1
+    for ci in code_ids:
+        rng_near = rng_for(plan.seed, "near", ci)
+        for _shot in range(n_near):
+            for attempt in range(8):
+                C = _camera_pose_near(plan, plan.codes[ci], rng_near, attempt)
+                if cc.fixed_orientation:
+                    C = _fixed_orientation_pose(plan, sid, C)
+                q = solver.solve(C)
+                if q is not None:
+                    poses.append(("near", ci, C, q))
+                    break
+            else:
+                dropped += 1
+                log.info("near shot of code %s unreachable from station %d", plan.codes[ci].text, sid)
+    return poses, dropped
+
+
+def _plan_captures(plan: ScanPlan, stations_u: list[float], scale: float, workers: int = 1) -> None:
     cfg = plan.config
     cc = cfg.captures
     n_far = int(math.ceil(cc.far_per_station * scale)) if cc.far_per_station else 0
     n_near = int(math.ceil(cc.near_per_code * scale)) if cc.near_per_code else 0
     code_sets = _assign_codes(plan, stations_u)
     bounds = [0.0] + [0.5 * (a + b) for a, b in zip(stations_u[:-1], stations_u[1:])] + [plan.wall.length_m]
+    args = [(plan, sid, code_sets[sid], n_far, n_near, (bounds[sid], bounds[sid + 1])) for sid in range(len(stations_u))]
+    n_poses = n_far * len(args) + n_near * len(plan.codes)
+    if workers > 1 and len(args) > 1 and n_poses >= PARALLEL_PLAN_MIN_POSES:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(workers, len(args))) as pool:
+            per_station = pool.starmap(_plan_station, args)
+    else:
+        per_station = [_plan_station(*a) for a in args]
     time_s = 0.0
     rng_enc = rng_for(plan.seed, "encoder")
     rng_img = rng_for(plan.seed, "faults", 1)
-    for sid in range(len(stations_u)):
-        solver = _Solver(plan, sid, plan.seed)
-        poses: list[tuple[str, int | None, np.ndarray, np.ndarray]] = []
-        rng_far = rng_for(plan.seed, "far", sid)
-        for k, (u, v) in enumerate(_far_targets(plan, sid, n_far, (bounds[sid], bounds[sid + 1]))):
-            for attempt in range(4):
-                C = _camera_pose_far(plan, sid, u, v, rng_far, attempt)
-                if cc.fixed_orientation:
-                    C = _fixed_orientation_pose(plan, sid, C)
-                q = solver.solve(C)
-                if q is not None:
-                    poses.append(("far", None, C, q))
-                    break
-            else:
-                plan.dropped_poses += 1
-        for ci in code_sets[sid]:
-            rng_near = rng_for(plan.seed, "near", ci)
-            for _shot in range(n_near):
-                for attempt in range(8):
-                    C = _camera_pose_near(plan, plan.codes[ci], rng_near, attempt)
-                    if cc.fixed_orientation:
-                        C = _fixed_orientation_pose(plan, sid, C)
-                    q = solver.solve(C)
-                    if q is not None:
-                        poses.append(("near", ci, C, q))
-                        break
-                else:
-                    plan.dropped_poses += 1
-                    log.info("near shot of code %s unreachable from station %d", plan.codes[ci].text, sid)
+    for sid, (poses, dropped) in enumerate(per_station):
+        plan.dropped_poses += dropped
         if sid > 0:
             time_s += cc.seconds_per_station_move
         for kind, ci, _C, q_link in poses:

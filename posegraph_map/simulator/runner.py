@@ -142,7 +142,8 @@ def simulate(
     ``scale`` multiplies the number of far and near captures; ``layout`` is ``session``
     (the session format) or ``pcd`` (the seed paper's folder of organized PCDs and pose
     files); ``resolution`` overrides the scenario's colour resolution; ``workers`` is the
-    number of render processes (default: up to 2, 1 for small jobs). ``progress(done, total)``
+    number of processes that plan stations and render captures (default: up to 2; the
+    output is the same for any number). ``progress(done, total)``
     is called after each capture.
     """
     t0 = time.perf_counter()
@@ -162,7 +163,9 @@ def simulate(
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        plan = plan_scan(config, seed=seed, scale=scale)
+        if workers is None:
+            workers = min(2, os.cpu_count() or 1)
+        plan = plan_scan(config, seed=seed, scale=scale, workers=workers)
         if not plan.captures:
             raise InputError(None, f"scenario {config.name!r}: no reachable camera pose, nothing to render")
         _render_all(plan, tmp, layout, workers, progress)
@@ -210,8 +213,8 @@ def _render_all(plan: ScanPlan, root: Path, layout: str, workers: int | None, pr
     payload = {"wall": plan.wall, "texture": _texture(plan), "camera": plan.camera, "imaging": plan.config.imaging,
                "root": str(root), "layout": layout}
     n = len(plan.captures)
-    if workers is None:
-        workers = 1 if n < 8 else min(2, os.cpu_count() or 1)
+    if n < 8:
+        workers = 1  # starting processes costs more than rendering a handful of images
     done = 0
     if workers <= 1:
         _init_worker(payload)
