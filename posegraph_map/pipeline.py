@@ -488,7 +488,7 @@ def truth_summary(accuracy: dict) -> dict:
         out[f"{prefix}camera_position_error_mm"] = {k: cam.get(f"position_{k}_mm") for k in ("median", "max")}
         out[f"{prefix}camera_rotation_error_deg"] = {k: cam.get(f"rotation_{k}_deg") for k in ("median", "max")}
         if m.get("points"):
-            out[f"{prefix}map_to_wall_mm"] = {"median": m["median_mm"], "p95": m["p95_mm"]}
+            out[f"{prefix}map_to_wall_error_mm"] = {"median": m["median_mm"], "p95": m["p95_mm"]}
     # order: each metric followed by its seed counterpart
     return {k: out[k] for name in [k for k in out if not k.startswith("seed_")] for k in (name, f"seed_{name}")}
 
