@@ -210,6 +210,10 @@ def posegraph_outcome(result, name: str, family: str, seconds: float) -> MethodO
     g = result.graph
     codes = [MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
     detail = {"edges": len(result.edges), "timings_s": dict(result.timings), "warnings": len(result.warnings)}
+    sig = np.sqrt(np.clip(np.diag(np.asarray(g.cov_hand_eye, dtype=float)), 0, None))
+    if sig.size == 6 and np.all(np.isfinite(sig)):  # the solver's own 1-sigma (rotation first)
+        detail["hand_eye_sigma_mm"] = float(np.linalg.norm(sig[3:]) * 1e3)
+        detail["hand_eye_sigma_deg"] = float(np.degrees(np.linalg.norm(sig[:3])))
     if not codes:  # without QR factors there are no landmarks: QR centres from depth with the refined poses
         codes = depth_qr_centres(result.front_end, g.T_world_camera)
         detail["qr_from"] = "depth with the refined poses"

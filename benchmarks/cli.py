@@ -33,7 +33,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="simulator seed")
     ap.add_argument("--workers", type=int, default=2, help="worker processes of the pipeline")
     ap.add_argument("--scaling", default=None, help="comma-separated capture counts of the scaling points, e.g. 25,100")
+    ap.add_argument("--from-results", type=Path, default=None,
+                    help="only rewrite the report from an earlier run's results.json (in CACHE/results/)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    run_benchmark(options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling))
+    opts = options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling)
+    if args.from_results is not None:
+        import json
+
+        from benchmarks.report import write_report
+
+        write_report(json.loads(args.from_results.read_text()), opts.out, opts.plots_dir)
+        return 0
+    run_benchmark(opts)
     return 0

@@ -107,7 +107,7 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
             out.append(("paper: hand-eye error below every OpenCV method's",
                         f"{ours['hand_eye_mm']:.2f} mm / {ours['hand_eye_deg']:.3f}° vs best OpenCV "
                         f"{best_mm['hand_eye_mm']:.2f} mm ({best_mm['method']}) / {best_deg['hand_eye_deg']:.3f}° ({best_deg['method']})",
-                        _verdict(ok), "" if ok else "the QR-only hand-eye signal: see the paper table's hand-eye columns"))
+                        _verdict(ok), "" if ok else _hand_eye_limit(ours, rows)))
     e2e = results.get("end_to_end")
     if e2e:
         ok = e2e["total_s"] < 20
@@ -150,6 +150,19 @@ def _accuracy_limit(key: str, ours: dict, seed: dict, rows: list[dict]) -> str:
     no_icp = _row(rows, "posegraph-map without ICP edges")
     extra = f"; without ICP edges {no_icp['qr_rmse_mm']:.2f} mm" if no_icp else ""
     return f"QR centres are limited by the per-view depth-plane fit (median {ours['qr_median_mm']:.2f} mm){extra}"
+
+
+def _hand_eye_limit(ours: dict, rows: list[dict]) -> str:
+    d = ours.get("detail") or {}
+    text = ""
+    if "hand_eye_sigma_mm" in d:
+        text = (f"posegraph-map's own 1-sigma is {d['hand_eye_sigma_mm']:.1f} mm / {d['hand_eye_sigma_deg']:.2f}° "
+                f"(translation, rotation; root-sum-square over the axes): its error is within that, so the data of one "
+                f"scan do not pin the hand-eye tighter")
+    no_icp = _row(rows, "posegraph-map without ICP edges")
+    if no_icp and math.isfinite(no_icp["hand_eye_mm"]):
+        text += f"; without ICP edges {no_icp['hand_eye_mm']:.2f} mm / {no_icp['hand_eye_deg']:.3f}°"
+    return text or "see the hand-eye columns"
 
 
 def _time_limit(point: dict) -> str:
@@ -227,7 +240,8 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
     for scenario, acc in results["accuracy"].items():
         md += [f"## Accuracy: `{scenario}`", "",
                f"{acc['captures']} captures, {acc['stations']} station(s), {acc['codes_true']} QR codes on the wall, "
-               f"{acc['qr_observations']} QR observations, {acc['icp_edges']} ICP edges kept.", ""]
+               f"{acc['qr_observations']} QR observations, {acc['icp_edges']} ICP edges kept; machine load "
+               f"(1-minute average) {_load(acc)}.", ""]
         md += [accuracy_table(acc["rows"]), ""]
         cv = [r for r in acc["rows"] if r["family"] == "opencv" and r.get("detail")]
         if cv:
