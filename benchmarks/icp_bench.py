@@ -186,12 +186,12 @@ def read_truth_cameras(path: Path) -> dict[int, np.ndarray]:
         }
 
 
-def bench_session(root: Path, workers: int) -> None:
+def bench_session(root: Path, workers: int, cfg: CloudConfig | None = None) -> None:
     """Prepare, pair and register a simulated session; errors of kept edges against truth/."""
     from posegraph_map.clouds import candidate_pairs
     from posegraph_map.session import load_session
 
-    cfg = CloudConfig()
+    cfg = cfg or CloudConfig()
     session = load_session(root)
     t = time.perf_counter()
     clouds, nominal = {}, {}
@@ -213,7 +213,9 @@ def bench_session(root: Path, workers: int) -> None:
     reasons: dict[str, int] = {}
     for r in results:
         if r.edge is None:
-            key = r.rejected.split(" ")[0] if r.rejected else "?"
+            text = r.rejected or "?"
+            key = next((k for k in ("inliers", "fitness", "overlap", "RMSE", "moved", "turned", "too few points")
+                        if k in text), text)
             reasons[key] = reasons.get(key, 0) + 1
     z_max, t_err, r_err, t_prior, r_prior, ranks = [], [], [], [], [], []
     for e in kept:
@@ -251,10 +253,12 @@ def main() -> None:
     parser.add_argument("--session", type=Path, action="append", help="also run over a simulated session (repeatable)")
     parser.add_argument("--only-sessions", action="store_true", help="skip the synthetic and 3DMatch parts")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--config-json", default="{}", help="CloudConfig overrides for the sessions, as JSON")
     args = parser.parse_args()
+    session_cfg = CloudConfig.model_validate_json(args.config_json)
     if args.only_sessions:
         for root in args.session or []:
-            bench_session(root, args.workers)
+            bench_session(root, args.workers, session_cfg)
         return
     cfg = CloudConfig()
     print(f"load average at start {os.getloadavg()[0]:.1f} (2 cores)")
@@ -265,7 +269,7 @@ def main() -> None:
     bench_parallel(plane, cfg)
     bench_3dmatch(cfg)
     for root in args.session or []:
-        bench_session(root, args.workers)
+        bench_session(root, args.workers, session_cfg)
 
 
 if __name__ == "__main__":

@@ -102,7 +102,7 @@ class RegistrationConfig(_Section):
     convergence_rotation_rad: float = Field(1e-5, gt=0, description="Stop when a step rotates less than this (radians)...")
     convergence_translation_m: float = Field(1e-5, gt=0, description="...and translates less than this (metres).")
     min_fitness: float = Field(
-        0.3, ge=0, le=1, description="Reject an edge when fewer than this fraction of source points find a partner."
+        0.15, ge=0, le=1, description="Reject an edge when fewer than this fraction of source points find a partner."
     )
     max_inlier_rmse_m: float = Field(0.01, gt=0, description="Reject an edge whose inlier point-to-plane RMSE exceeds this (metres).")
     min_overlap: float = Field(
