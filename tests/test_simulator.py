@@ -334,3 +334,29 @@ def test_degenerate_scenario_keeps_one_hand_orientation():
         assert np.max(np.abs(c.T_base_hand_true[:3, :3] - R0)) < 1e-8
     spread = np.ptp(np.array([c.T_base_hand_true[:3, 3] for c in plan.captures]), axis=0)
     assert np.all(spread[[0, 2]] > 0.2), "the hand must still translate"
+
+
+def test_wall_mesh_and_uv_parametrisation_agree():
+    import open3d as o3d
+
+    from posegraph_map.simulator.wall import build_wall, make_open3d_mesh
+
+    config = load_scenario("large")
+    wall = build_wall(config.wall, config.stations[0].u_m, config.robot.wall_distance_m)
+    assert 30 < wall.area_m2 < 40
+    mesh = make_open3d_mesh(wall)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, wall.length_m, 300), rng.uniform(0, wall.height_m, 300)
+    p = wall.point(u, v)
+    closest = scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
+    assert np.max(np.linalg.norm(closest["points"].numpy() - p, axis=1)) < 1e-5  # points lie on the mesh (no slivers)
+    n = wall.normal(u)
+    assert np.min(np.sum(closest["primitive_normals"].numpy() * n, axis=1)) > 0.999  # normals agree, towards the robot
+    origins = p + 0.4 * n
+    rays = np.hstack([origins, p - origins]).astype(np.float32)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    hits = origins + ans["t_hit"].numpy()[:, None] * (p - origins)
+    u2, v2 = wall.uv_of_hits(hits, ans["primitive_ids"].numpy())
+    assert np.max(np.abs(u2 - u)) < 1e-5 and np.max(np.abs(v2 - v)) < 1e-5

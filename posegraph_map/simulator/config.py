@@ -55,6 +55,7 @@ class WallConfig(_Model):
     height_m: float = Field(2.0, gt=0, le=2.5, description="wall height, metres (the task: targets below 2.5 m)")
     bottom_z_m: float = Field(-0.5, description="height of the wall's bottom edge (the floor) in the world frame, metres")
     chord_m: float = Field(0.01, gt=0, description="tessellation step along arcs, metres")
+    mesh_cell_m: float = Field(0.05, gt=0, description="largest triangle leg along flat panels and up the wall, metres (no slivers)")
     paint: PaintConfig = Field(default_factory=PaintConfig, description="surface texture")
 
 

@@ -24,6 +24,7 @@ class WallModel:
     height_m: float
     normals_xy: np.ndarray  # N x 2 smooth (analytic) normals at the vertices, towards the robot
     section_ends_u_m: np.ndarray  # arc length where each section ends (seams between sections)
+    rows: int = 1  # the mesh has this many rows of quads up the wall
 
     # -- derived ----------------------------------------------------------------------
     @property
@@ -40,17 +41,20 @@ class WallModel:
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     def mesh_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """(vertices V x 3, triangles T x 3 int32); triangle normals point towards the robot."""
-        n = len(self.poly_xy)
-        z0, z1 = self.bottom_z_m, self.bottom_z_m + self.height_m
-        verts = np.zeros((2 * n, 3))
-        verts[0::2, :2] = self.poly_xy
-        verts[0::2, 2] = z0
-        verts[1::2, :2] = self.poly_xy
-        verts[1::2, 2] = z1
-        k = np.arange(n - 1)
-        b0, t0, b1, t1 = 2 * k, 2 * k + 1, 2 * k + 2, 2 * k + 3
-        tris = np.empty((2 * (n - 1), 3), dtype=np.int32)
+        """(vertices V x 3, triangles T x 3 int32); triangle normals point towards the robot.
+
+        Footprint segment k, row r is the quad of triangles ``2 (k rows + r)`` and ``+ 1``.
+        """
+        n, rows = len(self.poly_xy), self.rows
+        z = self.bottom_z_m + self.height_m * np.arange(rows + 1) / rows
+        verts = np.zeros((n, rows + 1, 3))
+        verts[:, :, :2] = self.poly_xy[:, None, :]
+        verts[:, :, 2] = z[None, :]
+        verts = verts.reshape(-1, 3)
+        k, r = np.meshgrid(np.arange(n - 1), np.arange(rows), indexing="ij")
+        b0 = (k * (rows + 1) + r).ravel()  # bottom-left of quad (k, r)
+        t0, b1, t1 = b0 + 1, b0 + rows + 1, b0 + rows + 2
+        tris = np.empty((2 * len(b0), 3), dtype=np.int32)
         tris[0::2] = np.stack([b0, b1, t0], axis=1)
         tris[1::2] = np.stack([b1, t1, t0], axis=1)
         return verts, tris
@@ -83,7 +87,7 @@ class WallModel:
 
     def uv_of_hits(self, points_world: np.ndarray, triangle_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u, v) of ray hits given their world points and the mesh triangle they hit."""
-        k = np.asarray(triangle_ids, np.int64) // 2
+        k = np.asarray(triangle_ids, np.int64) // (2 * self.rows)
         rel = points_world[:, :2] - self.poly_xy[k]
         u = self.u_vertex_m[k] + np.einsum("ij,ij->i", rel, self.seg_tangent_xy[k])
         v = points_world[:, 2] - self.bottom_z_m
@@ -115,7 +119,6 @@ def build_wall(config: WallConfig, station0_u_m: float, wall_distance_m: float) 
     normals = []
     heading = 0.0  # radians, direction of increasing u
     ends = []
-    u_total = 0.0
 
     def left_normal(h: float) -> np.ndarray:  # the robot is on the right of the walking direction
         return np.array([math.sin(h), -math.cos(h)])
@@ -123,10 +126,10 @@ def build_wall(config: WallConfig, station0_u_m: float, wall_distance_m: float) 
     normals.append(left_normal(heading))
     for section in config.sections:
         if section.kind == "flat":
-            p = pts[-1] + section.length_m * np.array([math.cos(heading), math.sin(heading)])
-            pts.append(p)
-            normals.append(left_normal(heading))
-            u_total += section.length_m
+            n_steps = max(1, int(math.ceil(section.length_m / config.mesh_cell_m)))
+            for s in range(1, n_steps + 1):
+                pts.append(pts[-1] + section.length_m / n_steps * np.array([math.cos(heading), math.sin(heading)]))
+                normals.append(left_normal(heading))
         else:
             turn = math.radians(section.angle_deg) * (-1.0 if section.bend == "concave" else 1.0)
             arc_len = section.radius_m * abs(turn)
@@ -145,7 +148,8 @@ def build_wall(config: WallConfig, station0_u_m: float, wall_distance_m: float) 
     poly = np.array(pts)
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     u_vertex = np.concatenate([[0.0], np.cumsum(seg)])
-    wall = WallModel(poly, u_vertex, 0.0, config.height_m, np.array(normals), u_vertex[ends])
+    rows = max(1, int(math.ceil(config.height_m / config.mesh_cell_m)))
+    wall = WallModel(poly, u_vertex, 0.0, config.height_m, np.array(normals), u_vertex[ends], rows)
     # Place: the point at station0_u_m goes to (0, wall_distance_m) with the wall along +x there.
     p0 = wall.point([station0_u_m], [0.0])[0, :2]
     t0 = wall.tangent([station0_u_m])[0, :2]
@@ -153,7 +157,7 @@ def build_wall(config: WallConfig, station0_u_m: float, wall_distance_m: float) 
     R = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
     poly_w = (poly - p0) @ R.T + np.array([0.0, wall_distance_m])
     normals_w = np.array(normals) @ R.T
-    return WallModel(poly_w, u_vertex, config.bottom_z_m, config.height_m, normals_w, u_vertex[ends])
+    return WallModel(poly_w, u_vertex, config.bottom_z_m, config.height_m, normals_w, u_vertex[ends], rows)
 
 
 def make_open3d_mesh(wall: WallModel):
