@@ -25,7 +25,7 @@ import yaml
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import T_from_xyz_euler, euler_from_matrix, pose_error
 from posegraph_map.kinematics import DHArm
-from posegraph_map.session import Capture, QRTruth, Session, Truth, write_session, write_truth
+from posegraph_map.session import Capture, QRTruth, Session, Truth, pose_to_yaml, write_session, write_truth
 from posegraph_map.simulator.config import ScenarioConfig, load_scenario
 from posegraph_map.simulator.plan import ScanPlan, plan_scan
 from posegraph_map.simulator.render import Renderer, RenderJob, depth_to_points
@@ -253,9 +253,8 @@ def _write_metadata(plan: ScanPlan, root: Path, layout: str, scale: float) -> No
         )
         write_session(session, root)
     else:
-        from posegraph_map.session import _stations_to_yaml
-
-        data = {"stations": _stations_to_yaml(plan.stations_nominal),
+        data = {"stations": [{"id": st.id, **pose_to_yaml(st.T_world_base), "sigma_translation": st.sigma_translation_m,
+                              "sigma_rotation": st.sigma_rotation_rad} for st in plan.stations_nominal.values()],
                 "capture_stations": {f"scan_{_stem(c.id)}": c.station for c in plan.captures}}
         (root / "stations.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     truth = Truth(
@@ -277,9 +276,10 @@ def _write_extras(plan: ScanPlan, folder: Path, scale: float) -> None:
     """Optional truth files: true joints and arm, planted faults, the resolved scenario."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["id", "station", "kind", "q1", "q2", "q3", "q4", "q5", "q6"])
+    w.writerow(["id", "station", "kind", "target", "q1", "q2", "q3", "q4", "q5", "q6"])
     for c in plan.captures:
-        w.writerow([c.id, c.station, c.kind, *(repr(float(v)) for v in c.q_link_rad)])
+        target = plan.codes[c.target_code].text if c.target_code is not None else ""
+        w.writerow([c.id, c.station, c.kind, target, *(repr(float(v)) for v in c.q_link_rad)])
     (folder / "joints.csv").write_text(buf.getvalue())
     arm = {
         "format": "posegraph-map/arm-dh@1", "model": plan.true_arm.name, "joint_units": "radians",
