@@ -60,6 +60,11 @@ class CornerConfig(BaseModel):
     refinement: Literal["edges", "none"] = Field(
         "edges", description="'edges': fit the four outer edges and intersect them; 'none': decoder corners as they are."
     )
+    gamma: float = Field(
+        2.2, gt=0.0,
+        description="Edges are located on the linearised image (I/255)**gamma (the camera's encoding gamma; "
+        "sRGB-like: 2.2, linear sensor data: 1.0). Without it edges sit 0.2-0.3 px towards the light side.",
+    )
 
 
 class LocateConfig(BaseModel):
@@ -69,6 +74,11 @@ class LocateConfig(BaseModel):
 
     region_scale: float = Field(
         0.9, gt=0.0, le=1.6, description="Depth pixels are taken inside the quad scaled by this about its centre."
+    )
+    surface: Literal["plane", "quadric"] = Field(
+        "quadric",
+        description="Wall model around the code: 'plane' (fit inside the quad, normal from the wider region) or "
+        "'quadric' (1/Z quadratic over the wider region; corners intersected with it; right on curved walls).",
     )
     normal_region_scale: float = Field(
         2.0, ge=0.0, le=6.0,
@@ -93,15 +103,28 @@ class LocateConfig(BaseModel):
         0.85, ge=0.0, le=1.0, description="Share of the per-pixel depth noise variance that is spatially correlated."
     )
     depth_correlation_px: float = Field(
-        24.0, ge=0.0,
-        description="Correlation length (Gaussian sigma) of the correlated depth noise in the colour image, pixels; "
-        "N pixels then average like N / (1 + N / (4 pi L^2)) ... i.e. never better than one patch of 4 pi L^2 pixels.",
+        8.0, ge=0.0,
+        description="Correlation length of the correlated depth noise in the colour image, pixels: the sigma L of the "
+        "Gaussian blur of white noise with the same correlation (C(r) = exp(-r^2 / 4 L^2)). White noise interpolated "
+        "bicubically from a grid of step s averages like L = 0.33 s (measured; the simulator's 24 px grid: L = 8 px).",
     )
     depth_sigma_floor_m: float = Field(
         0.0001, ge=0.0, description="Systematic depth error per observation that no averaging removes, metres."
     )
+    bend_lateral_fraction: float = Field(
+        0.15, ge=0.0,
+        description="On a curved wall (quadric surface), sideways 1-sigma of the centre as a fraction of the bend "
+        "(the corners' offset from the surface under their mean), dimensionless; measured on the simulator.",
+    )
+    center_sigma_m: float = Field(
+        0.0, ge=0.0,
+        description="1-sigma, in the wall plane, of the printed code's centre beyond the pixel noise (print, paper, "
+        "texture sampling, bending on curved walls), metres.",
+    )
     center_sigma_px: float = Field(
-        0.06, gt=0.0, description="1-sigma of the centre pixel from the (edge-refined) corners, pixels (measured: 0.03 px median on synthetic views)."
+        0.1, gt=0.0,
+        description="1-sigma of the centre pixel from the (edge-refined) corners, pixels. Calibrated on the simulator "
+        "(posegraph-map simulate paper, seeds 0 and 1: mean chi2 per axis 0.4-1.7); ideal renders give 0.015 px.",
     )
 
 

@@ -70,15 +70,25 @@ def _intersect(l1: np.ndarray, l2: np.ndarray) -> np.ndarray | None:
 
 
 def _sample(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a float32 image at float pixel-centre coordinates (...x2)."""
-    shape = pts.shape[:-1]
-    grid = pts.reshape(shape[0] if len(shape) > 1 else 1, -1, 2).astype(np.float32)  # remap wants < 32767 per axis
-    out = cv2.remap(image, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(shape)
+    """Bilinear samples of a float image at float pixel-centre coordinates (...x2), edges clamped.
+
+    Done in numpy: cv2.remap quantises positions to 1/32 px, whose steps make ripples in a
+    profile's derivative that pull the sub-pixel peak.
+    """
+    h, w = image.shape
+    x = np.clip(pts[..., 0], 0.0, w - 1.000001)
+    y = np.clip(pts[..., 1], 0.0, h - 1.000001)
+    x0 = np.floor(x).astype(np.intp)
+    y0 = np.floor(y).astype(np.intp)
+    fx, fy = x - x0, y - y0
+    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
 
 
 def _edge_points(
-    image: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarray, search_px: float, polarity: float
+    image: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarray, search_px: float, polarity: float,
+    window_px: float = 1.25,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel positions of the dark-inside/light-outside step nearest to the line a-b.
 
@@ -93,19 +103,30 @@ def _edge_points(
     pts = base[:, None, :] + s[None, :, None] * outward[None, None, :]
     profile = _sample(image, pts) * polarity
     deriv = np.gradient(profile, step, axis=1)
+    # a bilinear profile's derivative is piecewise constant (flat over each pixel): smooth it
+    # over one pixel so the peak search lands in the middle of the steepest pixel, not at its end
+    box = int(round(1.0 / step)) | 1
+    kernel = np.ones(box) / box
+    deriv_peak = np.apply_along_axis(lambda r: np.convolve(r, kernel, mode="same"), 1, deriv)
     # a local maximum nearest to s = 0 among the strong ones
-    strong = deriv > 0.35 * np.maximum(np.percentile(deriv.max(axis=1), 80), 1e-6)
+    strong = deriv_peak > 0.35 * np.maximum(np.percentile(deriv_peak.max(axis=1), 80), 1e-6)
     peak = np.zeros_like(strong)
-    peak[:, 1:-1] = (deriv[:, 1:-1] >= deriv[:, :-2]) & (deriv[:, 1:-1] > deriv[:, 2:]) & strong[:, 1:-1]
+    dp = deriv_peak
+    peak[:, 1:-1] = (dp[:, 1:-1] >= dp[:, :-2]) & (dp[:, 1:-1] > dp[:, 2:]) & strong[:, 1:-1]
     dist = np.where(peak, np.abs(s)[None, :], np.inf)
     idx = np.argmin(dist, axis=1)
     found = np.isfinite(dist[np.arange(len(t)), idx])
-    idx = np.clip(idx, 1, len(s) - 2)
+    # sub-pixel: centroid of the gradient within +-window_px of the peak (a bilinear profile's
+    # derivative is piecewise constant, so a parabola through the peak samples is meaningless);
+    # the centroid is exact when the window holds the whole blurred step
     rows = np.arange(len(t))
-    y0, y1, y2 = deriv[rows, idx - 1], deriv[rows, idx], deriv[rows, idx + 1]
-    denom = y0 - 2 * y1 + y2
-    frac = np.where(np.abs(denom) > 1e-9, 0.5 * (y0 - y2) / np.where(np.abs(denom) > 1e-9, denom, 1.0), 0.0)
-    offset = s[idx] + np.clip(frac, -0.5, 0.5) * step
+    half = int(round(window_px / step))
+    window = np.arange(-half, half + 1)
+    cols = np.clip(idx[:, None] + window[None, :], 0, len(s) - 1)
+    weights = np.clip(deriv[rows[:, None], cols], 0.0, None)
+    y1 = deriv[rows, idx]
+    total = weights.sum(axis=1)
+    offset = np.where(total > 0, (weights * s[cols]).sum(axis=1) / np.where(total > 0, total, 1.0), s[idx])
     points = base + offset[:, None] * outward[None, :]
     return points[found], y1[found], t[found]
 
@@ -128,12 +149,17 @@ def refine_corners_by_edges(
     corners_px: np.ndarray,
     modules: int | None = None,
     max_shift_px: float | None = None,
+    gamma: float = 2.2,
 ) -> np.ndarray:
     """Refine a QR quad by fitting its four outer edges; returns 4x2 (unchanged on failure).
 
     ``modules`` is the number of modules per side (17 + 4 * version) when known; it sets
     the search width (a fraction of a module, so the step to the next module inwards is not
     taken for the edge) and which stretches of the edges are finder patterns.
+    ``gamma``: the image is linearised as (I / 255) ** gamma first: optics blur linear light,
+    so only there is a blurred step symmetric about the true edge (on a gamma-encoded image
+    the steepest point moves 0.2-0.3 px towards the light side at 0.6 px blur, and every
+    code looks bigger). 1.0 = use the intensities as they are.
     """
     c = np.asarray(corners_px, dtype=float)
     if not is_convex(c):
@@ -145,7 +171,10 @@ def refine_corners_by_edges(
     if x1 - x0 < 8 or y1 - y0 < 8:
         return c
     offset = np.array([x0, y0], dtype=float)
-    image = cv2.GaussianBlur(gray[y0 : y1 + 1, x0 : x1 + 1].astype(np.float32), (0, 0), 0.8)
+    crop = gray[y0 : y1 + 1, x0 : x1 + 1].astype(np.float32)
+    if gamma != 1.0:
+        crop = 255.0 * (crop / 255.0) ** gamma
+    image = cv2.GaussianBlur(crop, (0, 0), 0.5)
     c = c - offset
     side_px = float(np.mean(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)))
     n_mod = modules if modules else 25
@@ -168,8 +197,9 @@ def refine_corners_by_edges(
         trusted_end = side in (0, 1)  # TL->TR ends at TR; TR->BR starts at TR
         line = None
         search = max(1.5, 0.6 * module_px) + 1.0
+        window = float(np.clip(0.45 * module_px, 1.25, 3.0))
         for iteration in range(2):
-            pts, strength, t = _edge_points(image, a, b, outward, search, polarity=1.0)
+            pts, strength, t = _edge_points(image, a, b, outward, search, polarity=1.0, window_px=window)
             if len(pts) < 6:
                 break
             w = np.ones(len(pts))

@@ -265,7 +265,7 @@ def detect_codes(
     for code in codes:
         modules = 17 + 4 * code.version if code.version else None
         if cfg.corners.refinement == "edges":
-            code.corners_px = refine_corners_by_edges(gray, code.corners_px, modules)
+            code.corners_px = refine_corners_by_edges(gray, code.corners_px, modules, gamma=cfg.corners.gamma)
     timings["corners"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

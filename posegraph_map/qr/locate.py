@@ -84,7 +84,24 @@ def _depth_points(
     z = raw.astype(float) * intr.depth_scale
     ok = (raw > 0) & (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
     u, v, z = u[ok], v[ok], z[ok]
-    return _normalised(np.column_stack([u, v]).astype(float), intr)[:, :2], z
+    return _normalised(np.column_stack([u, v]).astype(float), intr)[:, :2], z, u, v
+
+
+def correlated_variance_factor(u: np.ndarray, v: np.ndarray, h: np.ndarray, correlation_px: float) -> float:
+    """sum_ij h_i h_j C(r_i - r_j) for unit-variance noise with C(r) = exp(-r^2 / (4 L^2)).
+
+    That C is the correlation of white noise blurred by a Gaussian of sigma L. The linear
+    estimator with weights h (a fitted value: h = A (A^T A)^-1 g) then has variance
+    sigma^2 times this factor; computed exactly by blurring the weight image.
+    """
+    if correlation_px <= 0 or len(h) == 0:
+        return float(h @ h)
+    u0, v0 = int(u.min()), int(v.min())
+    image = np.zeros((int(v.max()) - v0 + 1, int(u.max()) - u0 + 1))
+    np.add.at(image, (v - v0, u - u0), h)
+    sigma = np.sqrt(2.0) * correlation_px
+    blurred = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+    return float(4.0 * np.pi * correlation_px**2 * np.sum(h * blurred[v - v0, u - u0]))
 
 
 def _fit_inverse_depth_plane(
@@ -138,7 +155,7 @@ def locate_code(
     if depth is None:
         return loc
 
-    xy, z = _depth_points(corners_px, cfg.region_scale, depth, intrinsics, cfg)
+    xy, z, u_px, v_px = _depth_points(corners_px, cfg.region_scale, depth, intrinsics, cfg)
     if len(z) < cfg.min_depth_pixels:
         logger.debug("only %d valid depth pixels: bearing-only", len(z))
         return loc
@@ -162,7 +179,7 @@ def locate_code(
     if cfg.normal_region_scale > cfg.region_scale:
         # the wall around the code gives a better tilt (a symmetric region on a curved wall
         # still yields the tangent plane's slope at the centre)
-        xy_n, z_n = _depth_points(corners_px, cfg.normal_region_scale, depth, intrinsics, cfg, max_points=6000)
+        xy_n, z_n, _, _ = _depth_points(corners_px, cfg.normal_region_scale, depth, intrinsics, cfg, max_points=6000)
         if len(z_n) >= 3 * cfg.min_depth_pixels:
             theta_n, _ = _fit_inverse_depth_plane(xy_n, 1.0 / z_n, tol_w, cfg)
             if np.all(np.isfinite(theta_n)) and np.linalg.norm(theta_n) > 0:
@@ -186,17 +203,15 @@ def locate_code(
     resid_sigma = float(1.4826 * np.median(np.abs(resid - np.median(resid))))
     A = np.column_stack([xy[inliers], np.ones(n_in)])
     g = np.array([ray_h[0], ray_h[1], 1.0])
-    leverage = float(g @ np.linalg.solve(A.T @ A, g))  # ~ 1/N at the centroid
-    # the stereo noise: a share rho correlated over L pixels, which N pixels average like
-    # N / (1 + N / n_corr) independent ones (never better than one patch); the rest and the
-    # depth unit's quantisation are white. Residuals larger than the model scale both up.
+    h = A @ np.linalg.solve(A.T @ A, g)  # the centre's depth is sum_i h_i z_i (linearised)
+    # the stereo noise: a share rho correlated over L pixels, the rest and the depth unit's
+    # quantisation white; residuals larger than the model scale both up
     var_model = float(depth_sigma_m(z_med, cfg)) ** 2
     var_quant = intrinsics.depth_scale**2 / 12.0
     inflate = max(1.0, resid_sigma**2 / (var_model + var_quant))
-    n_corr = max(1.0, 4.0 * np.pi * cfg.depth_correlation_px**2)
     rho = cfg.depth_correlated_fraction
-    var_corr = rho * var_model * n_corr * leverage / (1.0 + n_corr * leverage)
-    var_white = ((1.0 - rho) * var_model + var_quant) * leverage
+    var_corr = rho * var_model * correlated_variance_factor(u_px[inliers], v_px[inliers], h, cfg.depth_correlation_px)
+    var_white = ((1.0 - rho) * var_model + var_quant) * float(h @ h)
     var_z_fit = inflate * (var_corr + var_white)
     var_z = var_z_fit + cfg.depth_sigma_floor_m**2
     # Z_c's variance along the (unnormalised) centre ray; depth error moves p along the ray
@@ -209,6 +224,13 @@ def locate_code(
         dp = d_ray * z_c - ray_h * z_c**2 * (theta @ d_ray)
         cov += cfg.center_sigma_px**2 * np.outer(dp, dp)
 
+    if cfg.surface == "quadric":
+        quadric = _quadric_location(corners_px, intrinsics, depth, cfg, n_away, z_med, var_model, var_quant, rho)
+        if quadric is not None:
+            p, cov, normal, R, size, corners_cam, n_in = quadric
+
+    # where the printed code's centre really is, beyond what the pixels tell (print, paper, bending)
+    cov = cov + cfg.center_sigma_m**2 * (np.eye(3) - np.outer(normal, normal))
     loc.p_camera = p
     loc.cov_p_camera = cov
     loc.normal_camera = normal
@@ -218,3 +240,96 @@ def locate_code(
     loc.n_depth_pixels = n_in
     loc.depth_residual_m = resid_sigma
     return loc
+
+
+def _quadric_features(dxy: np.ndarray) -> np.ndarray:
+    dx, dy = dxy[:, 0], dxy[:, 1]
+    return np.column_stack([np.ones(len(dx)), dx, dy, dx * dx, dx * dy, dy * dy])
+
+
+def _quadric_location(
+    corners_px: np.ndarray, intr: CameraIntrinsics, depth: np.ndarray, cfg: LocateConfig, n_away_plane: np.ndarray,
+    z_med: float, var_model: float, var_quant: float, rho: float,
+):
+    """Centre, covariance, normal, rotation, size on a quadric fitted to the wall around the code.
+
+    On a curved wall the printed code is bent: its corners leave the tangent plane by the
+    sagitta, so a plane fit (and the diagonals' intersection) shift the centre sideways on
+    oblique views. Fitting 1/Z as a quadratic in the normalised image coordinates over the
+    wider region, intersecting the corner rays with it (an evaluation), and taking the
+    surface point under the corners' 3D mean removes that shift; on a flat wall the mean of
+    the 3D corners of a square is its centre exactly.
+    """
+    xy, z, u_px, v_px = _depth_points(
+        corners_px, max(cfg.normal_region_scale, cfg.region_scale), depth, intr, cfg, max_points=8000
+    )
+    if len(z) < 3 * cfg.min_depth_pixels:
+        return None
+    corners_n = _normalised(corners_px, intr)
+    origin = corners_n[:, :2].mean(axis=0)
+    A = _quadric_features(xy - origin)
+    w = 1.0 / z
+    floor_w = np.sqrt(var_model + var_quant) / z_med**2
+    inliers = np.ones(len(w), bool)
+    for _ in range(4):
+        if inliers.sum() < 3 * cfg.min_depth_pixels:
+            return None
+        coef = np.linalg.lstsq(A[inliers], w[inliers], rcond=None)[0]
+        resid = A @ coef - w
+        spread = 1.4826 * float(np.median(np.abs(resid[inliers])))
+        inliers = np.abs(resid) < cfg.outlier_sigmas * max(spread, floor_w)
+
+    def surface(xy_n: np.ndarray) -> np.ndarray:
+        return _quadric_features(np.atleast_2d(xy_n) - origin) @ coef
+
+    w_corners = surface(corners_n[:, :2])
+    if np.any(w_corners <= 0):
+        return None
+    corners_cam = corners_n / w_corners[:, None]
+    mean = corners_cam.mean(axis=0)
+    xy_c = mean[:2] / mean[2]
+    w_c = float(surface(xy_c)[0])
+    if w_c <= 0:
+        return None
+    ray_h = np.array([xy_c[0], xy_c[1], 1.0])
+    p = ray_h / w_c
+    # surface normal at the centre from the two tangent vectors
+    eps = 1e-4
+    P = lambda x, y: np.array([x, y, 1.0]) / float(surface(np.array([x, y]))[0])  # noqa: E731
+    t_x = P(xy_c[0] + eps, xy_c[1]) - P(xy_c[0] - eps, xy_c[1])
+    t_y = P(xy_c[0], xy_c[1] + eps) - P(xy_c[0], xy_c[1] - eps)
+    n_away = np.cross(t_x, t_y)
+    n_away /= np.linalg.norm(n_away)
+    if n_away @ p < 0:
+        n_away = -n_away
+    if n_away @ n_away_plane < np.cos(np.deg2rad(cfg.normal_max_disagreement_deg)):
+        return None
+    sides = np.linalg.norm(np.roll(corners_cam, -1, axis=0) - corners_cam, axis=1)
+    x_axis = (corners_cam[1] - corners_cam[0]) + (corners_cam[2] - corners_cam[3])
+    x_axis -= n_away * (x_axis @ n_away)
+    x_axis /= np.linalg.norm(x_axis)
+    R = np.column_stack([x_axis, np.cross(n_away, x_axis), n_away])
+
+    n_in = int(inliers.sum())
+    Ai = A[inliers]
+    g = _quadric_features((xy_c - origin)[None, :])[0]
+    h = Ai @ np.linalg.solve(Ai.T @ Ai, g)
+    resid_sigma = 1.4826 * float(np.median(np.abs((A @ coef - w)[inliers]))) * z_med**2
+    inflate = max(1.0, resid_sigma**2 / (var_model + var_quant))
+    var_corr = rho * var_model * correlated_variance_factor(u_px[inliers], v_px[inliers], h, cfg.depth_correlation_px)
+    var_white = ((1.0 - rho) * var_model + var_quant) * float(h @ h)
+    var_z = inflate * (var_corr + var_white) + cfg.depth_sigma_floor_m**2
+    z_c = float(p[2])
+    cov = var_z * np.outer(ray_h, ray_h)
+    grad = np.array([coef[1] + 2 * coef[3] * (xy_c - origin)[0] + coef[4] * (xy_c - origin)[1],
+                     coef[2] + coef[4] * (xy_c - origin)[0] + 2 * coef[5] * (xy_c - origin)[1]])
+    for axis, f in ((0, intr.fx), (1, intr.fy)):
+        d_ray = np.zeros(3)
+        d_ray[axis] = 1.0 / f
+        dp = d_ray * z_c - ray_h * z_c**2 * (grad[axis] / f)
+        cov += cfg.center_sigma_px**2 * np.outer(dp, dp)
+    # a bent code's edges are curves in the image, which the straight-edge corners do not
+    # follow: sideways uncertainty grows with the bend (the corners' offset from the surface)
+    bend_m = abs(float((p - mean) @ n_away))
+    cov += (cfg.bend_lateral_fraction * bend_m) ** 2 * (np.eye(3) - np.outer(n_away, n_away))
+    return p, cov, -n_away, R, float(sides.mean()), corners_cam, n_in

@@ -79,10 +79,12 @@ def render_view(
     depth_sigma_scale: float = 1.0,
     depth_focal_px: float = 427.3,
     min_depth_m: float = 0.17,
-    dark: float = 30.0,
+    dark: float = 30.0,  # encoded grey levels (0-255) of ink, paper and wall
     paper: float = 230.0,
     wall: float = 170.0,
     quiet_modules: int = 4,
+    gamma: float = 1 / 2.2,
+    jpeg_quality: int | None = None,
 ) -> SyntheticView:
     """One capture of a code on an infinite flat wall, with noisy registered depth."""
     rng = rng or np.random.default_rng(0)
@@ -94,8 +96,10 @@ def render_view(
     corners_cam = corners_code @ T_camera_code[:3, :3].T + T_camera_code[:3, 3]
     corners_px = intrinsics.project(corners_cam)
 
-    # area-sample the code + quiet zone region only; the rest of the image is the wall
-    image = np.full((h, w), wall, np.float64)
+    # area-sample the code + quiet zone region only, in linear light (the pixel integrates
+    # light, the optics blur it, the camera encodes it with its gamma); the rest is the wall
+    dark, paper, wall = ((np.array([dark, paper, wall]) / 255.0) ** (1.0 / gamma)).tolist()
+    linear = np.full((h, w), wall, np.float64)
     reach = (n / 2 + quiet_modules + 1) * module_m
     outer = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float) * reach
     outer_px = intrinsics.project(outer @ T_camera_code[:3, :3].T + T_camera_code[:3, 3])
@@ -115,11 +119,14 @@ def render_view(
         dark_mask[inside] = modules[row[inside], col[inside]]
         value = np.where(dark_mask, dark, value)
         hh, ww = y1 - y0 + 1, x1 - x0 + 1
-        image[y0 : y1 + 1, x0 : x1 + 1] = value.reshape(hh, supersample, ww, supersample).mean(axis=(1, 3))
+        linear[y0 : y1 + 1, x0 : x1 + 1] = value.reshape(hh, supersample, ww, supersample).mean(axis=(1, 3))
     if blur_sigma_px > 0:
-        image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
-    image = image + rng.normal(0.0, image_noise, image.shape)
+        linear = cv2.GaussianBlur(linear, (0, 0), blur_sigma_px)
+    image = 255.0 * np.clip(linear, 0.0, 1.0) ** gamma + rng.normal(0.0, image_noise, linear.shape)
     gray = np.clip(np.round(image), 0, 255).astype(np.uint8)
+    if jpeg_quality is not None:
+        ok, buf = cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        gray = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
     color = np.repeat(gray[..., None], 3, axis=2)
 
     # depth of the wall plane with D435-like, spatially correlated noise, in depth units
@@ -127,11 +134,12 @@ def render_view(
     white = rng.normal(0.0, 1.0, (h, w))
     field = white
     if depth_correlation_px > 0:
-        # a smooth field: blur white noise at a quarter of the resolution, then upsample
-        small = rng.normal(0.0, 1.0, ((h + 3) // 4, (w + 3) // 4))
-        small = cv2.GaussianBlur(small, (0, 0), depth_correlation_px / 4.0)
-        correlated = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-        correlated /= correlated.std()
+        # white noise on a coarse grid of step ``depth_correlation_px``, bicubically upsampled
+        # (the simulator's model; it averages like a Gaussian blur of sigma 0.33 * step)
+        step = max(2, int(round(depth_correlation_px)))
+        coarse = rng.normal(0.0, 1.0, (h // step + 3, w // step + 3))
+        correlated = cv2.resize(coarse, ((w // step + 3) * step, (h // step + 3) * step), interpolation=cv2.INTER_CUBIC)
+        correlated = correlated[:h, :w] / correlated.std()
         field = np.sqrt(depth_correlated_fraction) * correlated + np.sqrt(1.0 - depth_correlated_fraction) * white
     sigma = depth_sigma_scale * z**2 * 0.08 / (depth_focal_px * 0.05)
     z_noisy = z + sigma * field
