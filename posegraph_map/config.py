@@ -38,6 +38,12 @@ class ArmPriorConfig(BaseModel):
     sigma_joint_rad: float = Field(
         0.004, gt=0, description="1-sigma of each joint angle (encoder + model error) for the 'fk' source, radians."
     )
+    fk_mismatch_translation_m: float = Field(
+        0.02, gt=0, description="A reported hand pose this far (metres) from FK of its own joints is flagged and replaced by FK."
+    )
+    fk_mismatch_rotation_rad: float = Field(
+        0.035, gt=0, description="A reported hand pose rotated this much (radians, ~2 deg) from FK of its joints is flagged."
+    )
     self_calibrate: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Estimate the arm's systematic DH errors (joint offsets 2-5, a2, d3-d5) from the scan by "
@@ -74,6 +80,10 @@ class PipelineConfig(BaseModel):
     use_icp_edges: bool = Field(True, description="Add ICP edges between overlapping captures (ablation switch).")
     cache_dir: Path | None = Field(
         None, description="Folder for the per-capture cloud cache (keyed by image content); None = no cache."
+    )
+    expected_px_per_module: float = Field(
+        4.0, gt=0, description="A refined code whose modules span this many pixels (or more) in a capture is expected "
+        "to decode there; a capture that decodes none of its expected codes is flagged."
     )
     bearing_radius_m: float = Field(
         0.004, gt=0, description="Map points within this distance (metres) of a bearing-only code's ray give its range."

@@ -29,7 +29,7 @@ import numpy as np
 from posegraph_map.config import PipelineConfig, config_yaml
 from posegraph_map.datatypes import IcpEdge, QRObservation
 from posegraph_map.errors import InputError
-from posegraph_map.geometry import angle_between_rad, invert, se3_log, transform_points
+from posegraph_map.geometry import angle_between_rad, invert, pose_error, se3_log, transform_points
 from posegraph_map.progress import Progress
 from posegraph_map.session import (
     Session,
@@ -118,6 +118,60 @@ def _front_one(capture_index: int) -> CaptureFrontEnd:
     return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected)
 
 
+def undecoded_views(
+    session: Session, graph, observations: list[QRObservation], min_px_per_module: float, margin_px: float = 20.0
+) -> dict[int, list[str]]:
+    """Captures where refined codes should have been readable but none was decoded.
+
+    A code is expected in a capture when its refined centre projects inside the image, faces
+    the camera, and its modules (side / 25) span at least ``min_px_per_module`` pixels there.
+    A capture that decodes none of the codes it should see is blurred, occluded or badly
+    exposed; the list names the codes it missed.
+    """
+    cam = session.camera
+    normals: dict[str, list[np.ndarray]] = {}
+    for o in observations:
+        T = graph.T_world_camera.get(o.capture_id)
+        if o.normal_camera is not None and T is not None:
+            normals.setdefault(o.text, []).append(T[:3, :3] @ o.normal_camera)
+    decoded: dict[int, set[str]] = {}
+    for o in observations:
+        decoded.setdefault(o.capture_id, set()).add(o.text)
+    out = {}
+    for cid, T_world_camera in graph.T_world_camera.items():
+        T_camera_world = invert(T_world_camera)
+        expected = []
+        for lm in graph.landmarks:
+            if lm.size_m is None or lm.weakly_determined or lm.text not in normals:
+                continue
+            p = transform_points(T_camera_world, lm.p_world)
+            if p[2] < 0.05:
+                continue
+            n = T_camera_world[:3, :3] @ np.mean(normals[lm.text], axis=0)
+            facing = float(-n @ p / (np.linalg.norm(p) * max(np.linalg.norm(n), 1e-9)))
+            u, v = cam.project(p)[0]
+            px_per_module = lm.size_m / 25.0 * cam.fx / p[2] * facing
+            if margin_px < u < cam.width - margin_px and margin_px < v < cam.height - margin_px and px_per_module >= min_px_per_module:
+                expected.append(lm.text)
+        if expected and not (set(expected) & decoded.get(cid, set())):
+            out[cid] = sorted(set(expected))
+    return out
+
+
+def hand_pose_mismatches(session: Session, arm, config: PipelineConfig) -> dict[int, tuple[float, float]]:
+    """Captures whose reported hand pose disagrees with forward kinematics of their joints.
+
+    Returns {capture id: (translation m, rotation rad)} beyond the configured tolerance: the
+    controller's pose and its encoders cannot both be right, and the encoders are the raw data.
+    """
+    out = {}
+    for c in session.captures:
+        t_err, r_err = pose_error(c.T_base_hand, arm.forward(c.joints_rad))
+        if t_err > config.arm.fk_mismatch_translation_m or r_err > config.arm.fk_mismatch_rotation_rad:
+            out[c.id] = (t_err, r_err)
+    return out
+
+
 def run_front_end(session: Session, config: PipelineConfig, progress: Progress) -> dict[int, CaptureFrontEnd]:
     n = len(session.captures)
     out: dict[int, CaptureFrontEnd] = {}
@@ -151,16 +205,16 @@ def hand_poses(session: Session, config: PipelineConfig) -> tuple[dict[int, np.n
     if source == "fk" and not session.has_joints:
         raise InputError(session.root / "captures.csv", "arm.source is 'fk' but the session has no joint columns q1..q6")
     poses, covs = {}, {}
-    arm = None
-    if source == "fk":
-        arm = session.load_arm()
+    arm = session.load_arm() if session.has_joints else None
+    mismatched = hand_pose_mismatches(session, arm, config) if arm is not None else {}
     base_cov = np.diag([config.arm.sigma_rotation_rad**2] * 3 + [config.arm.sigma_translation_m**2] * 3)
     for c in session.captures:
-        if arm is not None:
+        if source == "fk":
             poses[c.id] = arm.forward(c.joints_rad)
             covs[c.id] = arm.hand_covariance(c.joints_rad, config.arm.sigma_joint_rad) + 1e-8 * np.eye(6)
         else:
-            poses[c.id] = c.T_base_hand
+            # a reported pose that contradicts the capture's own encoders is replaced by FK
+            poses[c.id] = arm.forward(c.joints_rad) if c.id in mismatched else c.T_base_hand
             covs[c.id] = base_cov
     return poses, covs, source
 
@@ -255,19 +309,30 @@ def refine(
     front = run_front_end(session, cfg, progress)
     timings["front_end_s"] = time.perf_counter() - t
     empty = [cid for cid, fe in front.items() if fe.valid_depth_fraction == 0.0]
-    if empty:
-        warnings.append(f"captures with empty depth (QR bearings and arm prior only, no cloud): {empty}")
     if len(empty) == len(front):
         raise InputError(session.root / "captures.csv", "every depth image of the session is empty (all zeros)")
 
     T_base_hand, cov_hand, source = hand_poses(session, cfg)
-    seed_T, seed_qr = seed_method(session, front, T_base_hand)
+    seed_T, seed_qr = seed_method(session, front, {c.id: c.T_base_hand for c in session.captures})
+    flags: dict[int, list[str]] = {}
+    if session.has_joints:
+        for cid, (t_err, r_err) in hand_pose_mismatches(session, session.load_arm(), cfg).items():
+            flags.setdefault(cid, []).append(
+                f"reported hand pose is {t_err * 1e3:.1f} mm / {np.degrees(r_err):.2f} deg from FK of its joints (FK used)"
+            )
+    for cid in empty:
+        flags.setdefault(cid, []).append("depth image is empty (QR bearings and arm prior only, no cloud)")
+    for cid, why in sorted(flags.items()):
+        warnings.append(f"capture {cid}: " + "; ".join(why))
 
     t = time.perf_counter()
     edges: list[IcpEdge] = []
     if cfg.use_icp_edges:
         clouds = {cid: fe.cloud for cid, fe in front.items() if fe.cloud is not None}
-        poses = {cid: seed_T[cid] for cid in clouds}
+        poses = {  # ICP starts from the arm prior (FK where the reported pose contradicts the joints)
+            c.id: session.stations[c.station].T_world_base @ T_base_hand[c.id] @ session.T_hand_camera
+            for c in session.captures if c.id in clouds
+        }
         depths = {cid: clouds[cid].median_depth_m for cid in clouds}
         pairs = candidate_pairs(poses, session.camera, cfg.clouds, median_depth_m=depths)
         with progress.stage("ICP edges", total=len(pairs)) as advance:
@@ -296,6 +361,10 @@ def refine(
             graph, calibration = self_calibrate_arm(session, graph, cov_hand, cfg, solve)
     timings["graph_s"] = time.perf_counter() - t
     warnings.extend(graph.warnings)
+    for cid, missed in undecoded_views(session, graph, observations, cfg.expected_px_per_module).items():
+        why = f"no QR code decoded although {', '.join(missed)} should be readable (blurred or occluded image?)"
+        flags.setdefault(cid, []).append(why)
+        warnings.append(f"capture {cid}: {why}")
 
     points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
     if fuse_map:
@@ -323,7 +392,8 @@ def refine(
         session=session, config=cfg, graph=graph, front_end=front, edges=edges,
         map_points=points, map_colors=colors,
         seed_T_world_camera=seed_T, seed_qr=seed_qr, timings=timings, warnings=warnings,
-        report={"hand_pose_source": source, "arm_calibration": calibration},
+        report={"hand_pose_source": source, "arm_calibration": calibration,
+                "capture_flags": {str(k): v for k, v in sorted(flags.items())}},
     )
 
 
@@ -443,7 +513,7 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
         },
         "residuals": residuals,
         "outliers": g.outliers,
-        "flagged_captures": g.flagged_captures,
+        "flagged_captures": sorted(set(g.flagged_captures) | {int(k) for k in result.report.get("capture_flags", {})}),
         "optimizer": {"cost_per_iteration": [float(c) for c in g.cost_per_iteration]},
         "map_points": int(len(result.map_points)),
         "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s") and k != "total_s"},
