@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posegraph_map.geometry import adjoint, invert, make_T, matrix_from_rotvec, se3_exp, se3_log
+from posegraph_map.geometry import adjoint, invert, make_T, matrix_from_rotvec, se3_exp
 from posegraph_map.kinematics import DHArm
 from posegraph_map.simulator.config import RobotConfig
 
