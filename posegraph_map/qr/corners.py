@@ -106,8 +106,9 @@ def _edge_points(
     # a bilinear profile's derivative is piecewise constant (flat over each pixel): smooth it
     # over one pixel so the peak search lands in the middle of the steepest pixel, not at its end
     box = int(round(1.0 / step)) | 1
-    kernel = np.ones(box) / box
-    deriv_peak = np.apply_along_axis(lambda r: np.convolve(r, kernel, mode="same"), 1, deriv)
+    padded = np.pad(deriv, ((0, 0), (box // 2, box // 2)), mode="edge")
+    csum = np.concatenate([np.zeros((len(deriv), 1)), np.cumsum(padded, axis=1)], axis=1)
+    deriv_peak = (csum[:, box:] - csum[:, :-box]) / box
     # a local maximum nearest to s = 0 among the strong ones
     strong = deriv_peak > 0.35 * np.maximum(np.percentile(deriv_peak.max(axis=1), 80), 1e-6)
     peak = np.zeros_like(strong)
@@ -196,7 +197,7 @@ def refine_corners_by_edges(
         trusted_start = side in (0, 3)  # TL->TR starts at TL; BL->TL starts at BL
         trusted_end = side in (0, 1)  # TL->TR ends at TR; TR->BR starts at TR
         line = None
-        search = max(1.5, 0.6 * module_px) + 1.0
+        search = min(max(1.5, 0.6 * module_px) + 1.0, 5.0)  # decoder corners are within a few px
         window = float(np.clip(0.45 * module_px, 1.25, 3.0))
         for iteration in range(2):
             pts, strength, t = _edge_points(image, a, b, outward, search, polarity=1.0, window_px=window)

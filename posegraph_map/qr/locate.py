@@ -104,6 +104,11 @@ def correlated_variance_factor(u: np.ndarray, v: np.ndarray, h: np.ndarray, corr
     return float(4.0 * np.pi * correlation_px**2 * np.sum(h * blurred[v - v0, u - u0]))
 
 
+def _lsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least squares by the normal equations (few, well-scaled columns; 10x faster than SVD)."""
+    return np.linalg.solve(A.T @ A, A.T @ b)
+
+
 def _fit_inverse_depth_plane(
     xy: np.ndarray, w: np.ndarray, tol_w: float, cfg: LocateConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -129,12 +134,12 @@ def _fit_inverse_depth_plane(
         best_inliers = np.abs(A @ best_theta - w) < tol_w
         if best_inliers.sum() < 3:
             best_inliers = np.ones(len(w), bool)
-    theta = np.linalg.lstsq(A[best_inliers], w[best_inliers], rcond=None)[0]
+    theta = _lsq(A[best_inliers], w[best_inliers])
     for _ in range(2):  # re-select inliers against the refitted plane
         inliers = np.abs(A @ theta - w) < tol_w
         if inliers.sum() < 3:
             break
-        theta = np.linalg.lstsq(A[inliers], w[inliers], rcond=None)[0]
+        theta = _lsq(A[inliers], w[inliers])
     return theta, np.abs(A @ theta - w) < tol_w
 
 
@@ -176,7 +181,7 @@ def locate_code(
 
     # plane n . p = 1 with n = theta: unit normal towards the camera is -theta/|theta|
     n_away = theta / np.linalg.norm(theta)
-    if cfg.normal_region_scale > cfg.region_scale:
+    if cfg.normal_region_scale > cfg.region_scale and cfg.surface == "plane":
         # the wall around the code gives a better tilt (a symmetric region on a curved wall
         # still yields the tangent plane's slope at the centre)
         xy_n, z_n, _, _ = _depth_points(corners_px, cfg.normal_region_scale, depth, intrinsics, cfg, max_points=6000)
@@ -274,7 +279,7 @@ def _quadric_location(
     for _ in range(4):
         if inliers.sum() < 3 * cfg.min_depth_pixels:
             return None
-        coef = np.linalg.lstsq(A[inliers], w[inliers], rcond=None)[0]
+        coef = _lsq(A[inliers], w[inliers])
         resid = A @ coef - w
         spread = 1.4826 * float(np.median(np.abs(resid[inliers])))
         inliers = np.abs(resid) < cfg.outlier_sigmas * max(spread, floor_w)
