@@ -64,9 +64,10 @@ def test_edge_refinement_beats_decoder_corners_over_many_views() -> None:
 def test_3d_centre_size_normal_and_covariance_are_honest() -> None:
     rng = np.random.default_rng(2026)
     # the default centre-pixel sigma is calibrated on the simulator's images; these ideal
-    # renders have 0.015 px centre noise (measured), so the propagation is checked with that
+    # renders have 0.015 px median 2D centre error (measured), i.e. 0.013 px per axis, so the
+    # propagation is checked with that
     cfg = QRConfig()
-    cfg.locate.center_sigma_px = 0.015
+    cfg.locate.center_sigma_px = 0.013
     errors, sizes, normals, chi2 = [], [], [], []
     n_trials, missed = 60, 0
     for trial in range(n_trials):

@@ -103,10 +103,11 @@ class LocateConfig(BaseModel):
         0.85, ge=0.0, le=1.0, description="Share of the per-pixel depth noise variance that is spatially correlated."
     )
     depth_correlation_px: float = Field(
-        8.0, ge=0.0,
+        6.5, ge=0.0,
         description="Correlation length of the correlated depth noise in the colour image, pixels: the sigma L of the "
         "Gaussian blur of white noise with the same correlation (C(r) = exp(-r^2 / 4 L^2)). White noise interpolated "
-        "bicubically from a grid of step s averages like L = 0.33 s (measured; the simulator's 24 px grid: L = 8 px).",
+        "bicubically from a grid of step s averages over a square like L = 0.33 s; 6.5 px is calibrated on the "
+        "simulator's truth (24 px grid; mean chi2 of the centre 0.5-1.8 per axis).",
     )
     depth_sigma_floor_m: float = Field(
         0.0001, ge=0.0, description="Systematic depth error per observation that no averaging removes, metres."
