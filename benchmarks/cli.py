@@ -10,8 +10,10 @@ from benchmarks.harness import DEFAULT_CACHE, REPO, BenchOptions, run_benchmark
 
 
 def options_from(quick: bool, out: Path | None, cache: Path | None, plots: Path | None, seed: int, workers: int,
-                 scaling: str | None) -> BenchOptions:
+                 scaling: str | None, extra_scaling: str | None = None) -> BenchOptions:
     kw: dict = {"seed": seed, "workers": workers, "cache": cache or DEFAULT_CACHE}
+    if extra_scaling:
+        kw["extra_scaling"] = tuple((int(n), res) for n, res in (item.split("@") for item in extra_scaling.split(",") if item))
     if out is not None:
         kw["out"] = out
     kw["plots_dir"] = plots if plots is not None else Path(kw.get("out", REPO / "BENCHMARKS.md")).resolve().parent / "docs" / "benchmarks"
@@ -33,11 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="simulator seed")
     ap.add_argument("--workers", type=int, default=2, help="worker processes of the pipeline")
     ap.add_argument("--scaling", default=None, help="comma-separated capture counts of the scaling points, e.g. 25,100")
+    ap.add_argument("--extra-scaling", default=None,
+                    help="extra scaling points at another colour resolution, e.g. 1000@640x480 (cheaper to simulate)")
     ap.add_argument("--from-results", type=Path, default=None,
                     help="only rewrite the report from an earlier run's results.json (in CACHE/results/)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    opts = options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling)
+    opts = options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling, args.extra_scaling)
     if args.from_results is not None:
         import json
 

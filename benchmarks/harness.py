@@ -46,6 +46,8 @@ class BenchOptions:
     scaling_scenario: str = "paper"
     scaling_captures: tuple[int, ...] = (25, 100, 400, 1000)
     scaling_overrides: dict = field(default_factory=dict)
+    # extra scaling points at another colour resolution, e.g. ((1000, "640x480"),): cheaper to simulate
+    extra_scaling: tuple[tuple[int, str], ...] = ()
     methods: tuple[str, ...] | None = None  # None = every method
     ablations: tuple[str, ...] | None = None  # None = every ablation
     # per scenario, which ablations run (a scenario not listed runs ``ablations``): each planted
@@ -221,6 +223,17 @@ def run_benchmark(opts: BenchOptions) -> dict:
         point["floor"] = floor_point(folder, work / f"scaling-{n}-floor.json", opts)
         point.update(target_captures=n, scale=scale, scenario=opts.scaling_scenario)
         results["scaling"].append(point)
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    for n, resolution in opts.extra_scaling:
+        overrides = {**opts.scaling_overrides, "imaging.resolution": resolution}
+        scale = scale_for_captures(opts.scaling_scenario, n, overrides)
+        _say(f"simulating {opts.scaling_scenario} at scale {scale}, {resolution} (~{n} captures)")
+        folder = ensure_session(opts.scaling_scenario, opts.cache, opts.seed, scale, overrides)
+        _say(f"extra scaling point {n} at {resolution}: {capture_count(folder)} captures")
+        point = run_point(folder, work / f"extra-{n}-{resolution}-run.json", opts)
+        point["floor"] = floor_point(folder, work / f"extra-{n}-{resolution}-floor.json", opts)
+        point.update(target_captures=n, scale=scale, scenario=opts.scaling_scenario, resolution=resolution)
+        results.setdefault("extra_scaling", []).append(point)
         (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
     results["meta"]["benchmark_wall_s"] = time.perf_counter() - t_all
     (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))

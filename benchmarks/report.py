@@ -125,6 +125,16 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
             out.append((f"1000 captures: {label}", f"not measured; extrapolated from {', '.join(map(str, ns))} captures "
                         f"(log-log slope {k:.2f}): about {guess:.0f} {unit}", "not measured",
                         "the 1000-capture session was not simulated in this run (see the scaling section)"))
+    for extra in results.get("extra_scaling", []):
+        if extra.get("target_captures") != 1000 or big is not None:
+            continue
+        res = extra.get("resolution", "?")
+        ok = extra["total_s"] < 300
+        out.append((f"1000 captures: end to end under 5 min (measured at {res})", f"{extra['total_s']:.0f} s "
+                    f"({extra['captures']} captures)", _verdict(ok) + f" at {res}", "" if ok else _time_limit(extra)))
+        ok = extra["peak_rss_mb"] < 4096
+        out.append((f"1000 captures: peak memory under 4 GB (measured at {res})", f"{extra['peak_rss_mb']:.0f} MB",
+                    _verdict(ok) + f" at {res}", "" if ok else _memory_limit(extra)))
     if big:
         ok = big["total_s"] < 300
         out.append(("1000 captures: end to end under 5 min", f"{big['total_s']:.0f} s ({big['captures']} captures)",
@@ -292,6 +302,15 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
                      {"peak RSS": (ns, [p["peak_rss_mb"] for p in pts])}, (1.0,))
         md += [f"![time per stage against captures, log-log]({rel}/scaling-time.png)", "",
                f"![peak memory against captures, log-log]({rel}/scaling-memory.png)", ""]
+    extras = results.get("extra_scaling", [])
+    if extras:
+        md += ["## Extra scaling points", "",
+               "Sessions too large to simulate at the default resolution within the benchmark session's time were "
+               "measured at a lower colour resolution: the front-end and fusion (per pixel) are cheaper there, ICP and "
+               "the graph (per capture, on clouds downsampled to a fixed spacing) cost about the same.", ""]
+        for e in extras:
+            md += [f"`{e['scenario']}` at scale {e.get('scale')}, {e.get('resolution', '?')}: {e['captures']} captures.", ""]
+        md += [scaling_table(extras), "", stage_memory_table(extras), ""]
     out.write_text("\n".join(md).rstrip() + "\n")
 
 

@@ -29,6 +29,9 @@ def bench_command(
     seed: int = typer.Option(0, "--seed", help="Simulator seed."),
     workers: int = typer.Option(2, "--workers", help="Worker processes of the pipeline."),
     scaling: Optional[str] = typer.Option(None, "--scaling", help="Capture counts of the scaling points, e.g. 25,100,400,1000."),
+    extra_scaling: Optional[str] = typer.Option(
+        None, "--extra-scaling", help="Extra scaling points at another colour resolution, e.g. 1000@640x480 (cheaper to simulate)."
+    ),
 ) -> None:
     """Benchmark posegraph-map against the seed method, OpenCV hand-eye + merge and Open3D multiway registration.
 
@@ -44,7 +47,7 @@ def bench_command(
     cli = _import_benchmarks()
     from benchmarks.harness import run_benchmark
 
-    run_benchmark(cli.options_from(quick, out, cache, plots, seed, workers, scaling))
+    run_benchmark(cli.options_from(quick, out, cache, plots, seed, workers, scaling, extra_scaling))
 
 
 def register(app: typer.Typer) -> None:
