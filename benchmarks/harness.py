@@ -256,11 +256,11 @@ def _meta(opts: BenchOptions) -> dict:
     import cv2
     import open3d
 
-    try:
-        import gtsam
+    from importlib.metadata import PackageNotFoundError, version
 
-        gtsam_version = getattr(gtsam, "__version__", "?")
-    except ImportError:  # pragma: no cover
+    try:
+        gtsam_version = version("gtsam")
+    except PackageNotFoundError:  # pragma: no cover
         gtsam_version = "missing"
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     return {

@@ -8,6 +8,7 @@ process and, separately, for its largest waited-for child.
 
 from __future__ import annotations
 
+import os
 import resource
 import sys
 import threading
@@ -24,6 +25,15 @@ except ImportError:  # pragma: no cover - depends on the environment
     psutil = None
 
 _MAXRSS_UNIT = 1 if sys.platform == "darwin" else 1024  # ru_maxrss is KiB on Linux, bytes on macOS
+
+
+def cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its finished children so far.
+
+    Unlike wall-clock time this hardly changes when other processes compete for the cores.
+    """
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def maxrss_mb() -> dict[str, float]:
@@ -85,6 +95,8 @@ class StageRecord:
     name: str
     start: float
     end: float = float("nan")
+    cpu_start: float = 0.0
+    cpu_end: float = float("nan")
 
     @property
     def seconds(self) -> float:
@@ -99,18 +111,19 @@ class StageProgress(Progress):
 
     @contextmanager
     def stage(self, name: str, total: int | None = None) -> Iterator[Advance]:
-        rec = StageRecord(name, time.perf_counter())
+        rec = StageRecord(name, time.perf_counter(), cpu_start=cpu_s())
         self.stages.append(rec)
         try:
             yield lambda n=1: None
         finally:
             rec.end = time.perf_counter()
+            rec.cpu_end = cpu_s()
 
     def table(self, sampler: MemorySampler | None = None) -> list[dict]:
         """Per stage: seconds and (with a sampler) peak RSS in MB during the stage."""
         rows = []
         for r in self.stages:
-            row = {"stage": r.name, "seconds": r.seconds}
+            row = {"stage": r.name, "seconds": r.seconds, "cpu_s": r.cpu_end - r.cpu_start}
             if sampler is not None:
                 row["peak_rss_mb"] = sampler.peak_mb(r.start, r.end + sampler.interval_s)
             rows.append(row)

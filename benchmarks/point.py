@@ -23,7 +23,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from benchmarks.monitor import MemorySampler, StageProgress, maxrss_mb
+from benchmarks.monitor import MemorySampler, StageProgress, cpu_s, maxrss_mb
 
 _FLOOR: dict = {}
 
@@ -51,6 +51,7 @@ def measure_floor(session_dir: Path, workers: int) -> dict:
     n = len(session.captures)
     with MemorySampler() as mem:
         t = time.perf_counter()
+        cpu0 = cpu_s()
         if workers <= 1:
             _floor_init(session)
             decoded = sum(_floor_one(k) for k in range(n))
@@ -59,7 +60,8 @@ def measure_floor(session_dir: Path, workers: int) -> dict:
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_floor_init, initargs=(session,)) as pool:
                 decoded = sum(pool.map(_floor_one, range(n), chunksize=max(1, min(8, n // (4 * workers)))))
         floor_s = time.perf_counter() - t
-    return {"captures": n, "floor_s": floor_s, "load_s": t - t0, "codes_decoded": decoded, "workers": workers,
+        floor_cpu_s = cpu_s() - cpu0
+    return {"captures": n, "floor_s": floor_s, "floor_cpu_s": floor_cpu_s, "load_s": t - t0, "codes_decoded": decoded, "workers": workers,
             "peak_rss_mb": mem.peak_mb(), **maxrss_mb()}
 
 
@@ -73,8 +75,10 @@ def measure_run(session_dir: Path, workers: int) -> dict:
     try:
         with MemorySampler() as mem:
             t = time.perf_counter()
+            cpu0 = cpu_s()
             result = run(session_dir, tmp / "out", cfg, stages, recorder_mode="save")
             total_s = time.perf_counter() - t
+            total_cpu_s = cpu_s() - cpu0
         out_mb = sum(p.stat().st_size for p in (tmp / "out").rglob("*") if p.is_file()) / 2**20
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -82,6 +86,7 @@ def measure_run(session_dir: Path, workers: int) -> dict:
     return {
         "captures": len(result.session.captures),
         "total_s": total_s,
+        "total_cpu_s": total_cpu_s,
         "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s")},
         "stages": stages.table(mem),
         "peak_rss_mb": mem.peak_mb(),

@@ -110,9 +110,8 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
                         _verdict(ok), "" if ok else _hand_eye_limit(ours, rows)))
     e2e = results.get("end_to_end")
     if e2e:
-        ok = e2e["total_s"] < 20
-        out.append((f"{e2e['scenario']}: end to end under 20 s on 2 cores", f"{e2e['total_s']:.1f} s "
-                    f"({e2e['total_s'] / e2e['floor']['floor_s']:.1f}× the decode floor)", _verdict(ok),
+        verdict, ok = _time_verdict(e2e, 20)
+        out.append((f"{e2e['scenario']}: end to end under 20 s on 2 cores", _time_text(e2e), verdict,
                     "" if ok else _time_limit(e2e)))
     pts = {p["target_captures"]: p for p in results.get("scaling", [])}
     big = pts.get(1000)
@@ -129,27 +128,60 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
         if extra.get("target_captures") != 1000 or big is not None:
             continue
         res = extra.get("resolution", "?")
-        ok = extra["total_s"] < 300
-        out.append((f"1000 captures: end to end under 5 min (measured at {res})", f"{extra['total_s']:.0f} s "
-                    f"({extra['captures']} captures)", _verdict(ok) + f" at {res}", "" if ok else _time_limit(extra)))
+        verdict, ok = _time_verdict(extra, 300)
+        out.append((f"1000 captures: end to end under 5 min (measured at {res})", _time_text(extra) +
+                    f", {extra['captures']} captures", verdict + f" at {res}", "" if ok else _time_limit(extra)))
         ok = extra["peak_rss_mb"] < 4096
         out.append((f"1000 captures: peak memory under 4 GB (measured at {res})", f"{extra['peak_rss_mb']:.0f} MB",
                     _verdict(ok) + f" at {res}", "" if ok else _memory_limit(extra)))
     if big:
-        ok = big["total_s"] < 300
-        out.append(("1000 captures: end to end under 5 min", f"{big['total_s']:.0f} s ({big['captures']} captures)",
-                    _verdict(ok), "" if ok else _time_limit(big)))
+        verdict, ok = _time_verdict(big, 300)
+        out.append(("1000 captures: end to end under 5 min", _time_text(big) + f", {big['captures']} captures",
+                    verdict, "" if ok else _time_limit(big)))
         ok = big["peak_rss_mb"] < 4096
         out.append(("1000 captures: peak memory under 4 GB", f"{big['peak_rss_mb']:.0f} MB (RSS, process + workers)",
                     _verdict(ok), "" if ok else _memory_limit(big)))
         if 100 in pts:
-            k = big["total_s"] / pts[100]["total_s"]
+            key = "total_cpu_s" if "total_cpu_s" in big and "total_cpu_s" in pts[100] else "total_s"
+            k = big[key] / pts[100][key]
             out.append(("time(1000) / time(100) ≤ 12", f"{k:.1f}", _verdict(k <= 12), "" if k <= 12 else _growth_limit(pts[100], big)))
     return out
 
 
 def _verdict(ok: bool) -> str:
     return "met" if ok else "**not met**"
+
+
+def _time_text(point: dict) -> str:
+    text = f"wall {point['total_s']:.1f} s"
+    if "total_cpu_s" in point:
+        text += f", CPU {point['total_cpu_s']:.1f} s"
+    floor = point.get("floor", {})
+    if floor.get("floor_s"):
+        text += f" ({point['total_s'] / floor['floor_s']:.1f}× the decode floor's wall time"
+        if floor.get("floor_cpu_s") and "total_cpu_s" in point:
+            text += f", {point['total_cpu_s'] / floor['floor_cpu_s']:.1f}× its CPU time"
+        text += ")"
+    return text
+
+
+def _time_verdict(point: dict, limit_s: float) -> tuple[str, bool]:
+    """Verdict on a wall-clock limit; on a loaded machine the CPU time bounds the idle wall time.
+
+    On an idle 2-core machine the wall time lies between CPU / 2 (everything parallel) and the
+    CPU time (everything serial), I/O waits aside.
+    """
+    if point["total_s"] < limit_s:
+        return "met", True
+    cpu = point.get("total_cpu_s")
+    la = point.get("load_average") or [0.0]
+    if cpu is None or max(la) <= 2.5:
+        return "**not met**", False
+    if cpu < limit_s:
+        return "met on an idle machine (CPU time below the limit; the loaded wall time is not)", True
+    if cpu / 2 > limit_s:
+        return "**not met** (even CPU / 2 is over)", False
+    return "undecided (limit between CPU / 2 and CPU time; the machine was loaded)", False
 
 
 def _accuracy_limit(key: str, ours: dict, seed: dict, rows: list[dict]) -> str:
@@ -221,8 +253,10 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
         "* **seed (paper)**: the seed paper's answer: reported hand poses, nominal hand-eye, QR centres from "
         "depth averaged per text, clouds merged as they are.",
         "* **opencv-⟨method⟩**: classical calibration, then merge (what easy_handeye / MoveIt users do). "
-        "The target is the QR code seen in most captures of one station; its pose per capture comes from "
-        "`solvePnP(IPPE_SQUARE)` on the refined corners with the side length measured from depth. "
+        "With no chessboard on the wall, the target is a board made of every QR code, its geometry from a first "
+        "merge (reported poses, nominal hand-eye: each code's centre and depth-plane frame averaged); a capture's "
+        "board pose is `solvePnP` on the corners of every board code it sees (IPPE_SQUARE on the largest code "
+        "first); one station's captures are used. "
         "`cv2.calibrateHandEye` (Tsai, Park, Horaud, Andreff, Daniilidis) with the reported hand poses, and "
         "`cv2.calibrateRobotWorldHandEye` (Shah, Li: `rw-shah`, `rw-li`); then the seed's merge with that "
         "hand-eye. The wrappers recover a known hand-eye to 1e-6 on exact data and reproduce ViSP's "
@@ -271,8 +305,8 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
     e2e = results.get("end_to_end")
     if e2e:
         md += [f"## End to end: `posegraph-map run` on `{e2e['scenario']}`", "",
-               f"{e2e['captures']} captures: {e2e['total_s']:.1f} s in total (every output written, recording "
-               f"included; {e2e['process_wall_s']:.1f} s with interpreter start and imports), peak RSS "
+               f"{e2e['captures']} captures: {_time_text(e2e)} in total (every output written, recording "
+               f"included; {e2e['process_wall_s']:.1f} s wall with interpreter start and imports), peak RSS "
                f"{e2e['peak_rss_mb']:.0f} MB. Decode floor (read every colour and depth image and run the QR "
                f"decoder, {e2e['floor']['workers']} processes): {e2e['floor']['floor_s']:.1f} s, so the pipeline "
                f"costs {e2e['total_s'] / e2e['floor']['floor_s']:.1f}× the floor. 1-minute load average of the "
@@ -285,16 +319,22 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
                "Each point is `posegraph-map run` in its own process (peaks separate); memory is the resident set "
                "of the process and its worker processes, sampled every 50 ms (psutil) — `ru_maxrss` is given too. "
                "'machine load' is the 1-minute load average before → after the point: on 2 cores anything above 2 "
-               "means other processes were competing and every time is inflated.", ""]
+               "means other processes were competing and every wall time is inflated. CPU time (user + system of "
+               "the process and its workers) hardly depends on the load: on an idle 2-core machine the wall time "
+               "would lie between CPU / 2 and the CPU time.", ""]
         md += [scaling_table(pts), ""]
         ns = [p["captures"] for p in pts]
         slopes = {label: loglog_slope(ns, [_stage_s(p, key) for p in pts]) for key, label in STAGES}
         slopes["total"] = loglog_slope(ns, [p["total_s"] for p in pts])
         slopes["floor"] = loglog_slope(ns, [p["floor"]["floor_s"] for p in pts])
+        if all("total_cpu_s" in p for p in pts):
+            slopes["total CPU"] = loglog_slope(ns, [p["total_cpu_s"] for p in pts])
         md += ["Log-log slope of time against captures (1 = linear, 2 = quadratic): "
                + ", ".join(f"{k} {v:.2f}" for k, v in slopes.items() if math.isfinite(v)) + ".", ""]
         md += [stage_memory_table(pts), ""]
         series = {"total": (ns, [p["total_s"] for p in pts]), "decode floor": (ns, [p["floor"]["floor_s"] for p in pts])}
+        if all("total_cpu_s" in p for p in pts):
+            series["total CPU"] = (ns, [p["total_cpu_s"] for p in pts])
         for key, label in STAGES:
             series[label] = (ns, [_stage_s(p, key) for p in pts])
         loglog_chart(plots_dir / "scaling-time.png", "posegraph-map run: time per stage", "captures", "seconds", series, (1.0, 2.0))
@@ -315,26 +355,39 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
 
 
 def stage_table(points: list[dict]) -> str:
-    header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "decode floor s",
-              "total / floor", "peak RSS MB"]
+    header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "total CPU s",
+              "decode floor s (CPU s)", "total / floor (CPU)", "peak RSS MB"]
     rows = []
     for p in points:
         rows.append([str(p["captures"]), *(_f(_stage_s(p, key), 2) for key, _ in STAGES), _f(_other_s(p), 2),
-                     _f(p["total_s"], 1), _f(p["floor"]["floor_s"], 1), _f(p["total_s"] / p["floor"]["floor_s"], 1),
+                     _f(p["total_s"], 1), _f(p.get("total_cpu_s"), 1), _floor_cell(p), _ratio_cell(p),
                      _f(p["peak_rss_mb"], 0)])
     return table(header, rows)
 
 
+def _floor_cell(p: dict) -> str:
+    f = p["floor"]
+    return f"{f['floor_s']:.1f}" + (f" ({f['floor_cpu_s']:.1f})" if "floor_cpu_s" in f else "")
+
+
+def _ratio_cell(p: dict) -> str:
+    f = p["floor"]
+    text = f"{p['total_s'] / f['floor_s']:.1f}"
+    if "floor_cpu_s" in f and "total_cpu_s" in p and f["floor_cpu_s"] > 0:
+        text += f" ({p['total_cpu_s'] / f['floor_cpu_s']:.1f})"
+    return text
+
+
 def scaling_table(points: list[dict]) -> str:
-    header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "decode floor s",
-              "total / floor", "peak RSS MB", "ru_maxrss self / child MB", "ICP edges", "QR RMSE mm", "hand-eye mm",
-              "machine load"]
+    header = ["captures", *(label + " s" for _, label in STAGES), "load/write/recording s", "total s", "total CPU s",
+              "decode floor s (CPU s)", "total / floor (CPU)", "peak RSS MB", "ru_maxrss self / child MB", "ICP edges",
+              "QR RMSE mm", "hand-eye mm", "machine load"]
     rows = []
     for p in points:
         acc = p.get("accuracy", {}).get("posegraph_map", {})
         rows.append([
             str(p["captures"]), *(_f(_stage_s(p, key), 2) for key, _ in STAGES), _f(_other_s(p), 2), _f(p["total_s"], 1),
-            _f(p["floor"]["floor_s"], 1), _f(p["total_s"] / p["floor"]["floor_s"], 1), _f(p["peak_rss_mb"], 0),
+            _f(p.get("total_cpu_s"), 1), _floor_cell(p), _ratio_cell(p), _f(p["peak_rss_mb"], 0),
             f"{p['self_mb']:.0f} / {p['children_mb']:.0f}", str(p.get("icp_edges", "–")),
             _f(acc.get("qr", {}).get("rmse_mm"), 2), _f(acc.get("hand_eye", {}).get("translation_mm"), 2),
             _load(p),
@@ -357,5 +410,6 @@ def stage_memory_table(points: list[dict]) -> str:
     for p in points:
         by = {s["stage"]: s for s in p.get("stages", [])}
         rows.append([str(p["captures"])] + [
-            f"{by[n]['seconds']:.1f} s / {by[n]['peak_rss_mb']:.0f} MB" if n in by else "–" for n in names])
-    return "Per stage (time / peak RSS during the stage):\n\n" + table(["captures", *names], rows)
+            (f"{by[n]['seconds']:.1f} s" + (f" / {by[n]['cpu_s']:.1f} CPU s" if "cpu_s" in by[n] else "")
+             + f" / {by[n]['peak_rss_mb']:.0f} MB") if n in by else "–" for n in names])
+    return "Per stage (wall time / CPU time / peak RSS during the stage):\n\n" + table(["captures", *names], rows)
