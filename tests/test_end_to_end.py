@@ -1,0 +1,85 @@
+"""End to end on small simulated scans: simulate -> posegraph-map run -> compare with truth/.
+
+The scenarios are the shipped `paper` and `faults` walls cut down (fewer codes and captures,
+640x480) so the whole file runs in about a minute on two cores.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+from posegraph_map import cli
+
+pytestmark = pytest.mark.slow
+
+
+def _small(base: str, folder, name: str, **faults) -> object:
+    from posegraph_map.simulator.config import load_scenario
+
+    data = load_scenario(base).model_dump(mode="json")
+    data["name"] = name
+    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 40]
+    data["captures"]["far_per_station"] = 8
+    data["imaging"]["resolution"] = "640x480"
+    if faults:
+        data["faults"] = {**data.get("faults", {}), **faults}
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def small_paper(tmp_path_factory):
+    from posegraph_map.simulator import simulate
+
+    base = tmp_path_factory.mktemp("e2e")
+    session = base / "session"
+    simulate(_small("paper", base, "paper-small"), session, seed=3)
+    out = base / "out"
+    assert cli.main(["run", str(session), "--out", str(out), "--quiet"]) == 0
+    return session, out, json.loads((out / "report.json").read_text())
+
+
+def test_every_code_is_mapped_and_beats_the_seed_method(small_paper):
+    session, out, report = small_paper
+    truth = yaml.safe_load((session / "truth" / "faults.yaml").read_text()) if (session / "truth" / "faults.yaml").exists() else {}
+    assert not truth  # no planted faults here
+    ours, seed = report["accuracy"]["posegraph_map"], report["accuracy"]["seed_method"]
+    assert ours["qr"]["codes_found"] == ours["qr"]["codes_true"]
+    assert ours["qr"]["rmse_mm"] < seed["qr"]["rmse_mm"]
+    assert ours["hand_eye"]["rotation_deg"] < seed["hand_eye"]["rotation_deg"]
+    assert ours["cameras"]["position_median_mm"] < seed["cameras"]["position_median_mm"]
+    assert ours["map"]["p95_mm"] < seed["map"]["p95_mm"]
+    # the reported QR sigmas are not wildly over-confident
+    assert max(ours["qr"]["mean_normalised_sq_error_xyz"]) < 10.0
+
+
+def test_qr_map_rows_match_the_report(small_paper):
+    _, out, report = small_paper
+    rows = (out / "qr_map.csv").read_text().strip().splitlines()[1:]
+    assert len(rows) == report["codes"]["found"]
+    for row in rows:
+        fields = row.split(",")
+        sigmas = [float(v) for v in fields[4:7]]
+        assert all(0 < s < 0.05 for s in sigmas)
+        assert int(fields[7]) >= 1
+
+
+def test_planted_faults_are_flagged(tmp_path):
+    from posegraph_map.simulator import simulate
+
+    session = tmp_path / "session"
+    simulate(_small("faults", tmp_path, "faults-small", motion_blur=0, duplicate_texts=0), session, seed=4)
+    planted = yaml.safe_load((session / "truth" / "faults.yaml").read_text())
+    out = tmp_path / "out"
+    assert cli.main(["run", str(session), "--out", str(out), "--quiet", "--set", "output.recording=false"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    flagged = set(report["flagged_captures"])
+    for entry in planted.get("corrupted_pose", []):
+        assert entry["id"] in flagged
+    for cid in planted.get("empty_depth", []):
+        assert cid in flagged
+    assert planted.get("corrupted_pose") and planted.get("empty_depth")
