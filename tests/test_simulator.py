@@ -360,3 +360,28 @@ def test_wall_mesh_and_uv_parametrisation_agree():
     hits = origins + ans["t_hit"].numpy()[:, None] * (p - origins)
     u2, v2 = wall.uv_of_hits(hits, ans["primitive_ids"].numpy())
     assert np.max(np.abs(u2 - u)) < 1e-5 and np.max(np.abs(v2 - v)) < 1e-5
+
+
+def test_rendered_faults_are_on_disk(tmp_path):
+    config = tiny_config(**{"faults.empty_depth": 1, "faults.motion_blur": 1, "captures.far_per_station": 2, "imaging.jpeg_fraction": 0.0})
+    out = tmp_path / "faults"
+    simulate(config, out, seed=2, workers=1)
+    faults = yaml.safe_load((out / "truth" / "faults.yaml").read_text())
+    session = load_session(out)
+    empty = session.capture_by_id(faults["empty_depth"][0])
+    assert not np.any(session.read_depth(empty))
+    far = [i for i, k in _kinds(out).items() if k == "far" and i != empty.id]
+    assert far and all(np.any(session.read_depth(session.capture_by_id(i))) for i in far)
+    # the motion-blurred shot has much less detail than a clean re-render of it
+    blurred = session.capture_by_id(faults["motion_blur"][0]["id"])
+    clean_config = config.with_overrides(**{"faults.motion_blur": 0})
+    clean_out = tmp_path / "clean"
+    simulate(clean_config, clean_out, seed=2, workers=1)
+    clean = load_session(clean_out).capture_by_id(blurred.id)
+
+    def detail(rgb):  # band-pass energy: code edges, not pixel noise
+        g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(float)
+        return float(np.abs(cv2.GaussianBlur(g, (0, 0), 1.5) - cv2.GaussianBlur(g, (0, 0), 6.0)).mean())
+
+    assert detail(session.read_color(blurred)) < 0.7 * detail(load_session(clean_out).read_color(clean))
+    assert np.array_equal(session.read_depth(blurred), load_session(clean_out).read_depth(clean))  # only the colour is blurred
