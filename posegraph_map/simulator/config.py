@@ -158,14 +158,14 @@ class ScenarioConfig(_Model):
 
     name: str = Field(description="scenario name, written to session.yaml")
     description: str = Field("", description="one sentence on what the scenario is for")
-    wall: WallConfig
+    wall: WallConfig = Field(description="the wall's footprint, height and paint")
     codes: list[CodeSpec] = Field(default_factory=list, description="explicitly placed QR codes")
     random_codes: RandomCodes = Field(default_factory=RandomCodes, description="additional randomly placed QR codes")
     stations: list[StationSpec] = Field(description="crawler stops; the first is the start zone (exactly known)")
-    robot: RobotConfig = Field(default_factory=RobotConfig)
-    captures: CaptureConfig = Field(default_factory=CaptureConfig)
-    imaging: ImagingConfig = Field(default_factory=ImagingConfig)
-    faults: FaultsConfig = Field(default_factory=FaultsConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig, description="station, arm and hand-eye errors")
+    captures: CaptureConfig = Field(default_factory=CaptureConfig, description="far sweep and near shots")
+    imaging: ImagingConfig = Field(default_factory=ImagingConfig, description="colour and depth image formation")
+    faults: FaultsConfig = Field(default_factory=FaultsConfig, description="planted faults (none by default)")
 
     @model_validator(mode="after")
     def _check(self) -> "ScenarioConfig":
