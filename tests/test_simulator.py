@@ -362,6 +362,7 @@ def test_wall_mesh_and_uv_parametrisation_agree():
     assert np.max(np.abs(u2 - u)) < 1e-5 and np.max(np.abs(v2 - v)) < 1e-5
 
 
+@pytest.mark.slow
 def test_rendered_faults_are_on_disk(tmp_path):
     config = tiny_config(**{"faults.empty_depth": 1, "faults.motion_blur": 1, "captures.far_per_station": 2, "imaging.jpeg_fraction": 0.0})
     out = tmp_path / "faults"
