@@ -143,7 +143,8 @@ def simulate(
     (the session format) or ``pcd`` (the seed paper's folder of organized PCDs and pose
     files); ``resolution`` overrides the scenario's colour resolution; ``workers`` is the
     number of processes that plan stations and render captures (default: up to 2; the
-    output is the same for any number). ``progress(done, total)``
+    output is the same for any number). Workers are spawned, so a script that calls this
+    with workers > 1 needs the usual ``if __name__ == "__main__":`` guard. ``progress(done, total)``
     is called after each capture.
     """
     t0 = time.perf_counter()
