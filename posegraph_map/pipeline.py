@@ -119,12 +119,13 @@ def _front_one(capture_index: int) -> CaptureFrontEnd:
 
 
 def undecoded_views(
-    session: Session, graph, observations: list[QRObservation], min_px_per_module: float, margin_px: float = 20.0
+    session: Session, graph, observations: list[QRObservation], min_px_per_module: float, margin_px: float = 10.0
 ) -> dict[int, list[str]]:
     """Captures where refined codes should have been readable but none was decoded.
 
-    A code is expected in a capture when its refined centre projects inside the image, faces
-    the camera, and its modules (side / 25) span at least ``min_px_per_module`` pixels there.
+    A code is expected in a capture when the whole code with its quiet zone projects inside
+    the image, faces the camera, and its modules (side / 25) span at least
+    ``min_px_per_module`` pixels there.
     A capture that decodes none of the codes it should see is blurred, occluded or badly
     exposed; the list names the codes it missed.
     """
@@ -151,7 +152,10 @@ def undecoded_views(
             facing = float(-n @ p / (np.linalg.norm(p) * max(np.linalg.norm(n), 1e-9)))
             u, v = cam.project(p)[0]
             px_per_module = lm.size_m / 25.0 * cam.fx / p[2] * facing
-            if margin_px < u < cam.width - margin_px and margin_px < v < cam.height - margin_px and px_per_module >= min_px_per_module:
+            # the whole code with its quiet zone must be inside the image
+            half_px = 0.5 * lm.size_m * (25.0 / 21.0) * np.sqrt(2.0) * cam.fx / p[2] + margin_px
+            inside = half_px < u < cam.width - half_px and half_px < v < cam.height - half_px
+            if inside and px_per_module >= min_px_per_module:
                 expected.append(lm.text)
         if expected and not (set(expected) & decoded.get(cid, set())):
             out[cid] = sorted(set(expected))
