@@ -131,6 +131,18 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
             out.append((f"1000 captures: {label}", f"not measured; extrapolated from {', '.join(map(str, ns))} captures "
                         f"(log-log slope {k:.2f}): about {guess:.0f} {unit}", "not measured",
                         "the 1000-capture session was not simulated in this run (see the scaling section)"))
+    if big is None and len(pts) >= 2:
+        ns = sorted(pts)
+        caps = [pts[n]["captures"] for n in ns]
+        k_wall = loglog_slope(caps, [pts[n]["total_s"] for n in ns])
+        text = f"not measured; from the log-log slope of {', '.join(map(str, ns))} captures: 10^{k_wall:.2f} = {10**k_wall:.1f} by wall time"
+        k_cpu = float("nan")
+        if all("total_cpu_s" in pts[n] for n in ns):
+            k_cpu = loglog_slope(caps, [pts[n]["total_cpu_s"] for n in ns])
+            text += f", 10^{k_cpu:.2f} = {10**k_cpu:.1f} by CPU time"
+        k = k_cpu if math.isfinite(k_cpu) else k_wall
+        out.append(("time(1000) / time(100) ≤ 12", text, ("met" if 10**k <= 12 else "**not met**") + " (extrapolated)",
+                    "" if 10**k <= 12 else "the stage with the steepest slope (see the scaling section)"))
     for extra in results.get("extra_scaling", []):
         if extra.get("target_captures") != 1000 or big is not None:
             continue
@@ -210,7 +222,7 @@ def _hand_eye_limit(ours: dict, rows: list[dict]) -> str:
                 f"scan do not pin the hand-eye tighter")
     no_icp = _row(rows, "posegraph-map without ICP edges")
     if no_icp and math.isfinite(no_icp["hand_eye_mm"]):
-        text += f"; without ICP edges {no_icp['hand_eye_mm']:.2f} mm / {no_icp['hand_eye_deg']:.3f}°"
+        text += ("; " if text else "") + f"without ICP edges {no_icp['hand_eye_mm']:.2f} mm / {no_icp['hand_eye_deg']:.3f}°"
     return text or "see the hand-eye columns"
 
 
@@ -344,9 +356,13 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
             series["total CPU"] = (ns, [p["total_cpu_s"] for p in pts])
         for key, label in STAGES:
             series[label] = (ns, [_stage_s(p, key) for p in pts])
+        for e in results.get("extra_scaling", []):
+            series[f"total, {e.get('resolution', '?')}"] = ([e["captures"]], [e["total_s"]])
         loglog_chart(plots_dir / "scaling-time.png", "posegraph-map run: time per stage", "captures", "seconds", series, (1.0, 2.0))
-        loglog_chart(plots_dir / "scaling-memory.png", "posegraph-map run: peak memory", "captures", "MB (RSS)",
-                     {"peak RSS": (ns, [p["peak_rss_mb"] for p in pts])}, (1.0,))
+        memory = {"peak RSS": (ns, [p["peak_rss_mb"] for p in pts])}
+        for e in results.get("extra_scaling", []):
+            memory[f"peak RSS, {e.get('resolution', '?')}"] = ([e["captures"]], [e["peak_rss_mb"]])
+        loglog_chart(plots_dir / "scaling-memory.png", "posegraph-map run: peak memory", "captures", "MB (RSS)", memory, (1.0,))
         md += [f"![time per stage against captures, log-log]({rel}/scaling-time.png)", "",
                f"![peak memory against captures, log-log]({rel}/scaling-memory.png)", ""]
     extras = results.get("extra_scaling", [])
