@@ -130,7 +130,7 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
             guess = ys[-1] * (1000 / pts[ns[-1]]["captures"]) ** k
             out.append((f"1000 captures: {label}", f"not measured; extrapolated from {', '.join(map(str, ns))} captures "
                         f"(log-log slope {k:.2f}): about {guess:.0f} {unit}", "not measured",
-                        "the 1000-capture session was not simulated in this run (see the scaling section)"))
+                        "the 1000-capture session at the default resolution was not simulated in this run (see the 640x480 rows)"))
     if big is None and len(pts) >= 2:
         ns = sorted(pts)
         caps = [pts[n]["captures"] for n in ns]
