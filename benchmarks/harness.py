@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.sessions import capture_count, ensure_session
+from posegraph_map.pipeline import json_default
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +207,7 @@ def run_benchmark(opts: BenchOptions) -> dict:
         folder = ensure_session(scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
         _say(f"accuracy on {scenario} ({capture_count(folder)} captures)")
         results["accuracy"][scenario] = accuracy_point(folder, work / f"accuracy-{scenario}.json", opts, scenario)
-        (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     if opts.end_to_end_scenario:
         folder = ensure_session(opts.end_to_end_scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
         _say(f"end to end on {opts.end_to_end_scenario}")
@@ -223,7 +224,7 @@ def run_benchmark(opts: BenchOptions) -> dict:
         point["floor"] = floor_point(folder, work / f"scaling-{n}-floor.json", opts)
         point.update(target_captures=n, scale=scale, scenario=opts.scaling_scenario)
         results["scaling"].append(point)
-        (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     for n, resolution in opts.extra_scaling:
         overrides = {**opts.scaling_overrides, "imaging.resolution": resolution}
         scale = scale_for_captures(opts.scaling_scenario, n, overrides)
@@ -234,22 +235,12 @@ def run_benchmark(opts: BenchOptions) -> dict:
         point["floor"] = floor_point(folder, work / f"extra-{n}-{resolution}-floor.json", opts)
         point.update(target_captures=n, scale=scale, scenario=opts.scaling_scenario, resolution=resolution)
         results.setdefault("extra_scaling", []).append(point)
-        (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     results["meta"]["benchmark_wall_s"] = time.perf_counter() - t_all
-    (work / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     write_report(results, opts.out, opts.plots_dir)
     _say(f"wrote {opts.out} and plots in {opts.plots_dir}")
     return results
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _meta(opts: BenchOptions) -> dict:

@@ -687,7 +687,7 @@ def run(
         recorder.close()
         result.timings["recording_s"] += time.perf_counter() - t
         result.report["timings_s"]["recording_s"] = result.timings["recording_s"]
-        (tmp / "report.json").write_text(json.dumps(result.report, indent=2, default=_json_default))
+        (tmp / "report.json").write_text(json.dumps(result.report, indent=2, default=json_default))
         commit_out_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -695,7 +695,8 @@ def run(
     return result
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dumps(default=...)`` for numpy arrays and scalars and paths."""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, (np.floating, np.integer, np.bool_)):
