@@ -502,6 +502,7 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
             "found": len(g.landmarks),
             "observations": obs_count,
             "bearing_only": sum(o.bearing_only for fe in result.front_end.values() for o in fe.observations),
+            "by_decoder": _count(o.decoder for fe in result.front_end.values() for o in fe.observations),
             "rejected": {str(cid): fe.qr_rejected for cid, fe in result.front_end.items() if fe.qr_rejected},
         },
         "icp": {"pairs_tried": int(result.timings.get("icp_pairs_tried", 0)), "edges_kept": len(result.edges),
@@ -565,6 +566,13 @@ def truth_summary(accuracy: dict) -> dict:
             out[f"{prefix}map_to_wall_error_mm"] = {"median": m["median_mm"], "p95": m["p95_mm"]}
     # order: each metric followed by its seed counterpart
     return {k: out[k] for name in [k for k in out if not k.startswith("seed_")] for k in (name, f"seed_{name}")}
+
+
+def _count(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[str(v)] = out.get(str(v), 0) + 1
+    return out
 
 
 def _rank_histogram(edges: list[IcpEdge]) -> dict[str, int]:

@@ -103,3 +103,18 @@ def test_config_file_and_dotted_overrides(tmp_path):
         load_config(None, ["arm.sigma_translatoin_m=0.01"])
     with pytest.raises(InputError, match="section.key=value"):
         load_config(None, ["nonsense"])
+
+
+def test_calibrate_writes_only_the_hand_eye_and_never_overwrites(tiny_run, tmp_path, capsys):
+    session, _, _ = tiny_run
+    out = tmp_path / "hand_eye.yaml"
+    assert cli.main(["calibrate", str(session), "--out", str(out), "--quiet", "--set", "workers=1"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hand_eye.yaml"]
+    data = yaml.safe_load(out.read_text())
+    assert rotation_problem(np.array(data["rotation"])) is None
+    assert np.array(data["covariance"]).shape == (6, 6)
+    assert "change from nominal" in capsys.readouterr().out
+    before = out.read_text()
+    assert cli.main(["calibrate", str(session), "--out", str(out), "--quiet"]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert out.read_text() == before
