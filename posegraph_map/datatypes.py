@@ -6,8 +6,7 @@ are metres, angles radians; covariances in GTSAM's Pose3 tangent order (rotation
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -98,12 +97,3 @@ class IcpEdge:
     overlap: float
     seconds: float = 0.0
 
-
-@dataclass
-class StageTiming:
-    name: str
-    seconds: float
-    extra: dict = field(default_factory=dict)
-
-
-LandmarkKind = Literal["point", "bearing"]

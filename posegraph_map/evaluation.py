@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posegraph_map.geometry import angle_between_rad, invert
+from posegraph_map.geometry import angle_between_rad
 from posegraph_map.session import QRTruth
 
 
@@ -107,9 +107,3 @@ def map_accuracy(points_world: np.ndarray, wall_ply: Path, max_points: int = 200
         "max_mm": float(np.max(d)),
     }
 
-
-def relative_pose_error(T_est_i_j: np.ndarray, T_true_i_j: np.ndarray) -> np.ndarray:
-    """Tangent-space error of a relative pose (rotation first), GTSAM convention."""
-    from posegraph_map.geometry import se3_log
-
-    return se3_log(invert(T_true_i_j) @ T_est_i_j)

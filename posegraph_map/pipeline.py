@@ -201,8 +201,14 @@ def run_front_end(session: Session, config: PipelineConfig, progress: Progress) 
 # --------------------------------------------------------------------------- helpers
 
 
-def hand_poses(session: Session, config: PipelineConfig) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], str]:
-    """T_base_hand prior and its 6x6 covariance (hand tangent, rotation first) per capture."""
+def hand_poses(
+    session: Session, config: PipelineConfig, mismatched: dict[int, tuple[float, float]] | None = None
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], str]:
+    """T_base_hand prior and its 6x6 covariance (hand tangent, rotation first) per capture.
+
+    ``mismatched`` (from ``hand_pose_mismatches``; computed when None) lists the captures
+    whose reported pose is replaced by FK of their joints.
+    """
     source = config.arm.source
     if source == "auto":
         source = "fk" if session.has_joints else "reported"
@@ -210,7 +216,8 @@ def hand_poses(session: Session, config: PipelineConfig) -> tuple[dict[int, np.n
         raise InputError(session.root / "captures.csv", "arm.source is 'fk' but the session has no joint columns q1..q6")
     poses, covs = {}, {}
     arm = session.load_arm() if session.has_joints else None
-    mismatched = hand_pose_mismatches(session, arm, config) if arm is not None else {}
+    if mismatched is None:
+        mismatched = hand_pose_mismatches(session, arm, config) if arm is not None else {}
     base_cov = np.diag([config.arm.sigma_rotation_rad**2] * 3 + [config.arm.sigma_translation_m**2] * 3)
     for c in session.captures:
         if source == "fk":
@@ -316,14 +323,14 @@ def refine(
     if len(empty) == len(front):
         raise InputError(session.root / "captures.csv", "every depth image of the session is empty (all zeros)")
 
-    T_base_hand, cov_hand, source = hand_poses(session, cfg)
+    mismatched = hand_pose_mismatches(session, session.load_arm(), cfg) if session.has_joints else {}
+    T_base_hand, cov_hand, source = hand_poses(session, cfg, mismatched)
     seed_T, seed_qr = seed_method(session, front, {c.id: c.T_base_hand for c in session.captures})
     flags: dict[int, list[str]] = {}
-    if session.has_joints:
-        for cid, (t_err, r_err) in hand_pose_mismatches(session, session.load_arm(), cfg).items():
-            flags.setdefault(cid, []).append(
-                f"reported hand pose is {t_err * 1e3:.1f} mm / {np.degrees(r_err):.2f} deg from FK of its joints (FK used)"
-            )
+    for cid, (t_err, r_err) in mismatched.items():
+        flags.setdefault(cid, []).append(
+            f"reported hand pose is {t_err * 1e3:.1f} mm / {np.degrees(r_err):.2f} deg from FK of its joints (FK used)"
+        )
     for cid in empty:
         flags.setdefault(cid, []).append("depth image is empty (QR bearings and arm prior only, no cloud)")
     for cid, why in sorted(flags.items()):
@@ -488,9 +495,7 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
     d_he = invert(nominal) @ g.T_hand_camera
     sig = np.sqrt(np.clip(np.diag(g.cov_hand_eye), 0, None))
     obs_count = sum(len(fe.observations) for fe in result.front_end.values())
-    outlier_counts: dict[str, int] = {}
-    for o in g.outliers:
-        outlier_counts[o.get("type", "?")] = outlier_counts.get(o.get("type", "?"), 0) + 1
+    outlier_counts = _count(o.get("type", "?") for o in g.outliers)
     residuals = {k: {**v, "outliers": outlier_counts.get(k, 0)} for k, v in g.residuals.items()}
     report = {
         "session": s.name,
@@ -506,7 +511,7 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
             "rejected": {str(cid): fe.qr_rejected for cid, fe in result.front_end.items() if fe.qr_rejected},
         },
         "icp": {"pairs_tried": int(result.timings.get("icp_pairs_tried", 0)), "edges_kept": len(result.edges),
-                "rank_histogram": _rank_histogram(result.edges)},
+                "rank_histogram": _count(e.rank for e in result.edges)},
         "hand_eye": {
             "change_translation_mm": float(np.linalg.norm(d_he[:3, 3]) * 1e3),
             "change_rotation_deg": float(np.degrees(angle_between_rad(np.eye(3), d_he[:3, :3]))),
@@ -572,13 +577,6 @@ def _count(values) -> dict[str, int]:
     out: dict[str, int] = {}
     for v in values:
         out[str(v)] = out.get(str(v), 0) + 1
-    return out
-
-
-def _rank_histogram(edges: list[IcpEdge]) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for e in edges:
-        out[str(e.rank)] = out.get(str(e.rank), 0) + 1
     return out
 
 

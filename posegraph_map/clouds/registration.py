@@ -266,9 +266,7 @@ def _worker_run(batch: list[tuple[int, int, np.ndarray, float]]) -> list[PairRes
 
 
 def _pose_lookup(T_world_camera: Mapping[int, np.ndarray] | Sequence[np.ndarray]) -> Callable[[int], np.ndarray]:
-    if isinstance(T_world_camera, Mapping):
-        return lambda k: np.asarray(T_world_camera[k], float)
-    return lambda k: np.asarray(T_world_camera[k], float)
+    return lambda k: np.asarray(T_world_camera[k], float)  # a dict by id or a list by index
 
 
 def register_all(
