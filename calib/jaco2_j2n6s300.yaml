@@ -5,7 +5,7 @@
 # wrist bend 60 deg, aa = 30 deg, k = sin(aa)/sin(2aa) = 0.577350.
 # Each joint: T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), theta_i = sign * q_i + offset.
 # Swap in your arm's calibrated values by copying this file and naming it in session.yaml
-# (arm.model: path/to/file.yaml) or with --arm-model.
+# (arm.model: path/to/file.yaml, relative to the session folder).
 format: posegraph-map/arm-dh@1
 model: kinova-j2n6s300
 joint_units: radians          # q columns in captures.csv are radians (the SDK reports degrees)
@@ -17,3 +17,15 @@ joints:
   - {a_m: 0.0,  d_m: -0.085563, alpha_rad: 1.0471975511965976, theta_sign: 1.0,  theta_offset_rad: -3.141592653589793}
   - {a_m: 0.0,  d_m: -0.202782, alpha_rad: 3.141592653589793,  theta_sign: 1.0,  theta_offset_rad: 1.5707963267948966}
 # d4 = -(D3 + k D4), d5 = -(k D4 + k D5), d6 = -(k D5 + D6).
+# Lumped link masses for the gravity-sag model of the arm self-calibration (joints 2 and 3
+# deflect in proportion to their gravity torque). Rough values from Kinova's j2n6s300 URDF
+# inertials (kinova-ros, kinova_description): upper arm, forearm, two wrist links, and the
+# hand with the camera. Each mass sits `fraction` of the way from DH frame `frame`'s origin
+# to the next frame's origin. Only the shape of the torque matters: the fitted compliance
+# absorbs an overall mass scale. Remove the list to turn the sag terms off.
+lumped_masses:
+  - {frame: 1, fraction: 0.5, mass_kg: 0.85}
+  - {frame: 3, fraction: 0.5, mass_kg: 0.61}
+  - {frame: 4, fraction: 0.5, mass_kg: 0.41}
+  - {frame: 5, fraction: 0.5, mass_kg: 0.41}
+  - {frame: 6, fraction: 0.0, mass_kg: 1.10}

@@ -46,15 +46,26 @@ class ArmPriorConfig(BaseModel):
     )
     self_calibrate: Literal["auto", "on", "off"] = Field(
         "auto",
-        description="Estimate the arm's systematic DH errors (joint offsets 2-5, a2, d3-d5) from the scan by "
-        "alternating the graph with a DH fit: 'auto' = when the session has joint columns q1..q6.",
+        description="Estimate the arm's systematic DH errors (joint offsets 2-5, a2, d3-d5, and the gravity-sag "
+        "compliance of joints 2-3 when the arm model lists link masses) from the scan by alternating the graph "
+        "with a DH fit: 'auto' = when the session has joint columns q1..q6.",
+    )
+    calibration_sag: bool = Field(
+        True, description="Include the gravity-sag compliances of joints 2-3 in the self-calibration (needs link masses in the arm model)."
     )
     calibration_rounds: int = Field(5, ge=1, description="Graph / DH-fit alternations at most (count).")
+    calibration_step_tolerance: float = Field(
+        0.05, gt=0, description="Stop alternating when no correction moves by more than this fraction of its prior sigma."
+    )
     calibration_sigma_offset_rad: float = Field(
         0.01, gt=0, description="Prior 1-sigma of each joint-offset correction, radians (~0.6 deg)."
     )
     calibration_sigma_length_m: float = Field(
         0.005, gt=0, description="Prior 1-sigma of each link-length correction, metres."
+    )
+    calibration_sigma_compliance_rad_per_nm: float = Field(
+        0.002, gt=0, description="Prior 1-sigma of each gravity-sag compliance (joints 2, 3), radians per N m "
+        "(0.002 is ~1.9 deg of sag on joint 2 at the stretched JACO2's ~17 N m).",
     )
 
 

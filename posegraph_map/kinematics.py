@@ -35,11 +35,24 @@ class DHJoint:
 
 
 @dataclass(frozen=True)
+class LumpedMass:
+    """A point mass rigidly attached to DH frame ``frame``, ``fraction`` of the way to the next frame's origin."""
+
+    frame: int
+    fraction: float
+    mass_kg: float
+
+
+GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])  # gravity in an upright arm base's frame
+
+
+@dataclass(frozen=True)
 class DHArm:
-    """A serial arm of revolute joints in classic DH form."""
+    """A serial arm of revolute joints in classic DH form (optionally with lumped link masses)."""
 
     name: str
     joints: tuple[DHJoint, ...]
+    masses: tuple[LumpedMass, ...] = ()
 
     @property
     def dof(self) -> int:
@@ -100,7 +113,40 @@ class DHArm:
             replace(j, a_m=j.a_m + da[k], d_m=j.d_m + dd[k], theta_offset_rad=j.theta_offset_rad + do[k])
             for k, j in enumerate(self.joints)
         )
-        return DHArm(self.name + "+errors", joints)
+        return DHArm(self.name + "+errors", joints, self.masses)
+
+    def frames(self, q_rad: np.ndarray) -> list[np.ndarray]:
+        """Cumulative transforms T_base_frame_i for i = 0..dof (frame 0 = base, frame dof = hand)."""
+        Ts = [np.eye(4)]
+        for Ti in self.joint_transforms(q_rad):
+            Ts.append(Ts[-1] @ Ti)
+        return Ts
+
+
+def gravity_torques(
+    arm: DHArm, q_rad: np.ndarray, masses: tuple[LumpedMass, ...] | None = None, joints: tuple[int, ...] = (1, 2)
+) -> np.ndarray:
+    """Gravity torques (N m) about the axes of the given joints (0-based) for an upright base.
+
+    Joint ``i`` turns about the z axis of DH frame ``i`` and carries every mass attached to a
+    frame ``>= i``. ``masses`` defaults to the arm's own (``arm.masses``).
+    """
+    masses = arm.masses if masses is None else masses
+    Ts = arm.frames(q_rad)
+    points = []
+    for m in masses:
+        a = Ts[m.frame][:3, 3]
+        b = Ts[min(m.frame + 1, len(Ts) - 1)][:3, 3]
+        points.append(a + m.fraction * (b - a))
+    out = np.zeros(len(joints))
+    for k, i in enumerate(joints):
+        w, o = Ts[i][:3, 2], Ts[i][:3, 3]
+        tau = 0.0
+        for p, m in zip(points, masses):
+            if m.frame >= i:
+                tau += float(np.dot(w, np.cross(p - o, m.mass_kg * GRAVITY_BASE_M_S2)))
+        out[k] = tau
+    return out
 
 
 def load_arm(model: str | Path) -> DHArm:
@@ -121,11 +167,17 @@ def load_arm(model: str | Path) -> DHArm:
             )
             for j in data["joints"]
         )
+        masses = tuple(
+            LumpedMass(int(m["frame"]), float(m["fraction"]), float(m["mass_kg"])) for m in data.get("lumped_masses") or ()
+        )
     except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
         raise InputError(path, f"not a DH arm file ({err})") from err
     if not joints:
         raise InputError(path, "no joints")
+    for k, m in enumerate(masses):
+        if not (0 <= m.frame <= len(joints) and 0.0 <= m.fraction <= 1.0 and m.mass_kg >= 0.0):
+            raise InputError(path, f"frame must be 0..{len(joints)}, fraction 0..1 and mass_kg >= 0", f"lumped_masses[{k}]")
     for k, j in enumerate(joints):
         if not all(np.isfinite([j.a_m, j.d_m, j.alpha_rad, j.theta_sign, j.theta_offset_rad])):
             raise InputError(path, "has a NaN or infinite parameter", f"joints[{k}]")
-    return DHArm(str(data.get("model", path.stem)), joints)
+    return DHArm(str(data.get("model", path.stem)), joints, masses)

@@ -15,13 +15,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from posegraph_map.geometry import adjoint, invert, make_T, matrix_from_rotvec, se3_exp
-from posegraph_map.kinematics import DHArm
+from posegraph_map import kinematics
+from posegraph_map.kinematics import DHArm, LumpedMass
 from posegraph_map.simulator.config import RobotConfig
 
-G_WORLD = np.array([0.0, 0.0, -9.81])
 # Lumped JACO2 link masses (kg) at points of the DH chain: (frame index, fraction of the
 # way to the next frame origin). Rough values from Kinova's j2n6s300 URDF inertials.
-_LUMPED_MASSES = ((1, 0.5, 0.85), (3, 0.5, 0.61), (4, 0.5, 0.41), (5, 0.5, 0.41), (6, 0.0, 1.10))
+_LUMPED_MASSES = tuple(
+    LumpedMass(f, frac, m) for f, frac, m in ((1, 0.5, 0.85), (3, 0.5, 0.61), (4, 0.5, 0.41), (5, 0.5, 0.41), (6, 0.0, 1.10))
+)
 # Loose JACO2 limits on joints 2 and 3 (radians, this DH model's q): 47..313 deg, 19..341 deg.
 JOINT_LIMITS_RAD = {1: (math.radians(47), math.radians(313)), 2: (math.radians(19), math.radians(341))}
 SEED_CONFIGS_RAD = (
@@ -223,21 +225,8 @@ def _stretched_horizontal(arm: DHArm, q_guess: np.ndarray) -> np.ndarray:
 
 def gravity_torques(arm: DHArm, q_link_rad: np.ndarray) -> tuple[float, float]:
     """Gravity torques (N m) about the axes of joints 2 and 3 from lumped link masses."""
-    Ts, _ = frame_origins(arm, q_link_rad)
-    points, masses = [], []
-    for frame, frac, mass in _LUMPED_MASSES:
-        a = Ts[frame][:3, 3]
-        b = Ts[min(frame + 1, len(Ts) - 1)][:3, 3]
-        points.append(a + frac * (b - a))
-        masses.append(mass)
-    out = []
-    for i in (1, 2):  # joint i + 1 rotates about the z axis of frame i
-        w, o = Ts[i][:3, 2], Ts[i][:3, 3]
-        tau = 0.0
-        for p, m in zip(points[i - 1 :], masses[i - 1 :]):
-            tau += float(np.dot(w, np.cross(p - o, m * G_WORLD)))
-        out.append(tau)
-    return out[0], out[1]
+    tau = kinematics.gravity_torques(arm, q_link_rad, _LUMPED_MASSES)
+    return float(tau[0]), float(tau[1])
 
 
 def perturbed_hand_eye(T_hand_camera_nominal: np.ndarray, config: RobotConfig, rng: np.random.Generator) -> np.ndarray:
