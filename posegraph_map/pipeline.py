@@ -14,6 +14,8 @@ Stages (each timed, each with a progress bar):
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import logging
 import multiprocessing
@@ -237,9 +239,12 @@ def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray],
     if not session.has_joints:
         raise InputError(session.root / "captures.csv", "arm.self_calibrate is 'on' but the session has no joint columns q1..q6")
     arm = session.load_arm()
+    a = config.arm
+    if not a.calibration_sag:
+        arm = dataclasses.replace(arm, masses=())
     joints = {c.id: c.joints_rad for c in session.captures}
-    sigma = ac.prior_sigmas(config.arm.calibration_sigma_offset_rad, config.arm.calibration_sigma_length_m)
-    delta = np.zeros(len(ac.PARAMETERS))
+    sigma = ac.prior_sigmas(arm, a.calibration_sigma_offset_rad, a.calibration_sigma_length_m, a.calibration_sigma_compliance_rad_per_nm)
+    delta = np.zeros(len(sigma))
     history = []
     correction = None
     for _ in range(config.arm.calibration_rounds):
@@ -248,10 +253,9 @@ def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray],
         correction = ac.fit_corrections(arm, joints, target, cov_hand, sigma, delta)
         step = np.max(np.abs((correction.values - delta) / sigma))
         delta = correction.values
-        corrected = ac.corrected_arm(arm, delta)
-        graph = solve({c.id: corrected.forward(joints[c.id]) for c in session.captures})
+        graph = solve({c.id: ac.corrected_forward(arm, delta, joints[c.id]) for c in session.captures})
         history.append(correction.cost_after)
-        if step < 0.05:  # the corrections moved by less than 5 % of their prior sigma
+        if step < a.calibration_step_tolerance:  # the corrections have settled (fraction of their prior sigma)
             break
     return graph, {"parameters": correction.as_dict() if correction else {}, "fit_cost_per_round": history}
 
@@ -408,13 +412,48 @@ def refine(
     )
 
 
+def _ray_surface_hit(tree, points: np.ndarray, origin: np.ndarray, d: np.ndarray, radius_m: float) -> tuple[float, float] | None:
+    """Range (m) along a unit ray to the first surface of ``points`` it meets, and that range's spread.
+
+    Map points within ``radius_m`` of the ray are gathered (the radius doubles, up to 8x, where
+    the fused map is too sparse); the first surface they form is fitted with a plane and the
+    ray is intersected with it, so the hit does not depend on which voxels happen to lie on
+    the ray.
+    """
+    for r in radius_m * np.array([1.0, 2.0, 4.0, 8.0]):
+        samples = origin + np.outer(np.arange(0.05, 2.5, r), d)
+        idx = sorted({k for ks in tree.query_ball_point(samples, r) for k in ks})
+        if len(idx) < 6:
+            continue
+        P = points[idx]
+        along = (P - origin) @ d
+        keep = np.linalg.norm(P - origin - np.outer(along, d), axis=1) < r
+        along, P = along[keep], P[keep]
+        if along.size < 6:
+            continue
+        first = along <= np.min(along) + 4 * r  # the first surface the ray meets
+        Q, a = P[first], along[first]
+        if len(Q) < 6:
+            continue
+        centre = Q.mean(axis=0)
+        normal = np.linalg.svd(Q - centre)[2][-1]
+        cos = float(normal @ d)
+        if abs(cos) < 0.2:  # grazing: the plane intersection is ill-conditioned, use the points' median
+            return float(np.median(a)), float(np.std(a))
+        rng = float(normal @ (centre - origin) / cos)
+        spread = float(np.std((Q - centre) @ normal)) / abs(cos)
+        return rng, spread
+    return None
+
+
 def place_bearing_landmarks(graph, observations: list[QRObservation], map_points: np.ndarray, radius_m: float) -> list[str]:
     """Put bearing-only landmarks where their rays meet the fused wall.
 
     A code seen only without depth (closer than the sensor's minimum range) is placed along
-    the graph's refined rays: the map points within ``radius_m`` of each ray give its range.
-    Its covariance: lateral from the bearing sigma, along the ray from the spread of those
-    points and of the ranges of the different views. Returns the keys that were placed.
+    the graph's refined rays: the map points near each ray give the surface it meets
+    (``_ray_surface_hit``). Its covariance: lateral from the bearing sigma, along the ray from
+    the spread of that surface and of the ranges of the different views. Returns the keys
+    that were placed.
     """
     if len(map_points) == 0:
         return []
@@ -422,6 +461,10 @@ def place_bearing_landmarks(graph, observations: list[QRObservation], map_points
 
     tree = None
     placed = []
+    # camera-pose uncertainty that a ray inherits: as large as a typical depth landmark's sigma
+    typical = [np.sqrt(np.trace(lm.cov_world) / 3) for lm in graph.landmarks
+               if not lm.bearing_only and np.all(np.isfinite(lm.cov_world))]
+    sigma_pose = float(np.median(typical)) if typical else 0.0
     by_capture_text: dict[tuple[int, str], QRObservation] = {(o.capture_id, o.text): o for o in observations}
     for lm in graph.landmarks:
         if not lm.bearing_only:
@@ -435,22 +478,14 @@ def place_bearing_landmarks(graph, observations: list[QRObservation], map_points
             if o is None or T is None or not np.all(np.isfinite(o.ray_camera)):
                 continue
             origin, d = T[:3, 3], T[:3, :3] @ o.ray_camera
-            # sample the ray over the working range and gather nearby map points
-            samples = origin + np.outer(np.arange(0.05, 2.5, radius_m), d)
-            idx = sorted({k for ks in tree.query_ball_point(samples, radius_m) for k in ks})
-            if not idx:
+            hit = _ray_surface_hit(tree, map_points, origin, d, radius_m)
+            if hit is None:
                 continue
-            P = map_points[idx]
-            along = (P - origin) @ d
-            lateral = np.linalg.norm(P - origin - np.outer(along, d), axis=1)
-            near = along[lateral < radius_m]
-            if near.size < 3:
-                continue
-            first = near[near <= np.min(near) + 4 * radius_m]  # the first surface the ray meets
-            rng = float(np.median(first))
-            hits.append((origin + rng * d, rng, float(np.std(first)), o.bearing_sigma_rad))
+            rng, spread_surface = hit
+            hits.append((origin + rng * d, rng, spread_surface, o.bearing_sigma_rad))
             dirs.append(d)
         if not hits:
+            log.warning("bearing-only QR %s: no fused surface near its ray(s); left where the graph put it", lm.key)
             continue
         p = np.mean([h[0] for h in hits], axis=0)
         rng = float(np.mean([h[1] for h in hits]))
@@ -459,8 +494,7 @@ def place_bearing_landmarks(graph, observations: list[QRObservation], map_points
         spread = float(np.std([h[1] for h in hits])) if len(hits) > 1 else 0.0
         sigma_along = max(float(np.mean([h[2] for h in hits])) / np.sqrt(len(hits)), spread, 0.002)
         sigma_lat = max(rng * float(np.mean([h[3] for h in hits])), 0.0005)
-        sigma_pose = np.sqrt(max(np.trace(lm.cov_world) if np.all(np.isfinite(lm.cov_world)) else 0.0, 0.0) / 3)
-        sigma_lat = max(sigma_lat, min(sigma_pose, 0.01))
+        sigma_lat = max(sigma_lat, sigma_pose)
         basis = np.linalg.svd(np.eye(3) - np.outer(d, d))[0][:, :2]
         cov = sigma_along**2 * np.outer(d, d) + sigma_lat**2 * (basis @ basis.T)
         lm.p_world, lm.cov_world, lm.weakly_determined = p, cov, False
@@ -524,7 +558,7 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
         "residuals": residuals,
         "outliers": g.outliers,
         "flagged_captures": sorted(set(g.flagged_captures) | {int(k) for k in result.report.get("capture_flags", {})}),
-        "optimizer": {"cost_per_iteration": [float(c) for c in g.cost_per_iteration]},
+        "optimizer": {"cost_per_iteration": [float(c) for c in g.cost_per_iteration], "variance": g.variance},
         "map_points": int(len(result.map_points)),
         "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s") and k != "total_s"},
         "total_s": float(result.timings.get("total_s", 0.0)),

@@ -118,3 +118,40 @@ def test_calibrate_writes_only_the_hand_eye_and_never_overwrites(tiny_run, tmp_p
     assert cli.main(["calibrate", str(session), "--out", str(out), "--quiet"]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
     assert out.read_text() == before
+
+
+def test_bearing_only_code_is_placed_where_its_ray_meets_a_sparse_fused_wall():
+    from types import SimpleNamespace
+
+    from posegraph_map.backend.graph import Landmark
+    from posegraph_map.datatypes import QRObservation
+    from posegraph_map.geometry import Rx, make_T
+    from posegraph_map.pipeline import place_bearing_landmarks
+
+    rng = np.random.default_rng(4)
+    # wall: the plane y = 0.5 m sampled every 7 mm (sparser than the 4 mm search radius), 0.5 mm noise
+    u, v = np.meshgrid(np.arange(-0.3, 0.3, 0.007), np.arange(0.0, 0.6, 0.007))
+    wall = np.c_[u.ravel(), np.full(u.size, 0.5), v.ravel()] + rng.normal(0, 0.0005, (u.size, 3))
+    # a camera 0.12 m from the wall (inside the depth minimum) looking at it 25 deg off the normal
+    T = make_T(Rx(-np.pi / 2) @ Rx(np.radians(25)), np.array([0.01, 0.38, 0.3]))
+    ray = np.array([0.0, 0.0, 1.0])
+    d = T[:3, :3] @ ray
+    s_true = (0.5 - T[1, 3]) / d[1]
+    p_true = T[:3, 3] + s_true * d
+    obs = QRObservation(7, "CODE", np.zeros((4, 2)), np.zeros(2), ray, True, bearing_sigma_rad=0.001)
+    far = QRObservation(8, "LOST", np.zeros((4, 2)), np.zeros(2), np.array([0.0, -1.0, 0.0]) @ T[:3, :3], True)
+    start = p_true + np.array([0.2, 0.0, 0.1])
+    landmarks = [
+        Landmark("CODE", "CODE", start.copy(), np.eye(3), 1, None, [7], bearing_only=True, weakly_determined=True),
+        Landmark("LOST", "LOST", start.copy(), np.eye(3), 1, None, [8], bearing_only=True, weakly_determined=True),
+        Landmark("DEPTH", "DEPTH", p_true, 1e-6 * np.eye(3), 2, 0.05, [7, 9]),
+    ]
+    graph = SimpleNamespace(landmarks=landmarks, T_world_camera={7: T, 8: T})
+    placed = place_bearing_landmarks(graph, [obs, far], wall, radius_m=0.004)
+    assert placed == ["CODE"]  # the ray pointing away from the wall meets nothing: left where it was
+    code, lost = landmarks[0], landmarks[1]
+    assert np.linalg.norm(code.p_world - p_true) < 0.001
+    assert not code.weakly_determined and lost.weakly_determined
+    assert np.array_equal(lost.p_world, start)
+    sig = np.sqrt(np.linalg.eigvalsh(code.cov_world))
+    assert 0.0009 < sig.min() and sig.max() < 0.01  # lateral at least the depth landmarks' 1 mm, along-ray a few mm
