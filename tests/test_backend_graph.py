@@ -229,3 +229,15 @@ def test_station_linked_only_by_wall_icp_is_reported_not_invented():
         error = lm.p_world - scene.truth_landmarks[lm.text]
         assert error @ np.linalg.solve(lm.cov_world, error) < 16.3  # chi2(3) 99.9 %: the sigma is honest
         assert lm.weakly_determined == (lm.key in station1)
+
+
+def test_variance_factor_is_near_one_when_the_sigmas_match_and_falls_when_they_are_inflated(scene, result):
+    from dataclasses import replace
+
+    v = result.variance
+    assert v["redundancy"] > 0 and 0.6 < v["variance_factor"] < 1.6, v
+    # the same data with every arm prior claimed 3x too loose: the residuals look smaller
+    loose = [replace(c, cov_hand=9.0 * c.cov_hand) for c in scene.captures]
+    r = refine_graph(loose, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges, BackendConfig())
+    assert r.variance["redundancy"] == v["redundancy"]
+    assert r.variance["variance_factor"] < 0.75 * v["variance_factor"]

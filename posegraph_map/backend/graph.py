@@ -111,6 +111,7 @@ class GraphResult:
     timings: dict[str, float] = field(default_factory=dict)  # wall seconds per stage; "<stage>_cpu": CPU seconds
     cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per station (zeros when fixed)
     solve_stages: list[dict] = field(default_factory=list)  # solve, outlier re-fits, hand-eye lock: iterations, costs
+    variance: dict = field(default_factory=dict)  # a-posteriori variance factor: chi2, redundancy, factor
 
 
 @dataclass
@@ -499,6 +500,34 @@ def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConf
     return stats, outliers
 
 
+def _variance_factor(records: list[_Record], values: gtsam.Values, config: BackendConfig, down_weighted: set[int]) -> dict:
+    """A-posteriori variance factor chi2 / redundancy over the inlier factors (textbook least-squares adjustment).
+
+    Redundancy = the inliers' degrees of freedom minus the variables' dimensions (each QR
+    observation's auxiliary point is cancelled by its tight tie). Near 1 when the configured
+    sigmas match the residuals; below 1 when they are conservative. Reported, not applied: it
+    cannot see errors the data do not constrain (the arm's common-mode error, a station's
+    prior-only directions), and scaling by it made the sigmas of ``large`` 2-4x too small.
+    """
+    gates = _gates(records, config)
+    chi2, dof = 0.0, 0
+    for rec in records:
+        if rec.index in down_weighted:
+            continue
+        sq = _whitened_sq(rec, values)
+        if sq > gates[rec.dof]:
+            continue
+        chi2 += sq
+        dof += rec.dof
+    dims = 0
+    for key in values.keys():
+        c = chr(gtsam.Symbol(key).chr())
+        dims += 0 if c == "q" else 3 if c == "l" else 6
+    redundancy = dof - dims
+    raw = chi2 / redundancy if redundancy > 0 else float("nan")
+    return {"chi2": float(chi2), "redundancy": int(redundancy), "variance_factor": float(raw)}
+
+
 # --------------------------------------------------------------------------- entry point
 
 
@@ -589,6 +618,7 @@ def refine_graph(
                 timings["solve_locked_cpu"] = time.process_time() - c0
 
     t0, c0 = time.perf_counter(), time.process_time()
+    variance = _variance_factor(records, values, config, down_weighted)
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
     cov_world_base = _station_covariances(stations, marginals, config, warnings)
     residuals, outliers = _residuals(records, values, config, down_weighted)
@@ -618,6 +648,7 @@ def refine_graph(
         warnings=warnings,
         timings=timings,
         cov_world_base=cov_world_base,
+        variance=variance,
     )
 
 
