@@ -107,3 +107,43 @@ def map_accuracy(points_world: np.ndarray, wall_ply: Path, max_points: int = 200
         "max_mm": float(np.max(d)),
     }
 
+
+
+def without_base_z_gauge(
+    estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
+    T_world_base_fixed: np.ndarray,
+) -> dict:
+    """QR RMSE and camera median (mm) after removing the two degrees of freedom no scan can observe.
+
+    The map frame is the fixed station's base. An error of the arm's joint-1 offset or of its
+    d1 rotates every hand pose about that base's z axis or shifts it along it, exactly as a
+    different map frame would, so no camera, QR or ICP measurement can reveal it. This fits
+    that rotation (deg) and shift (mm) to the codes and cameras and reports what is left: the
+    part of the error the data could have fixed.
+    """
+    from scipy.optimize import least_squares
+
+    from posegraph_map.geometry import Rz, invert, transform_points
+
+    pairs = match_codes(estimated, truth)
+    ids = sorted(set(T_est) & set(T_true))
+    if not pairs or not ids:
+        return {}
+    to_base = invert(T_world_base_fixed)
+    P = transform_points(to_base, np.array([e.p_world for e, _ in pairs]))
+    Pt = transform_points(to_base, np.array([t.center_world for _, t in pairs]))
+    C = transform_points(to_base, np.array([T_est[i][:3, 3] for i in ids]))
+    Ct = transform_points(to_base, np.array([T_true[i][:3, 3] for i in ids]))
+
+    def moved(x, A):
+        return A @ Rz(x[0]).T + np.array([0.0, 0.0, x[1]])
+
+    x = least_squares(lambda x: np.concatenate([(moved(x, P) - Pt).ravel(), (moved(x, C) - Ct).ravel()]), np.zeros(2)).x
+    qr = np.linalg.norm(moved(x, P) - Pt, axis=1) * 1e3
+    cam = np.linalg.norm(moved(x, C) - Ct, axis=1) * 1e3
+    return {
+        "qr_rmse_mm": float(np.sqrt(np.mean(qr**2))),
+        "camera_position_median_mm": float(np.median(cam)),
+        "removed_rotation_about_base_z_deg": float(np.degrees(x[0])),
+        "removed_shift_along_base_z_mm": float(x[1] * 1e3),
+    }

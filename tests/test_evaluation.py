@@ -1,0 +1,45 @@
+"""Accuracy against truth: the unobservable base-z gauge is removed exactly, and only it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from posegraph_map.evaluation import MappedCode, qr_accuracy, without_base_z_gauge
+from posegraph_map.geometry import Rz, make_T, transform_points
+from posegraph_map.session import QRTruth
+
+
+def _scene(rng, n_codes=12, n_cams=20):
+    T_world_base = make_T(Rz(0.4), np.array([1.0, -0.5, 0.0]))  # a fixed station that is not the world origin
+    codes = [QRTruth(f"C{k}", 0.05, p, np.array([0.0, -1.0, 0.0]))
+             for k, p in enumerate(np.c_[rng.uniform(-1, 1, n_codes), np.full(n_codes, 0.8), rng.uniform(0, 1.5, n_codes)])]
+    cams = {i: make_T(np.eye(3), np.array([rng.uniform(-1, 1), 0.3, rng.uniform(0.2, 1.3)])) for i in range(n_cams)}
+    return T_world_base, codes, cams
+
+
+def test_removes_a_planted_base_z_rotation_and_shift_and_keeps_the_rest():
+    rng = np.random.default_rng(8)
+    T_wb, codes, cams = _scene(rng)
+    # the planted gauge error: about the fixed base's z axis, in the base frame
+    G_base = make_T(Rz(np.radians(0.25)), np.array([0.0, 0.0, 0.002]))
+    G = T_wb @ G_base @ np.linalg.inv(T_wb)
+    noise = 0.0005
+    est = [MappedCode(c.text, transform_points(G, c.center_world) + rng.normal(0, noise, 3)) for c in codes]
+    T_est = {i: G @ T for i, T in cams.items()}
+    before = qr_accuracy(est, codes)["rmse_mm"]
+    out = without_base_z_gauge(est, codes, T_est, cams, T_wb)
+    assert before > 3.0  # the planted error dominates ...
+    assert out["qr_rmse_mm"] < 1.5 * noise * np.sqrt(3) * 1e3  # ... and is all that is removed
+    assert out["camera_position_median_mm"] < 0.3
+    assert abs(out["removed_rotation_about_base_z_deg"] + 0.25) < 0.02
+    assert abs(out["removed_shift_along_base_z_mm"] + 2.0) < 0.3
+
+
+def test_an_error_along_the_wall_is_not_removed():
+    rng = np.random.default_rng(9)
+    T_wb, codes, cams = _scene(rng)
+    shift = np.array([0.0, 0.0, 0.0])
+    shift[:2] = transform_points(T_wb, np.array([0.004, 0.0, 0.0]))[:2] - T_wb[:2, 3]  # 4 mm along base x: observable
+    est = [MappedCode(c.text, c.center_world + shift) for c in codes]
+    out = without_base_z_gauge(est, codes, {i: T for i, T in cams.items()}, cams, T_wb)
+    assert out["qr_rmse_mm"] > 2.0  # a rotation about a distant z axis cannot absorb a uniform shift
