@@ -44,6 +44,10 @@ class ArmPriorConfig(BaseModel):
     fk_mismatch_rotation_rad: float = Field(
         0.035, gt=0, description="A reported hand pose rotated this much (radians, ~2 deg) from FK of its joints is flagged."
     )
+    fk_mismatch_majority: float = Field(
+        0.5, gt=0, le=1, description="When more than this fraction of captures fail the FK check, the arm model is taken "
+        "to be wrong for this session instead: reported poses are used, no FK checks, no self-calibration."
+    )
     self_calibrate: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Estimate the arm's systematic DH errors (joint offsets 2-5, a2, d3-d5, and the gravity-sag "

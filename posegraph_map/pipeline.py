@@ -178,6 +178,27 @@ def hand_pose_mismatches(session: Session, arm, config: PipelineConfig) -> dict[
     return out
 
 
+def arm_model_mismatch(session: Session, mismatched: dict[int, tuple[float, float]], config: PipelineConfig) -> str | None:
+    """A warning when most reported poses contradict FK: then the arm model, not the captures, is wrong.
+
+    One capture whose controller pose disagrees with its encoders is a glitch; most of them
+    disagreeing means the DH table does not describe this arm (another model, another hand
+    frame, joints in another convention). The run then trusts the reported poses and uses
+    neither FK checks nor self-calibration.
+    """
+    n = len(session.captures)
+    if not mismatched or len(mismatched) <= config.arm.fk_mismatch_majority * n:
+        return None
+    t_mm = np.median([t for t, _ in mismatched.values()]) * 1e3
+    r_deg = np.degrees(np.median([r for _, r in mismatched.values()]))
+    using = "FK as arm.source asks" if config.arm.source == "fk" else "the reported poses"
+    return (
+        f"reported hand poses of {len(mismatched)} of {n} captures disagree with forward kinematics of their joints "
+        f"(median {t_mm:.1f} mm / {r_deg:.2f} deg): the arm model {session.arm_model!r} does not describe this arm "
+        f"(or the joints use another convention); using {using}, without FK checks or arm self-calibration"
+    )
+
+
 def run_front_end(session: Session, config: PipelineConfig, progress: Progress) -> dict[int, CaptureFrontEnd]:
     n = len(session.captures)
     out: dict[int, CaptureFrontEnd] = {}
@@ -328,6 +349,11 @@ def refine(
         raise InputError(session.root / "captures.csv", "every depth image of the session is empty (all zeros)")
 
     mismatched = hand_pose_mismatches(session, session.load_arm(), cfg) if session.has_joints else {}
+    fk_trusted = session.has_joints
+    model_warning = arm_model_mismatch(session, mismatched, cfg)
+    if model_warning is not None:
+        warnings.append(model_warning)
+        mismatched, fk_trusted = {}, False
     T_base_hand, cov_hand, source = hand_poses(session, cfg, mismatched)
     seed_T, seed_qr = seed_method(session, front, {c.id: c.T_base_hand for c in session.captures})
     flags: dict[int, list[str]] = {}
@@ -372,7 +398,7 @@ def refine(
     with progress.stage("factor graph", total=None):
         graph = solve(T_base_hand)
         calibration = None
-        if cfg.arm.self_calibrate == "on" or (cfg.arm.self_calibrate == "auto" and session.has_joints):
+        if cfg.arm.self_calibrate == "on" or (cfg.arm.self_calibrate == "auto" and fk_trusted):
             graph, calibration = self_calibrate_arm(session, graph, cov_hand, cfg, solve)
     timings["graph_s"] = time.perf_counter() - t
     warnings.extend(graph.warnings)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -155,3 +156,26 @@ def test_bearing_only_code_is_placed_where_its_ray_meets_a_sparse_fused_wall():
     assert np.array_equal(lost.p_world, start)
     sig = np.sqrt(np.linalg.eigvalsh(code.cov_world))
     assert 0.0009 < sig.min() and sig.max() < 0.01  # lateral at least the depth landmarks' 1 mm, along-ray a few mm
+
+
+def test_most_poses_disagreeing_with_fk_blames_the_arm_model_not_the_captures(tiny_session):
+    from posegraph_map.geometry import make_T
+    from posegraph_map.pipeline import arm_model_mismatch, hand_pose_mismatches
+    from posegraph_map.session import load_session
+
+    session = load_session(tiny_session(n_captures=6, with_joints=True))
+    arm = session.load_arm()
+    cfg = PipelineConfig()
+    assert hand_pose_mismatches(session, arm, cfg) == {}  # the fixture's poses are FK of the joints
+    # one glitched capture is a capture problem ...
+    glitch = make_T(np.eye(3), np.array([0.05, 0.0, 0.0]))
+    session.captures[2] = dataclasses.replace(session.captures[2], T_base_hand=session.captures[2].T_base_hand @ glitch)
+    one = hand_pose_mismatches(session, arm, cfg)
+    assert list(one) == [session.captures[2].id] and arm_model_mismatch(session, one, cfg) is None
+    # ... every capture off by the same hand-frame offset is an arm-model problem
+    for k, c in enumerate(session.captures):
+        session.captures[k] = dataclasses.replace(c, T_base_hand=arm.forward(c.joints_rad) @ glitch)
+    every = hand_pose_mismatches(session, arm, cfg)
+    assert len(every) == 6
+    warning = arm_model_mismatch(session, every, cfg)
+    assert warning is not None and "6 of 6 captures" in warning and "50.0 mm" in warning and "reported poses" in warning
