@@ -147,3 +147,21 @@ def without_base_z_gauge(
         "removed_rotation_about_base_z_deg": float(np.degrees(x[0])),
         "removed_shift_along_base_z_mm": float(x[1] * 1e3),
     }
+
+
+def identifiable_hand_eye(T_hand_camera_true: np.ndarray, arm_nominal, arm_true) -> np.ndarray | None:
+    """The hand-eye that data from this arm can determine, or None when it depends on the joints.
+
+    An error of the last joint's offset or ``d`` moves the true hand frame against the nominal
+    one by the same transform at every joint angle, so it is indistinguishable from a change of
+    the camera mount: any calibration (ours, OpenCV's) can only find
+    ``T6_nominal(q)^-1 T6_true(q) T_hand_camera_true``, whatever ``q``.
+    """
+    last_nominal = lambda q: arm_nominal.joint_transforms(q)[-1]  # noqa: E731
+    last_true = lambda q: arm_true.joint_transforms(q)[-1]  # noqa: E731
+    from posegraph_map.geometry import invert
+
+    D = [invert(last_nominal(q)) @ last_true(q) for q in (np.zeros(arm_nominal.dof), np.full(arm_nominal.dof, 1.0))]
+    if not np.allclose(D[0], D[1], atol=1e-9):
+        return None
+    return D[0] @ T_hand_camera_true

@@ -611,6 +611,13 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
                 "map": ev.map_accuracy(seed_pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
             },
         }
+        if truth.arm_yaml is not None and s.has_joints:
+            from posegraph_map.kinematics import load_arm
+
+            X_id = ev.identifiable_hand_eye(truth.T_hand_camera, s.load_arm(), load_arm(truth.arm_yaml))
+            if X_id is not None:
+                for key, X in (("posegraph_map", g.T_hand_camera), ("seed_method", s.T_hand_camera)):
+                    report["accuracy"][key]["hand_eye_identifiable"] = ev.pose_accuracy(X, X_id)
         fixed = next((st for st in s.stations.values() if st.sigma_translation_m == 0 and st.sigma_rotation_rad == 0), None)
         if fixed is not None:
             for key, codes, T in (("posegraph_map", ours_codes, g.T_world_camera), ("seed_method", seed_codes, result.seed_T_world_camera)):

@@ -611,6 +611,7 @@ class Truth:
     T_world_camera: dict[int, np.ndarray]
     qr_codes: list[QRTruth]
     wall_ply: Path
+    arm_yaml: Path | None = None  # the simulator's true DH table (truth/arm_true.yaml), when written
 
 
 def _read_table(path: Path, required: Iterable[str]) -> list[tuple[int, dict[str, str]]]:
@@ -655,6 +656,7 @@ def load_truth(root: str | Path) -> Truth | None:
     return Truth(
         T_hand_camera=T_hand_camera, stations=stations, T_world_camera=read_cameras_csv(folder / "cameras.csv"),
         qr_codes=read_qr_truth(folder / "qr_codes.csv"), wall_ply=folder / "wall.ply",
+        arm_yaml=(folder / "arm_true.yaml") if (folder / "arm_true.yaml").is_file() else None,
     )
 
 

@@ -43,3 +43,27 @@ def test_an_error_along_the_wall_is_not_removed():
     est = [MappedCode(c.text, c.center_world + shift) for c in codes]
     out = without_base_z_gauge(est, codes, {i: T for i, T in cams.items()}, cams, T_wb)
     assert out["qr_rmse_mm"] > 2.0  # a rotation about a distant z axis cannot absorb a uniform shift
+
+
+def test_identifiable_hand_eye_absorbs_the_last_joint_error_and_only_that():
+    from posegraph_map.evaluation import identifiable_hand_eye
+    from posegraph_map.geometry import pose_error
+    from posegraph_map.kinematics import load_arm
+
+    rng = np.random.default_rng(3)
+    arm = load_arm("kinova-j2n6s300")
+    X = make_T(Rz(0.3), np.array([0.0, 0.055, -0.065]))
+    last = arm.with_errors(d_d_m=[0, 0, 0, 0, 0, -0.0025], d_offset_rad=[0, 0, 0, 0, 0, np.radians(-0.3)])
+    X_id = identifiable_hand_eye(X, arm, last)
+    # FK of the nominal arm with the identifiable mount equals the true camera pose at any joints
+    for q in rng.uniform(-np.pi, np.pi, (5, 6)):
+        t, r = pose_error(arm.forward(q) @ X_id, last.forward(q) @ X)
+        assert t < 1e-12 and r < 1e-9
+    t, r = pose_error(X_id, X)
+    assert 0.0024 < t < 0.0027 and abs(np.degrees(r) - 0.3) < 1e-6
+    # an error of an inner joint is not a mount change
+    inner = arm.with_errors(d_offset_rad=[0, 0, 0.003, 0, 0, 0])
+    assert identifiable_hand_eye(X, arm, inner) is not None  # D is identity for the last joint ...
+    assert pose_error(identifiable_hand_eye(X, arm, inner), X)[0] < 1e-12  # ... so nothing is absorbed
+    tilted = arm.with_errors(d_a_m=[0, 0, 0, 0, 0, 0.002])
+    assert identifiable_hand_eye(X, arm, tilted) is not None  # a6 also rides with the flange
