@@ -118,8 +118,9 @@ def without_base_z_gauge(
     The map frame is the fixed station's base. An error of the arm's joint-1 offset or of its
     d1 rotates every hand pose about that base's z axis or shifts it along it, exactly as a
     different map frame would, so no camera, QR or ICP measurement can reveal it. This fits
-    that rotation (deg) and shift (mm) to the codes and cameras and reports what is left: the
-    part of the error the data could have fixed.
+    that rotation (deg) and shift (mm) to the camera positions (many, and free of labelling
+    mistakes), applies it to cameras and codes, and reports what is left: the part of the
+    error the data could have fixed.
     """
     from scipy.optimize import least_squares
 
@@ -138,7 +139,7 @@ def without_base_z_gauge(
     def moved(x, A):
         return A @ Rz(x[0]).T + np.array([0.0, 0.0, x[1]])
 
-    x = least_squares(lambda x: np.concatenate([(moved(x, P) - Pt).ravel(), (moved(x, C) - Ct).ravel()]), np.zeros(2)).x
+    x = least_squares(lambda x: (moved(x, C) - Ct).ravel(), np.zeros(2)).x
     qr = np.linalg.norm(moved(x, P) - Pt, axis=1) * 1e3
     cam = np.linalg.norm(moved(x, C) - Ct, axis=1) * 1e3
     return {
