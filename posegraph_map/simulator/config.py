@@ -107,6 +107,10 @@ class CaptureConfig(_Model):
     far_per_station: int = Field(12, ge=0, description="far-sweep captures per station (before --scale)")
     far_standoff_m: tuple[float, float] = Field((0.6, 1.0), description="camera-to-wall distance of far captures, metres")
     far_max_obliquity_deg: float = Field(40.0, ge=0, lt=80, description="largest angle between the view ray and the wall normal, degrees")
+    far_overlap_m: float = Field(
+        0.0, ge=0, description="how far (metres along the wall) each station's far sweep reaches into its neighbours' "
+        "share of the wall, so that adjacent stations see common codes; 0 = each station sweeps its own share"
+    )
     near_per_code: int = Field(1, ge=0, description="near captures per QR code (before --scale)")
     near_px_per_module: tuple[float, float] = Field((3.2, 4.2), description="target pixels per QR module of near captures")
     near_standoff_m: tuple[float, float] = Field((0.09, 0.45), description="clamp of the near camera-to-code distance, metres")

@@ -384,7 +384,11 @@ def _plan_captures(plan: ScanPlan, stations_u: list[float], scale: float, worker
     n_near = int(math.ceil(cc.near_per_code * scale)) if cc.near_per_code else 0
     code_sets = _assign_codes(plan, stations_u)
     bounds = [0.0] + [0.5 * (a + b) for a, b in zip(stations_u[:-1], stations_u[1:])] + [plan.wall.length_m]
-    args = [(plan, sid, code_sets[sid], n_far, n_near, (bounds[sid], bounds[sid + 1])) for sid in range(len(stations_u))]
+    ov = cc.far_overlap_m
+    args = [
+        (plan, sid, code_sets[sid], n_far, n_near, (max(0.0, bounds[sid] - ov), min(plan.wall.length_m, bounds[sid + 1] + ov)))
+        for sid in range(len(stations_u))
+    ]
     n_poses = n_far * len(args) + n_near * len(plan.codes)
     if workers > 1 and len(args) > 1 and n_poses >= PARALLEL_PLAN_MIN_POSES:
         import multiprocessing as mp
