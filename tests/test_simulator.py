@@ -386,3 +386,36 @@ def test_rendered_faults_are_on_disk(tmp_path):
 
     assert detail(session.read_color(blurred)) < 0.7 * detail(load_session(clean_out).read_color(clean))
     assert np.array_equal(session.read_depth(blurred), load_session(clean_out).read_depth(clean))  # only the colour is blurred
+
+
+@pytest.mark.slow
+def test_far_overlap_makes_adjacent_stations_sweep_a_common_band():
+    import open3d as o3d
+
+    from posegraph_map.simulator.wall import make_open3d_mesh
+
+    def far_hits_u(overlap_m):
+        config = load_scenario("large").with_overrides(
+            **{"captures.far_per_station": 8, "captures.near_per_code": 0, "captures.far_overlap_m": overlap_m}
+        )
+        plan = plan_scan(config, seed=0)
+        scene = o3d.t.geometry.RaycastingScene()
+        ids = scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(make_open3d_mesh(plan.wall)))
+        assert ids == 0
+        far = [c for c in plan.captures if c.kind == "far"]
+        rays = np.array([np.r_[c.T_world_camera[:3, 3], c.T_world_camera[:3, 2]] for c in far], np.float32)
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        t = ans["t_hit"].numpy()
+        hits = rays[:, :3] + t[:, None] * rays[:, 3:]
+        u, _ = plan.wall.uv_of_hits(hits, ans["primitive_ids"].numpy())
+        by_station = {}
+        for c, ui in zip(far, u):
+            by_station.setdefault(c.station, []).append(float(ui))
+        return config, by_station
+
+    config, own = far_hits_u(0.0)
+    _, shared = far_hits_u(0.8)
+    us = [s.u_m for s in config.stations]
+    boundary = 0.5 * (us[1] + us[2])  # between stations 1 and 2
+    assert max(own[1]) < boundary + 0.1 and min(own[2]) > boundary - 0.1  # each sweeps its own share
+    assert max(shared[1]) > boundary + 0.2 and min(shared[2]) < boundary - 0.2  # now they overlap
