@@ -111,9 +111,9 @@ def map_accuracy(points_world: np.ndarray, wall_ply: Path, max_points: int = 200
 
 def without_base_z_gauge(
     estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
-    T_world_base_fixed: np.ndarray,
+    T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: Path | None = None,
 ) -> dict:
-    """QR RMSE and camera median (mm) after removing the two degrees of freedom no scan can observe.
+    """QR RMSE, camera median and map distances (mm) after removing the two degrees of freedom no scan can observe.
 
     The map frame is the fixed station's base. An error of the arm's joint-1 offset or of its
     d1 rotates every hand pose about that base's z axis or shifts it along it, exactly as a
@@ -142,7 +142,13 @@ def without_base_z_gauge(
     x = least_squares(lambda x: (moved(x, C) - Ct).ravel(), np.zeros(2)).x
     qr = np.linalg.norm(moved(x, P) - Pt, axis=1) * 1e3
     cam = np.linalg.norm(moved(x, C) - Ct, axis=1) * 1e3
+    extra = {}
+    if map_points_world is not None and len(map_points_world) and wall_ply is not None and Path(wall_ply).is_file():
+        M = transform_points(T_world_base_fixed, moved(x, transform_points(to_base, map_points_world)))
+        m = map_accuracy(M, Path(wall_ply))
+        extra = {"map_median_mm": m["median_mm"], "map_p95_mm": m["p95_mm"]}
     return {
+        **extra,
         "qr_rmse_mm": float(np.sqrt(np.mean(qr**2))),
         "camera_position_median_mm": float(np.median(cam)),
         "removed_rotation_about_base_z_deg": float(np.degrees(x[0])),

@@ -620,9 +620,10 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
                     report["accuracy"][key]["hand_eye_identifiable"] = ev.pose_accuracy(X, X_id)
         fixed = next((st for st in s.stations.values() if st.sigma_translation_m == 0 and st.sigma_rotation_rad == 0), None)
         if fixed is not None:
-            for key, codes, T in (("posegraph_map", ours_codes, g.T_world_camera), ("seed_method", seed_codes, result.seed_T_world_camera)):
+            for key, codes, T, pts in (("posegraph_map", ours_codes, g.T_world_camera, result.map_points),
+                                       ("seed_method", seed_codes, result.seed_T_world_camera, seed_pts)):
                 report["accuracy"][key]["without_unobservable_base_z"] = ev.without_base_z_gauge(
-                    codes, truth.qr_codes, T, truth.T_world_camera, fixed.T_world_base
+                    codes, truth.qr_codes, T, truth.T_world_camera, fixed.T_world_base, pts, truth.wall_ply
                 )
         report["truth"] = truth_summary(report["accuracy"])
     return report

@@ -67,3 +67,25 @@ def test_identifiable_hand_eye_absorbs_the_last_joint_error_and_only_that():
     assert pose_error(identifiable_hand_eye(X, arm, inner), X)[0] < 1e-12  # ... so nothing is absorbed
     tilted = arm.with_errors(d_a_m=[0, 0, 0, 0, 0, 0.002])
     assert identifiable_hand_eye(X, arm, tilted) is not None  # a6 also rides with the flange
+
+
+def test_map_distances_follow_the_removed_gauge(tmp_path):
+    import open3d as o3d
+
+    rng = np.random.default_rng(5)
+    T_wb, codes, cams = _scene(rng)
+    # a flat wall y = 0.8 (world) and map points on it, then the whole map turned about the base z axis
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.array([[-2.0, 0.8, -1.0], [2.0, 0.8, -1.0], [2.0, 0.8, 3.0], [-2.0, 0.8, 3.0]])),
+        o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]])),
+    )
+    wall = tmp_path / "wall.ply"
+    o3d.io.write_triangle_mesh(str(wall), mesh)
+    pts = np.c_[rng.uniform(-1, 1, 5000), np.full(5000, 0.8), rng.uniform(0, 1.5, 5000)]
+    G = T_wb @ make_T(Rz(np.radians(0.3)), np.zeros(3)) @ np.linalg.inv(T_wb)
+    est = [MappedCode(c.text, transform_points(G, c.center_world)) for c in codes]
+    out = without_base_z_gauge(est, codes, {i: G @ T for i, T in cams.items()}, cams, T_wb, transform_points(G, pts), wall)
+    from posegraph_map.evaluation import map_accuracy
+
+    assert map_accuracy(transform_points(G, pts), wall)["p95_mm"] > 2.0  # the turned map is off the wall ...
+    assert out["map_p95_mm"] < 0.05  # ... and back on it once the gauge is removed
