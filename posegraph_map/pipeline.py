@@ -354,6 +354,8 @@ def refine(
     if model_warning is not None:
         warnings.append(model_warning)
         mismatched, fk_trusted = {}, False
+        if cfg.arm.source == "auto":  # 'auto' would pick FK of the model just found wrong
+            cfg = cfg.model_copy(update={"arm": cfg.arm.model_copy(update={"source": "reported"})})
     T_base_hand, cov_hand, source = hand_poses(session, cfg, mismatched)
     seed_T, seed_qr = seed_method(session, front, {c.id: c.T_base_hand for c in session.captures})
     flags: dict[int, list[str]] = {}
@@ -398,7 +400,8 @@ def refine(
     with progress.stage("factor graph", total=None):
         graph = solve(T_base_hand)
         calibration = None
-        if cfg.arm.self_calibrate == "on" or (cfg.arm.self_calibrate == "auto" and fk_trusted):
+        wanted = cfg.arm.self_calibrate == "on" and not session.has_joints  # self_calibrate_arm says why not
+        if wanted or (fk_trusted and cfg.arm.self_calibrate != "off"):
             graph, calibration = self_calibrate_arm(session, graph, cov_hand, cfg, solve)
     timings["graph_s"] = time.perf_counter() - t
     warnings.extend(graph.warnings)
@@ -467,6 +470,8 @@ def _ray_surface_hit(tree, points: np.ndarray, origin: np.ndarray, d: np.ndarray
         if abs(cos) < 0.2:  # grazing: the plane intersection is ill-conditioned, use the points' median
             return float(np.median(a)), float(np.std(a))
         rng = float(normal @ (centre - origin) / cos)
+        if rng <= 0:
+            continue
         spread = float(np.std((Q - centre) @ normal)) / abs(cos)
         return rng, spread
     return None

@@ -35,14 +35,20 @@ def test_removes_a_planted_base_z_rotation_and_shift_and_keeps_the_rest():
     assert abs(out["removed_shift_along_base_z_mm"] + 2.0) < 0.3
 
 
-def test_an_error_along_the_wall_is_not_removed():
+def test_a_tilt_of_the_map_is_not_removed():
+    from posegraph_map.geometry import Rx
+
     rng = np.random.default_rng(9)
     T_wb, codes, cams = _scene(rng)
-    shift = np.array([0.0, 0.0, 0.0])
-    shift[:2] = transform_points(T_wb, np.array([0.004, 0.0, 0.0]))[:2] - T_wb[:2, 3]  # 4 mm along base x: observable
-    est = [MappedCode(c.text, c.center_world + shift) for c in codes]
-    out = without_base_z_gauge(est, codes, {i: T for i, T in cams.items()}, cams, T_wb)
-    assert out["qr_rmse_mm"] > 2.0  # a rotation about a distant z axis cannot absorb a uniform shift
+    # 0.3 deg about the base's x axis: a scan can see this (the arm model constrains it), so it must stay
+    G = T_wb @ make_T(Rx(np.radians(0.3)), np.zeros(3)) @ np.linalg.inv(T_wb)
+    est = [MappedCode(c.text, transform_points(G, c.center_world)) for c in codes]
+    T_est = {i: G @ T for i, T in cams.items()}
+    before = np.median([np.linalg.norm(T_est[i][:3, 3] - cams[i][:3, 3]) for i in cams]) * 1e3
+    out = without_base_z_gauge(est, codes, T_est, cams, T_wb)
+    assert before > 2.0
+    assert out["camera_position_median_mm"] > 0.5 * before  # only the mean height change is a gauge
+    assert abs(out["removed_rotation_about_base_z_deg"]) < 0.1  # (the tilt leaks a little into it)
 
 
 def test_identifiable_hand_eye_absorbs_the_last_joint_error_and_only_that():

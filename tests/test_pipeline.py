@@ -179,3 +179,23 @@ def test_most_poses_disagreeing_with_fk_blames_the_arm_model_not_the_captures(ti
     assert len(every) == 6
     warning = arm_model_mismatch(session, every, cfg)
     assert warning is not None and "6 of 6 captures" in warning and "50.0 mm" in warning and "reported poses" in warning
+
+
+@pytest.mark.slow
+def test_rejected_arm_model_means_reported_poses_even_for_source_auto(tiny_session):
+    from posegraph_map.geometry import make_T
+    from posegraph_map.pipeline import refine
+    from posegraph_map.session import load_session
+
+    session = load_session(tiny_session(n_captures=5, with_joints=True, width=160, height=120))
+    arm = session.load_arm()
+    offset = make_T(np.eye(3), np.array([0.0, 0.0, 0.06]))  # another hand frame, 6 cm down the flange
+    for k, c in enumerate(session.captures):
+        session.captures[k] = dataclasses.replace(c, T_base_hand=arm.forward(c.joints_rad) @ offset)
+    cfg = PipelineConfig(workers=1).model_copy(deep=True)
+    cfg.arm.source, cfg.arm.self_calibrate = "auto", "on"
+    result = refine(session, cfg, fuse_map=False)
+    assert result.report["hand_pose_source"] == "reported"
+    assert result.report["arm_calibration"] is None
+    assert result.report["capture_flags"] == {}  # no capture is blamed
+    assert any("does not describe this arm" in w and "using the reported poses" in w for w in result.warnings)

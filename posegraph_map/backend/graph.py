@@ -524,8 +524,8 @@ def _variance_factor(records: list[_Record], values: gtsam.Values, config: Backe
         c = chr(gtsam.Symbol(key).chr())
         dims += 0 if c == "q" else 3 if c == "l" else 6
     redundancy = dof - dims
-    raw = chi2 / redundancy if redundancy > 0 else float("nan")
-    return {"chi2": float(chi2), "redundancy": int(redundancy), "variance_factor": float(raw)}
+    factor = float(chi2 / redundancy) if redundancy > 0 else None  # None: no redundancy, nothing to tell
+    return {"chi2": float(chi2), "redundancy": int(redundancy), "variance_factor": factor}
 
 
 # --------------------------------------------------------------------------- entry point
