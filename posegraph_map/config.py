@@ -100,6 +100,10 @@ class PipelineConfig(BaseModel):
         4.0, gt=0, description="A refined code whose modules span this many pixels (or more) in a capture is expected "
         "to decode there; a capture that decodes none of its expected codes is flagged."
     )
+    bearing_other_views: int = Field(
+        6, ge=0, description="A code decoded only in captures that no ICP edge holds (near shots without depth) is "
+        "looked for, undecoded, in up to this many nearest captures with depth and re-placed from them (count; 0 = off)."
+    )
     bearing_radius_m: float = Field(
         0.004, gt=0, description="Map points within this distance (metres) of a bearing-only code's ray give its range."
     )

@@ -327,6 +327,7 @@ def refine(
     ``recorder`` (a ``viz.recorder.Recorder``) watches the captures stream by during fusion;
     ``fuse_map=False`` stops after the graph (hand-eye calibration only).
     """
+    from posegraph_map.backend.bearing import place_bearing_landmarks, relocate_in_other_views
     from posegraph_map.backend.fusion import fuse
     from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
     from posegraph_map.clouds.pairs import candidate_pairs
@@ -411,6 +412,7 @@ def refine(
         warnings.append(f"capture {cid}: {why}")
 
     points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    relocated_codes: dict[str, int] = {}
     if fuse_map:
         t = time.perf_counter()
         recorder.log_setup(session.name, session.camera, graph.T_world_base)
@@ -431,106 +433,27 @@ def refine(
         placed = place_bearing_landmarks(graph, observations, points, cfg.bearing_radius_m)
         if placed:
             log.info("placed %d bearing-only landmark(s) on the fused map: %s", len(placed), placed)
+        if cfg.bearing_other_views > 0:
+            import cv2
+
+            def read_gray(cid: int) -> np.ndarray:
+                return cv2.cvtColor(session.read_color(session.capture_by_id(cid)), cv2.COLOR_RGB2GRAY)
+
+            with_depth = {cid for cid, fe in front.items() if fe.cloud is not None}
+            held = {e.i for e in edges} | {e.j for e in edges}
+            relocated = relocate_in_other_views(graph, observations, points, session.camera, read_gray, with_depth, held,
+                                                cfg.bearing_radius_m, max_views=cfg.bearing_other_views)
+            for key, n in relocated.items():
+                log.info("QR %s (decoded only where the arm alone holds the camera) re-placed from %d other view(s)", key, n)
+            relocated_codes = relocated
 
     return RunResult(
         session=session, config=cfg, graph=graph, front_end=front, edges=edges,
         map_points=points, map_colors=colors,
         seed_T_world_camera=seed_T, seed_qr=seed_qr, timings=timings, warnings=warnings,
-        report={"hand_pose_source": source, "arm_calibration": calibration,
+        report={"hand_pose_source": source, "arm_calibration": calibration, "codes_relocated_from_other_views": relocated_codes,
                 "capture_flags": {str(k): v for k, v in sorted(flags.items())}},
     )
-
-
-def _ray_surface_hit(tree, points: np.ndarray, origin: np.ndarray, d: np.ndarray, radius_m: float) -> tuple[float, float] | None:
-    """Range (m) along a unit ray to the first surface of ``points`` it meets, and that range's spread.
-
-    Map points within ``radius_m`` of the ray are gathered (the radius doubles, up to 8x, where
-    the fused map is too sparse); the first surface they form is fitted with a plane and the
-    ray is intersected with it, so the hit does not depend on which voxels happen to lie on
-    the ray.
-    """
-    for r in radius_m * np.array([1.0, 2.0, 4.0, 8.0]):
-        samples = origin + np.outer(np.arange(0.05, 2.5, r), d)
-        idx = sorted({k for ks in tree.query_ball_point(samples, r) for k in ks})
-        if len(idx) < 6:
-            continue
-        P = points[idx]
-        along = (P - origin) @ d
-        keep = np.linalg.norm(P - origin - np.outer(along, d), axis=1) < r
-        along, P = along[keep], P[keep]
-        if along.size < 6:
-            continue
-        first = along <= np.min(along) + 4 * r  # the first surface the ray meets
-        Q, a = P[first], along[first]
-        if len(Q) < 6:
-            continue
-        centre = Q.mean(axis=0)
-        normal = np.linalg.svd(Q - centre)[2][-1]
-        cos = float(normal @ d)
-        if abs(cos) < 0.2:  # grazing: the plane intersection is ill-conditioned, use the points' median
-            return float(np.median(a)), float(np.std(a))
-        rng = float(normal @ (centre - origin) / cos)
-        if rng <= 0:
-            continue
-        spread = float(np.std((Q - centre) @ normal)) / abs(cos)
-        return rng, spread
-    return None
-
-
-def place_bearing_landmarks(graph, observations: list[QRObservation], map_points: np.ndarray, radius_m: float) -> list[str]:
-    """Put bearing-only landmarks where their rays meet the fused wall.
-
-    A code seen only without depth (closer than the sensor's minimum range) is placed along
-    the graph's refined rays: the map points near each ray give the surface it meets
-    (``_ray_surface_hit``). Its covariance: lateral from the bearing sigma, along the ray from
-    the spread of that surface and of the ranges of the different views. Returns the keys
-    that were placed.
-    """
-    if len(map_points) == 0:
-        return []
-    from scipy.spatial import cKDTree
-
-    tree = None
-    placed = []
-    # camera-pose uncertainty that a ray inherits: as large as a typical depth landmark's sigma
-    typical = [np.sqrt(np.trace(lm.cov_world) / 3) for lm in graph.landmarks
-               if not lm.bearing_only and np.all(np.isfinite(lm.cov_world))]
-    sigma_pose = float(np.median(typical)) if typical else 0.0
-    by_capture_text: dict[tuple[int, str], QRObservation] = {(o.capture_id, o.text): o for o in observations}
-    for lm in graph.landmarks:
-        if not lm.bearing_only:
-            continue
-        if tree is None:
-            tree = cKDTree(map_points)
-        hits, dirs = [], []
-        for cid in lm.capture_ids:
-            o = by_capture_text.get((cid, lm.text))
-            T = graph.T_world_camera.get(cid)
-            if o is None or T is None or not np.all(np.isfinite(o.ray_camera)):
-                continue
-            origin, d = T[:3, 3], T[:3, :3] @ o.ray_camera
-            hit = _ray_surface_hit(tree, map_points, origin, d, radius_m)
-            if hit is None:
-                continue
-            rng, spread_surface = hit
-            hits.append((origin + rng * d, rng, spread_surface, o.bearing_sigma_rad))
-            dirs.append(d)
-        if not hits:
-            log.warning("bearing-only QR %s: no fused surface near its ray(s); left where the graph put it", lm.key)
-            continue
-        p = np.mean([h[0] for h in hits], axis=0)
-        rng = float(np.mean([h[1] for h in hits]))
-        d = np.mean(dirs, axis=0)
-        d /= np.linalg.norm(d)
-        spread = float(np.std([h[1] for h in hits])) if len(hits) > 1 else 0.0
-        sigma_along = max(float(np.mean([h[2] for h in hits])) / np.sqrt(len(hits)), spread, 0.002)
-        sigma_lat = max(rng * float(np.mean([h[3] for h in hits])), 0.0005)
-        sigma_lat = max(sigma_lat, sigma_pose)
-        basis = np.linalg.svd(np.eye(3) - np.outer(d, d))[0][:, :2]
-        cov = sigma_along**2 * np.outer(d, d) + sigma_lat**2 * (basis @ basis.T)
-        lm.p_world, lm.cov_world, lm.weakly_determined = p, cov, False
-        placed.append(lm.key)
-    return placed
 
 
 def _as_uint8(colors) -> np.ndarray:

@@ -127,7 +127,7 @@ def test_bearing_only_code_is_placed_where_its_ray_meets_a_sparse_fused_wall():
     from posegraph_map.backend.graph import Landmark
     from posegraph_map.datatypes import QRObservation
     from posegraph_map.geometry import Rx, make_T
-    from posegraph_map.pipeline import place_bearing_landmarks
+    from posegraph_map.backend.bearing import place_bearing_landmarks
 
     rng = np.random.default_rng(4)
     # wall: the plane y = 0.5 m sampled every 7 mm (sparser than the 4 mm search radius), 0.5 mm noise
