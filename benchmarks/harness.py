@@ -98,7 +98,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
         outcomes.append(bl.multiway_outcome(full, front_s))
     for ab in ablations if ablations is not None else tuple(bl.ABLATIONS):
         outcomes.append(bl.ablation_outcome(full, ab, front_s))
-    rows = [evaluate(o, truth) for o in outcomes]
+    rows = [evaluate(o, truth, session) for o in outcomes]
     return {
         "session": str(session_dir), "name": session.name, "captures": len(session.captures),
         "stations": len(session.stations), "codes_true": len(truth.qr_codes),

@@ -26,6 +26,11 @@ ACCURACY_COLUMNS = (
     ("map_median_mm", "map median mm", 2),
     ("map_p95_mm", "map p95 mm", 2),
     ("merged_p95_mm", "merged-cloud p95 mm", 2),
+    ("gauge_free_qr_rmse_mm", "QR RMSE gauge-free mm", 2),
+    ("gauge_free_camera_median_mm", "camera median gauge-free mm", 2),
+    ("gauge_free_map_p95_mm", "map p95 gauge-free mm", 2),
+    ("identifiable_hand_eye_mm", "hand-eye vs identifiable mm", 2),
+    ("identifiable_hand_eye_deg", "hand-eye vs identifiable °", 3),
     ("seconds", "time s", 1),
 )
 
@@ -203,21 +208,35 @@ def _time_verdict(point: dict, limit_s: float) -> tuple[str, bool]:
     return "undecided (limit between CPU / 2 and CPU time; the machine was loaded)", False
 
 
+GAUGE_TEXT = ("the arm's joint-1 offset and d1 errors turn / lift the whole map about the fixed base's z axis, "
+              "which no scan can see (README, 'Accuracy on the simulator')")
+
+
 def _accuracy_limit(key: str, ours: dict, seed: dict, rows: list[dict]) -> str:
+    gk = {"map_p95_mm": "gauge_free_map_p95_mm", "qr_rmse_mm": "gauge_free_qr_rmse_mm"}[key]
+    text = ""
+    if math.isfinite(ours.get(gk, float("nan"))):
+        k = ratio(seed.get(gk, float("nan")), ours[gk])
+        text = (f"{GAUGE_TEXT}; without that gauge {seed[gk]:.2f} / {ours[gk]:.2f} mm = {k:.2f}×")
     if key == "map_p95_mm":
-        return (f"the map's spread is depth noise, not pose error: posegraph-map's merged clouds have p95 "
-                f"{ours['merged_p95_mm']:.1f} mm vs the seed's {seed['merged_p95_mm']:.1f} mm; the fused map "
-                f"{ours['map_p95_mm']:.1f} mm")
+        return text + (f"; merged clouds: posegraph-map p95 {ours['merged_p95_mm']:.1f} mm vs the seed's "
+                       f"{seed['merged_p95_mm']:.1f} mm")
     no_icp = _row(rows, "posegraph-map without ICP edges")
     extra = f"; without ICP edges {no_icp['qr_rmse_mm']:.2f} mm" if no_icp else ""
-    return f"QR centres are limited by the per-view depth-plane fit (median {ours['qr_median_mm']:.2f} mm){extra}"
+    return (text or f"QR median {ours['qr_median_mm']:.2f} mm") + extra
 
 
 def _hand_eye_limit(ours: dict, rows: list[dict]) -> str:
     d = ours.get("detail") or {}
     text = ""
+    if math.isfinite(ours.get("identifiable_hand_eye_mm", float("nan"))):
+        cv = [r for r in rows if r["family"] == "opencv" and math.isfinite(r.get("identifiable_hand_eye_mm", float("nan")))]
+        best = min(cv, key=lambda r: r["identifiable_hand_eye_mm"]) if cv else None
+        text = (f"the last joint's DH error cannot be told from the mount: against the identifiable hand-eye "
+                f"posegraph-map is {ours['identifiable_hand_eye_mm']:.2f} mm / {ours['identifiable_hand_eye_deg']:.3f}°"
+                + (f", best OpenCV {best['identifiable_hand_eye_mm']:.2f} mm ({best['method']})" if best else "") + "; ")
     if "hand_eye_sigma_mm" in d:
-        text = (f"posegraph-map's own 1-sigma is {d['hand_eye_sigma_mm']:.1f} mm / {d['hand_eye_sigma_deg']:.2f}° "
+        text += (f"posegraph-map's own 1-sigma is {d['hand_eye_sigma_mm']:.1f} mm / {d['hand_eye_sigma_deg']:.2f}° "
                 f"(translation, rotation; root-sum-square over the axes): its error is within that, so the data of one "
                 f"scan do not pin the hand-eye tighter")
     no_icp = _row(rows, "posegraph-map without ICP edges")
