@@ -104,6 +104,10 @@ class PipelineConfig(BaseModel):
         6, ge=0, description="A code decoded only in captures that no ICP edge holds (near shots without depth) is "
         "looked for, undecoded, in up to this many nearest captures with depth and re-placed from them (count; 0 = off)."
     )
+    bearing_relocation_gate_m: float = Field(
+        0.015, gt=0, description="Largest move (metres) of such a code by its other views, which share its station: "
+        "three times the arm's relative error; the other views must agree within a third of it."
+    )
     bearing_radius_m: float = Field(
         0.004, gt=0, description="Map points within this distance (metres) of a bearing-only code's ray give its range."
     )

@@ -442,7 +442,9 @@ def refine(
             with_depth = {cid for cid, fe in front.items() if fe.cloud is not None}
             held = {e.i for e in edges} | {e.j for e in edges}
             relocated = relocate_in_other_views(graph, observations, points, session.camera, read_gray, with_depth, held,
-                                                cfg.bearing_radius_m, max_views=cfg.bearing_other_views)
+                                                cfg.bearing_radius_m, max_views=cfg.bearing_other_views,
+                                                station_of={c.id: c.station for c in session.captures},
+                                                gate_m=cfg.bearing_relocation_gate_m)
             for key, n in relocated.items():
                 log.info("QR %s (decoded only where the arm alone holds the camera) re-placed from %d other view(s)", key, n)
             relocated_codes = relocated

@@ -72,3 +72,7 @@ def test_a_code_seen_only_from_an_arm_held_near_shot_moves_to_where_a_far_view_s
     lm.p_world, lm.cov_world = p_true + np.array([0.02, 0.0, 0.0]), (0.002**2) * np.eye(3)
     assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004) == {}
     assert np.allclose(lm.p_world, p_true + np.array([0.02, 0.0, 0.0]))
+    # a view from another crawler station carries that station's error: not used when stations are given
+    lm.p_world, lm.cov_world = start.copy(), (0.004**2) * np.eye(3)
+    assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004, station_of={1: 0, 2: 1}) == {}
+    assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004, station_of={1: 0, 2: 0}) == {"CODE": 1}

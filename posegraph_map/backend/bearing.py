@@ -176,6 +176,8 @@ def relocate_in_other_views(
     radius_m: float,
     max_views: int = 6,
     max_range_m: float = 1.2,
+    station_of: dict[int, int] | None = None,
+    gate_m: float = 0.015,
 ) -> dict[str, int]:
     """Re-place codes seen only by cameras the arm alone holds, from captures with depth that see them undecoded.
 
@@ -183,7 +185,13 @@ def relocate_in_other_views(
     (the captures with an ICP edge): such a camera's pose is its arm prior's, so other views
     locate the code better. That is every bearing-only code (once placed) and a code decoded
     in a single near shot with a little depth. ``read_gray(capture_id)`` returns a capture's
-    8-bit grey image. Returns {landmark key: views used} for the landmarks moved. Run after
+    8-bit grey image. With ``station_of`` (capture -> station) only captures from the decoding
+    captures' own station are used: another station's cameras carry that station's error (on
+    the simulated ``large`` scan one 7 mm code was otherwise moved 44 mm, into its
+    neighbour's frame). ``gate_m`` bounds the move: the decoding camera and the other views
+    share a station, so they disagree by the arm's relative error, not by the landmark's
+    absolute sigma (which carries the station's). Views must agree with each other within a
+    third of it. Returns {landmark key: views used} for the landmarks moved. Run after
     ``place_bearing_landmarks``.
     """
     if len(map_points) == 0:
@@ -206,7 +214,11 @@ def relocate_in_other_views(
         if size_m is None:
             continue
         candidates = []
-        for cid in captures_with_depth - set(lm.capture_ids):
+        pool = captures_with_depth - set(lm.capture_ids)
+        if station_of is not None:
+            own = {station_of.get(c) for c in lm.capture_ids}
+            pool = {c for c in pool if station_of.get(c) in own}
+        for cid in pool:
             T = graph.T_world_camera.get(cid)
             if T is None:
                 continue
@@ -221,8 +233,8 @@ def relocate_in_other_views(
         candidates.sort()
         hits = []
         for z, cid, uv, size_px in candidates[:max_views]:
-            # search window: the landmark's lateral uncertainty projected, at least two code widths
-            radius_px = max(2.0 * size_px, 3.0 * np.sqrt(np.max(np.linalg.eigvalsh(lm.cov_world))) * camera.fx / z)
+            # search window: the gate projected, at least two code widths
+            radius_px = max(2.0 * size_px, gate_m * camera.fx / z)
             centre = find_code_patch(read_gray(cid), uv, radius_px, size_px, quads.get(cid, []))
             if centre is None:
                 continue
@@ -235,11 +247,16 @@ def relocate_in_other_views(
                 hits.append((T[:3, 3] + hit[0] * d, d, hit[0], hit[1]))
         if not hits:
             continue
+        median = np.median([h[0] for h in hits], axis=0)
+        agree = [h for h in hits if np.linalg.norm(h[0] - median) <= gate_m / 3]
+        if 2 * len(agree) < len(hits) + 1 and len(hits) > 1:  # no majority: something else was found
+            log.warning("QR %s: its %d other views disagree with each other; not moved", lm.key, len(hits))
+            continue
+        hits = agree
         p = np.mean([h[0] for h in hits], axis=0)
-        gate = 3.0 * np.sqrt(np.max(np.linalg.eigvalsh(lm.cov_world))) + 0.002
-        if np.linalg.norm(p - lm.p_world) > gate:
-            log.warning("bearing-only QR %s: seen %.1f mm away in other views, beyond the %.1f mm gate; not moved",
-                        lm.key, 1e3 * np.linalg.norm(p - lm.p_world), 1e3 * gate)
+        if np.linalg.norm(p - lm.p_world) > gate_m:
+            log.warning("QR %s: seen %.1f mm away in other views, beyond the %.1f mm gate; not moved",
+                        lm.key, 1e3 * np.linalg.norm(p - lm.p_world), 1e3 * gate_m)
             continue
         d = np.mean([h[1] for h in hits], axis=0)
         d /= np.linalg.norm(d)
