@@ -573,6 +573,17 @@ def truth_summary(accuracy: dict) -> dict:
         out[f"{prefix}camera_rotation_error_deg"] = {k: cam.get(f"rotation_{k}_deg") for k in ("median", "max")}
         if m.get("points"):
             out[f"{prefix}map_to_wall_error_mm"] = {"median": m["median_mm"], "p95": m["p95_mm"]}
+        g, hi = a.get("without_unobservable_base_z") or {}, a.get("hand_eye_identifiable") or {}
+        # what the data could have fixed (README, "Accuracy on the simulator")
+        if "qr_rmse_mm" in g:
+            out[f"{prefix}qr_gauge_free_error_mm"] = {"rms": g["qr_rmse_mm"]}
+        if "camera_position_median_mm" in g:
+            out[f"{prefix}camera_gauge_free_error_mm"] = {"median": g["camera_position_median_mm"]}
+        if "map_p95_mm" in g:
+            out[f"{prefix}map_gauge_free_error_mm"] = {"p95": g["map_p95_mm"]}
+        if hi:
+            out[f"{prefix}hand_eye_identifiable_translation_error_mm"] = hi["translation_mm"]
+            out[f"{prefix}hand_eye_identifiable_rotation_error_deg"] = hi["rotation_deg"]
     # order: each metric followed by its seed counterpart
     return {k: out[k] for name in [k for k in out if not k.startswith("seed_")] for k in (name, f"seed_{name}")}
 

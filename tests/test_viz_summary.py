@@ -55,3 +55,25 @@ def test_markdown_has_the_same_content():
     assert "| **total** | 5.00 |" in md
     assert "| qr error (mm) | median 1.20, p95 3.00, max 4.20 | median 12.00, p95 30.50, max 41.00 | 10.0x |" in md
     assert "- capture 7: no depth [check cable]" in md
+
+
+def test_truth_summary_shows_the_gauge_free_and_identifiable_figures_with_ratios():
+    from posegraph_map.pipeline import truth_summary
+    from posegraph_map.viz.summary import _truth_rows
+
+    def method(k):
+        return {
+            "qr": {"median_mm": 3.0 * k, "rmse_mm": 3.5 * k, "max_mm": 5.0 * k, "codes_found": 12},
+            "hand_eye": {"translation_mm": 3.4 * k, "rotation_deg": 0.28 * k},
+            "cameras": {"position_median_mm": 3.0 * k, "position_max_mm": 4.6 * k,
+                        "rotation_median_deg": 0.27 * k, "rotation_max_deg": 0.46 * k},
+            "map": {"points": 10, "median_mm": 1.4 * k, "p95_mm": 4.1 * k},
+            "without_unobservable_base_z": {"qr_rmse_mm": 1.5 * k, "camera_position_median_mm": 1.5 * k, "map_p95_mm": 3.1 * k},
+            "hand_eye_identifiable": {"translation_mm": 1.0 * k, "rotation_deg": 0.05 * k},
+        }
+
+    rows = {label: (ours, seed, ratio) for label, ours, seed, ratio in _truth_rows(truth_summary(
+        {"posegraph_map": method(1.0), "seed_method": method(4.0)}))}
+    assert rows["qr gauge free error (mm)"] == ("rms 1.50", "rms 6.00", "4.0x")
+    assert rows["map gauge free error (mm)"][2] == "4.0x"
+    assert rows["hand eye identifiable rotation error (deg)"][2] == "4.0x"
