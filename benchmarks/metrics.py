@@ -43,23 +43,14 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
     else:
         mm = ev.map_accuracy(outcome.merged_points, truth.wall_ply) if has_wall and len(outcome.merged_points) else {}
         row.update(merged_median_mm=mm.get("median_mm", nan), merged_p95_mm=mm.get("p95_mm", nan))
-    row.update(gauge_free_qr_rmse_mm=nan, gauge_free_camera_median_mm=nan, gauge_free_map_p95_mm=nan,
-               identifiable_hand_eye_mm=nan, identifiable_hand_eye_deg=nan)
+    extra = {}
     if session is not None:
-        fixed = next((st for st in session.stations.values() if st.sigma_translation_m == 0 and st.sigma_rotation_rad == 0), None)
-        if fixed is not None and outcome.T_world_camera:
-            g = ev.without_base_z_gauge(outcome.codes, truth.qr_codes, outcome.T_world_camera, truth.T_world_camera,
-                                        fixed.T_world_base, outcome.map_points, truth.wall_ply if has_wall else None)
-            row.update(gauge_free_qr_rmse_mm=g.get("qr_rmse_mm", nan), gauge_free_camera_median_mm=g.get("camera_position_median_mm", nan),
-                       gauge_free_map_p95_mm=g.get("map_p95_mm", nan))
-        if truth.arm_yaml is not None and session.has_joints:
-            from posegraph_map.kinematics import load_arm
-
-            X_id = ev.identifiable_hand_eye(truth.T_hand_camera, session.load_arm(), load_arm(truth.arm_yaml))
-            X = outcome.T_hand_camera if outcome.T_hand_camera is not None else session.T_hand_camera
-            if X_id is not None:
-                he = ev.pose_accuracy(X, X_id)
-                row.update(identifiable_hand_eye_mm=he["translation_mm"], identifiable_hand_eye_deg=he["rotation_deg"])
+        X = outcome.T_hand_camera if outcome.T_hand_camera is not None else session.T_hand_camera
+        extra = ev.identifiable_accuracy(session, truth, outcome.codes, outcome.T_world_camera, X, outcome.map_points)
+    g, he = extra.get("without_unobservable_base_z", {}), extra.get("hand_eye_identifiable", {})
+    row.update(gauge_free_qr_rmse_mm=g.get("qr_rmse_mm", nan), gauge_free_camera_median_mm=g.get("camera_position_median_mm", nan),
+               gauge_free_map_p95_mm=g.get("map_p95_mm", nan), identifiable_hand_eye_mm=he.get("translation_mm", nan),
+               identifiable_hand_eye_deg=he.get("rotation_deg", nan))
     row["detail"] = outcome.detail
     return row
 

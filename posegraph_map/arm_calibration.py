@@ -78,15 +78,23 @@ def sag_torques(arm: DHArm, q_rad: np.ndarray) -> np.ndarray:
     return gravity_torques(arm, q_rad, joints=SAG_JOINTS) if arm.masses else np.zeros(len(SAG_JOINTS))
 
 
+def _compliances(arm: DHArm, delta: np.ndarray) -> list[float]:
+    return [v for (kind, _), v in zip(parameters(arm), delta) if kind == "compliance"]
+
+
+def _sagged(arm: DHArm, compliance: list[float], q_rad: np.ndarray, tau_nm: np.ndarray) -> np.ndarray:
+    q = np.array(q_rad, dtype=float)
+    for c, t, j in zip(compliance, tau_nm, SAG_JOINTS):
+        q[j] += c * t / arm.joints[j].theta_sign
+    return q
+
+
 def corrected_joints(arm: DHArm, delta: np.ndarray, q_rad: np.ndarray, tau_nm: np.ndarray | None = None) -> np.ndarray:
     """Link angles: the encoder angles plus the modelled gravity sag."""
-    q = np.array(q_rad, dtype=float)
-    compliance = [v for (kind, _), v in zip(parameters(arm), delta) if kind == "compliance"]
-    if compliance:
-        tau = sag_torques(arm, q_rad) if tau_nm is None else tau_nm
-        for c, t, j in zip(compliance, tau, SAG_JOINTS):
-            q[j] += c * t / arm.joints[j].theta_sign
-    return q
+    compliance = _compliances(arm, delta)
+    if not compliance:
+        return np.array(q_rad, dtype=float)
+    return _sagged(arm, compliance, q_rad, sag_torques(arm, q_rad) if tau_nm is None else tau_nm)
 
 
 def corrected_forward(arm: DHArm, delta: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
@@ -117,8 +125,8 @@ def fit_corrections(
     targets_inv = {i: invert(T_base_hand_target[i]) for i in ids}
 
     def residuals(delta: np.ndarray) -> np.ndarray:
-        a = corrected_arm(arm, delta)
-        r = [whiten[i] @ se3_log(targets_inv[i] @ a.forward(corrected_joints(arm, delta, joints_rad[i], tau[i]))) for i in ids]
+        a, c = corrected_arm(arm, delta), _compliances(arm, delta)
+        r = [whiten[i] @ se3_log(targets_inv[i] @ a.forward(_sagged(arm, c, joints_rad[i], tau[i]))) for i in ids]
         return np.concatenate(r + [delta / sigma_prior])
 
     x0 = np.zeros(n) if delta0 is None else np.asarray(delta0, float)

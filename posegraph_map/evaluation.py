@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posegraph_map.geometry import angle_between_rad
+from posegraph_map.geometry import Rz, angle_between_rad, invert, transform_points
 from posegraph_map.session import QRTruth
 
 
@@ -124,8 +124,6 @@ def without_base_z_gauge(
     """
     from scipy.optimize import least_squares
 
-    from posegraph_map.geometry import Rz, invert, transform_points
-
     pairs = match_codes(estimated, truth)
     ids = sorted(set(T_est) & set(T_true))
     if not pairs or not ids:
@@ -164,11 +162,33 @@ def identifiable_hand_eye(T_hand_camera_true: np.ndarray, arm_nominal, arm_true)
     the camera mount: any calibration (ours, OpenCV's) can only find
     ``T6_nominal(q)^-1 T6_true(q) T_hand_camera_true``, whatever ``q``.
     """
-    last_nominal = lambda q: arm_nominal.joint_transforms(q)[-1]  # noqa: E731
-    last_true = lambda q: arm_true.joint_transforms(q)[-1]  # noqa: E731
-    from posegraph_map.geometry import invert
-
-    D = [invert(last_nominal(q)) @ last_true(q) for q in (np.zeros(arm_nominal.dof), np.full(arm_nominal.dof, 1.0))]
+    D = [invert(arm_nominal.joint_transforms(q)[-1]) @ arm_true.joint_transforms(q)[-1]
+         for q in (np.zeros(arm_nominal.dof), np.full(arm_nominal.dof, 1.0))]
     if not np.allclose(D[0], D[1], atol=1e-9):
         return None
     return D[0] @ T_hand_camera_true
+
+
+def identifiable_accuracy(
+    session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], T_hand_camera: np.ndarray,
+    map_points_world: np.ndarray | None = None,
+) -> dict:
+    """The figures a method could have reached: ``without_unobservable_base_z`` and ``hand_eye_identifiable``.
+
+    Each key is present only when it can be computed: the gauge needs a fixed station and
+    camera poses, the identifiable hand-eye needs joint columns and ``truth/arm_true.yaml``.
+    """
+    out: dict = {}
+    fixed = next((st for st in session.stations.values() if st.fixed), None)
+    if fixed is not None and T_world_camera:
+        wall = truth.wall_ply if truth.wall_ply.is_file() else None
+        out["without_unobservable_base_z"] = without_base_z_gauge(
+            codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall
+        )
+    if truth.arm_yaml is not None and session.has_joints:
+        from posegraph_map.kinematics import load_arm
+
+        X_id = identifiable_hand_eye(truth.T_hand_camera, session.load_arm(), load_arm(truth.arm_yaml))
+        if X_id is not None:
+            out["hand_eye_identifiable"] = pose_accuracy(T_hand_camera, X_id)
+    return out

@@ -15,7 +15,6 @@ Stages (each timed, each with a progress bar):
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import logging
 import multiprocessing
@@ -257,8 +256,6 @@ def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray],
     """Alternate the graph and a DH-correction fit (``arm_calibration``) until the cost settles."""
     from posegraph_map import arm_calibration as ac
 
-    if not session.has_joints:
-        raise InputError(session.root / "captures.csv", "arm.self_calibrate is 'on' but the session has no joint columns q1..q6")
     arm = session.load_arm()
     a = config.arm
     if not a.calibration_sag:
@@ -341,6 +338,8 @@ def refine(
         recorder = NullRecorder()
     timings: dict[str, float] = {}
     warnings: list[str] = []
+    if cfg.arm.self_calibrate == "on" and not session.has_joints:  # say so before the long front-end
+        raise InputError(session.root / "captures.csv", "arm.self_calibrate is 'on' but the session has no joint columns q1..q6")
 
     t = time.perf_counter()
     front = run_front_end(session, cfg, progress)
@@ -401,8 +400,7 @@ def refine(
     with progress.stage("factor graph", total=None):
         graph = solve(T_base_hand)
         calibration = None
-        wanted = cfg.arm.self_calibrate == "on" and not session.has_joints  # self_calibrate_arm says why not
-        if wanted or (fk_trusted and cfg.arm.self_calibrate != "off"):
+        if fk_trusted and cfg.arm.self_calibrate != "off":
             graph, calibration = self_calibrate_arm(session, graph, cov_hand, cfg, solve)
     timings["graph_s"] = time.perf_counter() - t
     warnings.extend(graph.warnings)
@@ -441,13 +439,12 @@ def refine(
 
             with_depth = {cid for cid, fe in front.items() if fe.cloud is not None}
             held = {e.i for e in edges} | {e.j for e in edges}
-            relocated = relocate_in_other_views(graph, observations, points, session.camera, read_gray, with_depth, held,
+            relocated_codes = relocate_in_other_views(graph, observations, points, session.camera, read_gray, with_depth, held,
                                                 cfg.bearing_radius_m, max_views=cfg.bearing_other_views,
                                                 station_of={c.id: c.station for c in session.captures},
                                                 gate_m=cfg.bearing_relocation_gate_m)
-            for key, n in relocated.items():
+            for key, n in relocated_codes.items():
                 log.info("QR %s (decoded only where the arm alone holds the camera) re-placed from %d other view(s)", key, n)
-            relocated_codes = relocated
 
     return RunResult(
         session=session, config=cfg, graph=graph, front_end=front, edges=edges,
@@ -541,20 +538,9 @@ def build_report(result: RunResult, truth: Truth | None) -> dict:
                 "map": ev.map_accuracy(seed_pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
             },
         }
-        if truth.arm_yaml is not None and s.has_joints:
-            from posegraph_map.kinematics import load_arm
-
-            X_id = ev.identifiable_hand_eye(truth.T_hand_camera, s.load_arm(), load_arm(truth.arm_yaml))
-            if X_id is not None:
-                for key, X in (("posegraph_map", g.T_hand_camera), ("seed_method", s.T_hand_camera)):
-                    report["accuracy"][key]["hand_eye_identifiable"] = ev.pose_accuracy(X, X_id)
-        fixed = next((st for st in s.stations.values() if st.sigma_translation_m == 0 and st.sigma_rotation_rad == 0), None)
-        if fixed is not None:
-            for key, codes, T, pts in (("posegraph_map", ours_codes, g.T_world_camera, result.map_points),
-                                       ("seed_method", seed_codes, result.seed_T_world_camera, seed_pts)):
-                report["accuracy"][key]["without_unobservable_base_z"] = ev.without_base_z_gauge(
-                    codes, truth.qr_codes, T, truth.T_world_camera, fixed.T_world_base, pts, truth.wall_ply
-                )
+        for key, codes, T, X, pts in (("posegraph_map", ours_codes, g.T_world_camera, g.T_hand_camera, result.map_points),
+                                      ("seed_method", seed_codes, result.seed_T_world_camera, s.T_hand_camera, seed_pts)):
+            report["accuracy"][key].update(ev.identifiable_accuracy(s, truth, codes, T, X, pts))
         report["truth"] = truth_summary(report["accuracy"])
     return report
 

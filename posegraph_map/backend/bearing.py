@@ -206,9 +206,9 @@ def relocate_in_other_views(
     by_capture_text = {(o.capture_id, o.text): o for o in observations}
     moved: dict[str, int] = {}
     for lm in graph.landmarks:
-        if set(lm.capture_ids) & held_captures or lm.weakly_determined or not np.all(np.isfinite(lm.p_world)):
+        if set(lm.capture_ids) & held_captures or lm.weakly_determined:
             continue
-        if not np.all(np.isfinite(lm.cov_world)):
+        if not (np.all(np.isfinite(lm.p_world)) and np.all(np.isfinite(lm.cov_world))):
             continue
         size_m = _size_from_decoding_views(lm, by_capture_text, graph, camera)
         if size_m is None:
@@ -226,10 +226,10 @@ def relocate_in_other_views(
             if not 0.2 < p_cam[2] < max_range_m:
                 continue
             uv = camera.project(p_cam[None])[0]
-            margin = size_m * camera.fx / p_cam[2]
-            if margin < 6 or not (margin <= uv[0] < camera.width - margin and margin <= uv[1] < camera.height - margin):
+            size_px = size_m * camera.fx / p_cam[2]  # also the margin kept from the image border
+            if size_px < 6 or not (size_px <= uv[0] < camera.width - size_px and size_px <= uv[1] < camera.height - size_px):
                 continue
-            candidates.append((p_cam[2], cid, uv, margin))
+            candidates.append((p_cam[2], cid, uv, size_px))
         candidates.sort()
         hits = []
         for z, cid, uv, size_px in candidates[:max_views]:

@@ -473,12 +473,17 @@ def _down_weight(graph, records, values, config, down_weighted: set[int]) -> lis
 
 
 def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConfig, down_weighted: set[int]):
+    """Per-type residual statistics, the outliers, and the variance factor, from one pass over the factors."""
     by_type: dict[str, list[tuple[float, int]]] = defaultdict(list)
     outliers = []
     gates = _gates(records, config)
+    chi2_inliers, dof_inliers = 0.0, 0
     for rec in records:
         sq = _whitened_sq(rec, values)
         by_type[rec.type].append((sq, rec.dof))
+        if sq <= gates[rec.dof] and rec.index not in down_weighted:
+            chi2_inliers += sq
+            dof_inliers += rec.dof
         if sq > gates[rec.dof]:
             outliers.append({
                 "type": rec.type, **rec.ids, "whitened_error": float(np.sqrt(sq)), "dof": rec.dof,
@@ -497,10 +502,10 @@ def _residuals(records: list[_Record], values: gtsam.Values, config: BackendConf
             "chi2_per_dof": float(np.sum(sq) / max(int(np.sum(dof)), 1)),
         }
     outliers.sort(key=lambda o: -o["whitened_error"])
-    return stats, outliers
+    return stats, outliers, _variance_factor(chi2_inliers, dof_inliers, values)
 
 
-def _variance_factor(records: list[_Record], values: gtsam.Values, config: BackendConfig, down_weighted: set[int]) -> dict:
+def _variance_factor(chi2: float, dof: int, values: gtsam.Values) -> dict:
     """A-posteriori variance factor chi2 / redundancy over the inlier factors (textbook least-squares adjustment).
 
     Redundancy = the inliers' degrees of freedom minus the variables' dimensions (each QR
@@ -509,16 +514,6 @@ def _variance_factor(records: list[_Record], values: gtsam.Values, config: Backe
     cannot see errors the data do not constrain (the arm's common-mode error, a station's
     prior-only directions), and scaling by it made the sigmas of ``large`` 2-4x too small.
     """
-    gates = _gates(records, config)
-    chi2, dof = 0.0, 0
-    for rec in records:
-        if rec.index in down_weighted:
-            continue
-        sq = _whitened_sq(rec, values)
-        if sq > gates[rec.dof]:
-            continue
-        chi2 += sq
-        dof += rec.dof
     dims = 0
     for key in values.keys():
         c = chr(gtsam.Symbol(key).chr())
@@ -618,10 +613,9 @@ def refine_graph(
                 timings["solve_locked_cpu"] = time.process_time() - c0
 
     t0, c0 = time.perf_counter(), time.process_time()
-    variance = _variance_factor(records, values, config, down_weighted)
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
     cov_world_base = _station_covariances(stations, marginals, config, warnings)
-    residuals, outliers = _residuals(records, values, config, down_weighted)
+    residuals, outliers, variance = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
         warnings.append(f"arm pose of capture(s) {flagged} disagrees with the other data beyond its covariance")

@@ -37,9 +37,7 @@ SEED_CONFIGS_RAD = (
 
 def frame_origins(arm: DHArm, q_rad: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
     """Cumulative transforms T_base_frame_i for i = 0..6 and the hand pose."""
-    Ts = [np.eye(4)]
-    for Ti in arm.joint_transforms(q_rad):
-        Ts.append(Ts[-1] @ Ti)
+    Ts = arm.frames(q_rad)
     return Ts, Ts[-1]
 
 
