@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from posegraph_map.backend.config import BackendConfig, FusionConfig
+from posegraph_map.boards.config import BoardConfig
 from posegraph_map.clouds.config import CloudConfig
 from posegraph_map.errors import InputError
 from posegraph_map.qr.config import QRConfig
@@ -117,6 +118,7 @@ class PipelineConfig(BaseModel):
     backend: BackendConfig = Field(default_factory=BackendConfig)
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    boards: BoardConfig = Field(default_factory=BoardConfig)
 
 
 def _set_dotted(data: dict, dotted: str, value: Any, source: str) -> None:
