@@ -44,6 +44,8 @@ CAPTURES_CSV = "captures.csv"
 REQUIRED_COLUMNS = ("id", "station", "time", "color", "depth", "x", "y", "z", "rx", "ry", "rz")
 JOINT_COLUMNS = ("q1", "q2", "q3", "q4", "q5", "q6")
 TOP_KEYS = ("format", "name", "camera", "arm", "hand_eye", "stations")
+# optional keys this project adds (kept in Session.extra_yaml): a board session's target and camera mount
+OPTIONAL_TOP_KEYS = ("calibration_target", "mount")
 CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_scale")
 CAMERA_REQUIRED = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
 ARM_KEYS = ("model", "orientation")
@@ -299,7 +301,7 @@ def _parse_camera(path: Path, value: Any) -> CameraIntrinsics:
 
 def _parse_session_yaml(path: Path) -> dict:
     data = _read_yaml(path)
-    _check_keys(path, "", data, TOP_KEYS, ("format", "camera", "arm", "hand_eye", "stations"))
+    _check_keys(path, "", data, TOP_KEYS + OPTIONAL_TOP_KEYS, ("format", "camera", "arm", "hand_eye", "stations"))
     if data["format"] != FORMAT:
         raise InputError(path, f"unknown format {data['format']!r} (this version reads {FORMAT!r})", "format")
     camera = _parse_camera(path, data["camera"])
