@@ -646,6 +646,9 @@ def write_outputs(result: RunResult, folder: Path) -> None:
     if not o3d.io.write_point_cloud(str(folder / "map.ply"), pcd, write_ascii=False):
         raise OSError(f"could not write {folder / 'map.ply'}")
     (folder / "config.yaml").write_text(config_yaml(result.config))
+    from posegraph_map.exports import write_exports  # cameras.tum (evo) and hand_eye.easy_handeye.yaml
+
+    write_exports(folder, used, {c.id: c.time_s for c in result.session.captures}, g.T_hand_camera)
 
 
 def run(

@@ -199,3 +199,22 @@ def test_rejected_arm_model_means_reported_poses_even_for_source_auto(tiny_sessi
     assert result.report["arm_calibration"] is None
     assert result.report["capture_flags"] == {}  # no capture is blamed
     assert any("does not describe this arm" in w and "using the reported poses" in w for w in result.warnings)
+
+
+def test_run_writes_the_tum_and_easy_handeye_exports(tiny_run):
+    from posegraph_map.geometry import T_from_xyz_quat
+    from posegraph_map.importers.poses import read_tum
+    from posegraph_map.session import read_cameras_csv, read_hand_eye_yaml
+
+    session, out, result = tiny_run
+    cams = read_cameras_csv(out / "cameras.csv")
+    traj = read_tum(out / "cameras.tum")
+    times = {c.id: c.time_s for c in result.session.captures}
+    assert [t for t, _ in traj] == sorted(times[cid] for cid in cams)
+    for (t, T), cid in zip(traj, sorted(cams, key=lambda c: times[c])):
+        assert np.allclose(T, cams[cid], atol=1e-12)
+    eh = yaml.safe_load((out / "hand_eye.easy_handeye.yaml").read_text())
+    tr = eh["transformation"]
+    X, _ = read_hand_eye_yaml(out / "hand_eye.yaml")
+    assert eh["parameters"]["eye_on_hand"] is True
+    assert np.allclose(T_from_xyz_quat([tr["x"], tr["y"], tr["z"]], [tr["qx"], tr["qy"], tr["qz"], tr["qw"]]), X, atol=1e-12)

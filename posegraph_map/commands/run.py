@@ -63,25 +63,42 @@ def calibrate_command(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+    target: Optional[str] = typer.Option(
+        None, "--target", help="Calibrate on this board instead of the wall's QR codes (default: session.yaml's "
+        "calibration_target, when present): chessboard:COLSxROWS:SQUARE_M, charuco:..., apriltag:... (see import-images).",
+    ),
+    easy_handeye: Optional[Path] = typer.Option(None, "--easy-handeye", help="Also write the hand-eye as easy_handeye's calibration YAML."),
+    cameras_tum: Optional[Path] = typer.Option(None, "--cameras-tum", help="Also write the refined cameras as a TUM trajectory (for evo)."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Board workflow: also write a JSON report (per-view residuals, sigmas, observability)."),
 ) -> None:
-    """Hand-eye calibration from a wall scan: run the graph, write only T_hand_camera with its covariance.
+    """Hand-eye calibration: run the graph, write only T_hand_camera with its covariance.
 
-    Example:
+    On a wall scan the graph uses the QR codes; on a session with a calibration board (from
+    import-images, or --target) it uses the board's corners (the classical workflow, no depth needed).
+
+    Examples:
 
       posegraph-map calibrate /tmp/paper --out hand_eye.yaml
+
+      posegraph-map calibrate /tmp/franka --out hand_eye.yaml --easy-handeye easy_handeye.yaml --cameras-tum cameras.tum --report calib.json
     """
     import numpy as np
 
     from posegraph_map.config import load_config
-    from posegraph_map.errors import InputError
     from posegraph_map.geometry import angle_between_rad, invert
     from posegraph_map.pipeline import calibrate
     from posegraph_map.progress import make_progress
 
-    if out.exists():
-        raise InputError(out, "already exists; refusing to overwrite it")
+    from posegraph_map.commands.board_calibrate import board_target_of, calibrate_on_board, refuse_existing, write_qr_exports
+
+    refuse_existing(out, easy_handeye, cameras_tum, report)
     cfg = load_config(config, set_)
+    board, loaded = board_target_of(session, target)
+    if board is not None:
+        calibrate_on_board(loaded, board, out, cfg, easy_handeye, cameras_tum, report, quiet)
+        return
     result = calibrate(session, out, cfg, make_progress(quiet))
+    write_qr_exports(result, easy_handeye, cameras_tum)
     g = result.graph
     d = invert(result.session.T_hand_camera) @ g.T_hand_camera
     sig = np.sqrt(np.clip(np.diag(g.cov_hand_eye), 0, None))
