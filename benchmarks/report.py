@@ -267,6 +267,24 @@ def _growth_limit(small: dict, big: dict) -> str:
     return f"{worst} grows {growth[worst]:.1f}× from 100 to 1000 captures"
 
 
+KEPT_SECTIONS = ("## Real data",)  # written by other commands (python -m benchmarks.real_data): kept as they are
+
+
+def _kept_sections(out: Path) -> str:
+    """The sections of the existing file that this report does not generate, to append unchanged."""
+    if not out.exists():
+        return ""
+    text = out.read_text()
+    kept = []
+    for head in KEPT_SECTIONS:
+        start = text.find("\n" + head + "\n")
+        if start < 0:
+            continue
+        end = text.find("\n## ", start + len(head) + 2)
+        kept.append(text[start + 1 : end + 1 if end >= 0 else len(text)].rstrip() + "\n")
+    return "".join("\n" + k for k in kept)
+
+
 def write_report(results: dict, out: Path, plots_dir: Path) -> None:
     out, plots_dir = Path(out), Path(plots_dir)
     plots_dir.mkdir(parents=True, exist_ok=True)
@@ -393,7 +411,7 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
         for e in extras:
             md += [f"`{e['scenario']}` at scale {e.get('scale')}, {e.get('resolution', '?')}: {e['captures']} captures.", ""]
         md += [scaling_table(extras), "", stage_memory_table(extras), ""]
-    out.write_text("\n".join(md).rstrip() + "\n")
+    out.write_text("\n".join(md).rstrip() + "\n" + _kept_sections(out))
 
 
 def stage_table(points: list[dict]) -> str:
