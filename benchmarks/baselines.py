@@ -7,21 +7,19 @@ come from the methods and not from the decoder. Each runner returns a ``MethodOu
 
 Methods:
 
-* ``seed``: the seed paper: reported hand poses, nominal hand-eye, QR centres from depth,
-  clouds merged as they are;
+* ``paper method``: the paper's method (``posegraph_map.paper_method``): reported hand poses,
+  nominal hand-eye, QR centres from depth, clouds merged as they are;
 * ``opencv-<m>``: classical calibration first (``cv2.calibrateHandEye`` with method m, or
   ``calibrateRobotWorldHandEye`` for ``rw-shah`` / ``rw-li``) on the QR code seen in most
-  captures of one station, then the seed's merge with that hand-eye;
+  captures of one station, then the paper's merge with that hand-eye;
 * ``o3d-multiway``: Open3D's multiway registration from the reported poses, nominal hand-eye;
 * ``posegraph-map`` and its ablations.
 """
 
 from __future__ import annotations
 
-import inspect
 import logging
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +27,10 @@ import numpy as np
 from posegraph_map.baselines import opencv_handeye as cvhe
 from posegraph_map.config import PipelineConfig
 from posegraph_map.evaluation import MappedCode
-from posegraph_map.geometry import transform_points
+from posegraph_map.geometry import compose_T_world_camera
+from posegraph_map.paper_method import depth_qr_centres as paper_qr_centres
+from posegraph_map.paper_method import merged_cloud, paper_method
+from posegraph_map.pipeline import RunResult, refine
 from posegraph_map.session import Session
 
 log = logging.getLogger(__name__)
@@ -42,7 +43,7 @@ class MethodOutcome:
     """What one method produced, in the world frame."""
 
     name: str
-    family: str  # "seed", "opencv", "open3d", "posegraph-map", "ablation"
+    family: str  # "paper", "opencv", "open3d", "posegraph-map", "ablation"
     T_hand_camera: np.ndarray | None
     T_world_camera: dict[int, np.ndarray]
     codes: list[MappedCode]
@@ -54,35 +55,27 @@ class MethodOutcome:
 
 
 def depth_qr_centres(front: dict, T_world_camera: dict[int, np.ndarray]) -> list[MappedCode]:
-    """QR centres from depth moved into the world and averaged per text (the seed's rule)."""
-    sums: dict[str, list[np.ndarray]] = {}
-    for cid, fe in front.items():
-        if cid not in T_world_camera:
-            continue
-        for o in fe.observations:
-            if o.p_camera is not None:
-                sums.setdefault(o.text, []).append(transform_points(T_world_camera[cid], o.p_camera))
-    return [MappedCode(text, np.mean(ps, axis=0)) for text, ps in sums.items()]
+    """QR centres from depth moved into the world and averaged per text (the paper's rule)."""
+    return [MappedCode(text, p) for text, p in paper_qr_centres(front, T_world_camera).items()]
 
 
 def _merged(front: dict, T_world_camera: dict[int, np.ndarray]) -> np.ndarray:
-    from posegraph_map.pipeline import merged_cloud
-
     return merged_cloud(front, T_world_camera, MAP_POINTS)[0]
 
 
 def _compose(session: Session, T_base_hand: dict[int, np.ndarray], X: np.ndarray) -> dict[int, np.ndarray]:
-    return {c.id: session.stations[c.station].T_world_base @ T_base_hand[c.id] @ X for c in session.captures}
+    return {c.id: compose_T_world_camera(session.stations[c.station].T_world_base, T_base_hand[c.id], X) for c in session.captures}
 
 
-# --------------------------------------------------------------------------- seed
+# --------------------------------------------------------------------------- the paper's method
 
 
-def seed_outcome(result, front_end_s: float) -> MethodOutcome:
-    merged = _merged(result.front_end, result.seed_T_world_camera)
-    codes = [MappedCode(t, p) for t, p in result.seed_qr.items()]
+def paper_method_outcome(result: RunResult, front_end_s: float) -> MethodOutcome:
+    paper = paper_method(result.session, result.front_end)
+    merged = _merged(result.front_end, paper.T_world_camera)
+    codes = [MappedCode(t, p) for t, p in paper.qr_centres.items()]
     return MethodOutcome(
-        "seed (paper)", "seed", result.session.T_hand_camera, result.seed_T_world_camera, codes, merged, merged, front_end_s
+        "paper method", "paper", result.session.T_hand_camera, paper.T_world_camera, codes, merged, merged, front_end_s
     )
 
 
@@ -100,7 +93,8 @@ def opencv_outcomes(
     observations = {cid: fe.observations for cid, fe in front.items()}
     stations = {c.id: c.station for c in session.captures}
     if target_source == "board":
-        views = cvhe.collect_board_views(observations, stations, T_base_hand, result.seed_T_world_camera, session.camera)
+        nominal = {c.id: session.T_world_camera_nominal(c) for c in session.captures}
+        views = cvhe.collect_board_views(observations, stations, T_base_hand, nominal, session.camera)
     else:
         views = cvhe.collect_target_views(observations, stations, T_base_hand, session.camera, target_source)
     collect_s = time.perf_counter() - t
@@ -138,7 +132,7 @@ def multiway_outcome(result, front_end_s: float) -> MethodOutcome:
     front = result.front_end
     t = time.perf_counter()
     clouds = {cid: (fe.cloud.points, fe.cloud.normals) for cid, fe in front.items() if fe.cloud is not None}
-    init = {cid: result.seed_T_world_camera[cid] for cid in result.seed_T_world_camera}
+    init = {c.id: session.T_world_camera_nominal(c) for c in session.captures}
     poses = {cid: init[cid] for cid in clouds}
     depths = {cid: front[cid].cloud.median_depth_m for cid in clouds}
     pairs = [(i, j) for i, j, _ in candidate_pairs(poses, session.camera, result.config.clouds, median_depth_m=depths)]
@@ -183,29 +177,6 @@ def ablation_config(base: PipelineConfig, ablation: str) -> PipelineConfig:
     raise ValueError(f"unknown ablation {ablation!r}; use one of {tuple(ABLATIONS)}")
 
 
-@contextmanager
-def _front_end_reused(front: dict):
-    """Make ``refine`` reuse an already computed front-end (same images, same QR and cloud config)."""
-    import posegraph_map.pipeline as pl
-
-    original = pl.run_front_end
-    pl.run_front_end = lambda session, config, progress: front
-    try:
-        yield
-    finally:
-        pl.run_front_end = original
-
-
-def refine_reusing(session: Session, config: PipelineConfig, front: dict, fuse_map: bool = True):
-    """``pipeline.refine`` with the front-end stage replaced by ``front``."""
-    from posegraph_map import pipeline as pl
-
-    if "front_end" in inspect.signature(pl.refine).parameters:
-        return pl.refine(session, config, fuse_map=fuse_map, front_end=front)
-    with _front_end_reused(front):
-        return pl.refine(session, config, fuse_map=fuse_map)
-
-
 def posegraph_outcome(result, name: str, family: str, seconds: float) -> MethodOutcome:
     g = result.graph
     codes = [MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
@@ -224,6 +195,6 @@ def posegraph_outcome(result, name: str, family: str, seconds: float) -> MethodO
 def ablation_outcome(full_result, ablation: str, front_end_s: float) -> MethodOutcome:
     cfg = ablation_config(full_result.config, ablation)
     t = time.perf_counter()
-    res = refine_reusing(full_result.session, cfg, full_result.front_end)
+    res = refine(full_result.session, cfg, front_end=full_result.front_end)
     seconds = front_end_s + time.perf_counter() - t
     return posegraph_outcome(res, f"posegraph-map {ABLATIONS[ablation]}", "ablation", seconds)

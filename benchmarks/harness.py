@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.sessions import capture_count, ensure_session
-from posegraph_map.pipeline import json_default
+from posegraph_map.stages.report import json_default
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     from benchmarks.metrics import evaluate
     from posegraph_map.baselines.opencv_handeye import ALL_METHODS
     from posegraph_map.config import PipelineConfig
-    from posegraph_map.pipeline import hand_poses, refine
+    from posegraph_map.pipeline import refine
     from posegraph_map.session import load_session, load_truth
 
     session = load_session(session_dir)
@@ -84,8 +84,8 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     full = refine(session, cfg)
     total_s = time.perf_counter() - t
     front_s = float(full.timings.get("front_end_s", 0.0))
-    T_base_hand, _, _ = hand_poses(session, cfg)
-    outcomes = [bl.posegraph_outcome(full, "posegraph-map", "posegraph-map", total_s), bl.seed_outcome(full, front_s)]
+    T_base_hand = full.arm_priors.T_base_hand  # the priors the graph was given
+    outcomes = [bl.posegraph_outcome(full, "posegraph-map", "posegraph-map", total_s), bl.paper_method_outcome(full, front_s)]
     want = set(methods) if methods is not None else None
 
     def wanted(name: str) -> bool:

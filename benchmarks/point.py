@@ -110,14 +110,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.what == "accuracy":
         from benchmarks.harness import run_accuracy
-        from posegraph_map.pipeline import json_default
+        from posegraph_map.stages.report import json_default
 
         split = lambda s: None if s is None else tuple(x for x in s.split(",") if x)  # noqa: E731
         with MemorySampler() as mem:
             data = run_accuracy(args.session, args.workers, split(args.methods), split(args.ablations))
         data.update(peak_rss_mb=mem.peak_mb(), **maxrss_mb())
     else:
-        from posegraph_map.pipeline import json_default
+        from posegraph_map.stages.report import json_default
 
         data = (measure_run if args.what == "run" else measure_floor)(args.session, args.workers)
     args.json.write_text(json.dumps(data, indent=2, default=json_default))

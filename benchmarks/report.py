@@ -95,15 +95,15 @@ def _targets(results: dict) -> list[tuple[str, str, str, str]]:
     paper = results["accuracy"].get("paper")
     if paper:
         rows = paper["rows"]
-        ours, seed = _row(rows, "posegraph-map"), _row(rows, "seed (paper)")
-        if ours and seed:
+        ours, paper = _row(rows, "posegraph-map"), _row(rows, "paper method")
+        if ours and paper:
             for key, label in (("qr_rmse_mm", "QR RMSE"), ("map_p95_mm", "map p95")):
-                k = ratio(seed[key], ours[key])
+                k = ratio(paper[key], ours[key])
                 limit = ""
                 if not (k >= 3):
-                    limit = _accuracy_limit(key, ours, seed, rows)
-                out.append((f"paper: posegraph-map ≥ 3× more accurate than the seed in {label}",
-                            f"{seed[key]:.2f} / {ours[key]:.2f} mm = {k:.2f}×", _verdict(k >= 3), limit))
+                    limit = _accuracy_limit(key, ours, paper, rows)
+                out.append((f"paper: posegraph-map ≥ 3× more accurate than the paper's method in {label}",
+                            f"{paper[key]:.2f} / {ours[key]:.2f} mm = {k:.2f}×", _verdict(k >= 3), limit))
         cv = [r for r in rows if r["family"] == "opencv" and math.isfinite(r["hand_eye_mm"])]
         if ours and cv:
             best_mm = min(cv, key=lambda r: r["hand_eye_mm"])
@@ -212,15 +212,15 @@ GAUGE_TEXT = ("the arm's joint-1 offset and d1 errors turn / lift the whole map 
               "which no scan can see (README, 'Accuracy on the simulator')")
 
 
-def _accuracy_limit(key: str, ours: dict, seed: dict, rows: list[dict]) -> str:
+def _accuracy_limit(key: str, ours: dict, paper: dict, rows: list[dict]) -> str:
     gk = {"map_p95_mm": "gauge_free_map_p95_mm", "qr_rmse_mm": "gauge_free_qr_rmse_mm"}[key]
     text = ""
     if math.isfinite(ours.get(gk, float("nan"))):
-        k = ratio(seed.get(gk, float("nan")), ours[gk])
-        text = (f"{GAUGE_TEXT}; without that gauge {seed[gk]:.2f} / {ours[gk]:.2f} mm = {k:.2f}×")
+        k = ratio(paper.get(gk, float("nan")), ours[gk])
+        text = (f"{GAUGE_TEXT}; without that gauge {paper[gk]:.2f} / {ours[gk]:.2f} mm = {k:.2f}×")
     if key == "map_p95_mm":
-        return text + (f"; merged clouds: posegraph-map p95 {ours['merged_p95_mm']:.1f} mm vs the seed's "
-                       f"{seed['merged_p95_mm']:.1f} mm")
+        return text + (f"; merged clouds: posegraph-map p95 {ours['merged_p95_mm']:.1f} mm vs the paper method's "
+                       f"{paper['merged_p95_mm']:.1f} mm")
     no_icp = _row(rows, "posegraph-map without ICP edges")
     extra = f"; without ICP edges {no_icp['qr_rmse_mm']:.2f} mm" if no_icp else ""
     return (text or f"QR median {ours['qr_median_mm']:.2f} mm") + extra
@@ -306,7 +306,7 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
         "from depth, one prepared cloud per capture), so the differences below come from the methods. "
         "Every method is scored by the same functions of `posegraph_map.evaluation` against `truth/`.",
         "",
-        "* **seed (paper)**: the seed paper's answer: reported hand poses, nominal hand-eye, QR centres from "
+        "* **paper method**: the paper's answer: reported hand poses, nominal hand-eye, QR centres from "
         "depth averaged per text, clouds merged as they are.",
         "* **opencv-⟨method⟩**: classical calibration, then merge (what easy_handeye / MoveIt users do). "
         "With no chessboard on the wall, the target is a board made of every QR code, its geometry from a first "
@@ -314,7 +314,7 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
         "board pose is `solvePnP` on the corners of every board code it sees (IPPE_SQUARE on the largest code "
         "first); one station's captures are used. "
         "`cv2.calibrateHandEye` (Tsai, Park, Horaud, Andreff, Daniilidis) with the reported hand poses, and "
-        "`cv2.calibrateRobotWorldHandEye` (Shah, Li: `rw-shah`, `rw-li`); then the seed's merge with that "
+        "`cv2.calibrateRobotWorldHandEye` (Shah, Li: `rw-shah`, `rw-li`); then the paper's merge with that "
         "hand-eye. The wrappers recover a known hand-eye to 1e-6 on exact data and reproduce ViSP's "
         "calibration of a real Franka + D435 data set with Park to 0.08 mm / 0.02° (tests/test_bench_baselines.py).",
         "* **open3d-multiway**: Open3D's multiway registration (its reconstruction-system recipe): point-to-plane "

@@ -12,6 +12,20 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class Station:
+    """A crawler stop: nominal T_world_base and the 1-sigma of that nominal pose (both 0 = fixed, the gauge)."""
+
+    id: int
+    T_world_base: np.ndarray
+    sigma_translation_m: float = 0.0
+    sigma_rotation_rad: float = 0.0
+
+    @property
+    def fixed(self) -> bool:
+        return self.sigma_translation_m == 0.0 and self.sigma_rotation_rad == 0.0
+
+
+@dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole intrinsics on OpenCV's pixel-centre convention (pixel (0, 0) centre at 0, 0)."""
 

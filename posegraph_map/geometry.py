@@ -173,6 +173,11 @@ def invert(T_a_b: np.ndarray) -> np.ndarray:
     return T
 
 
+def compose_T_world_camera(T_world_base: np.ndarray, T_base_hand: np.ndarray, T_hand_camera: np.ndarray) -> np.ndarray:
+    """The camera in the world from the station, the arm and the hand-eye: neighbouring frames cancel."""
+    return T_world_base @ T_base_hand @ T_hand_camera
+
+
 def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
     """Map Nx3 points (or one 3-vector) from frame b into frame a."""
     p = np.asarray(p_b, dtype=float)

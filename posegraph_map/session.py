@@ -25,12 +25,13 @@ from typing import Any, Iterable
 import numpy as np
 import yaml
 
-from posegraph_map.datatypes import CameraIntrinsics
+from posegraph_map.datatypes import CameraIntrinsics, Station
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import (
     EULER_CONVENTIONS,
     T_from_xyz_euler,
     T_from_xyz_quat,
+    compose_T_world_camera,
     make_T,
     rotation_problem,
     xyz_quat_from_T,
@@ -56,20 +57,6 @@ MAX_ANGLE_RAD = 4 * math.pi  # beyond this an angle is almost surely in degrees
 
 
 # --------------------------------------------------------------------------- records
-
-
-@dataclass(frozen=True)
-class Station:
-    """A crawler stop: nominal T_world_base and the 1-sigma of that nominal pose."""
-
-    id: int
-    T_world_base: np.ndarray
-    sigma_translation_m: float = 0.0
-    sigma_rotation_rad: float = 0.0
-
-    @property
-    def fixed(self) -> bool:
-        return self.sigma_translation_m == 0.0 and self.sigma_rotation_rad == 0.0
 
 
 @dataclass
@@ -104,7 +91,7 @@ class Session:
     def T_world_camera_nominal(self, capture: Capture, T_hand_camera: np.ndarray | None = None) -> np.ndarray:
         """T_world_base[s] @ T_base_hand[i] @ T_hand_camera, with the nominal values."""
         X = self.T_hand_camera if T_hand_camera is None else T_hand_camera
-        return self.stations[capture.station].T_world_base @ capture.T_base_hand @ X
+        return compose_T_world_camera(self.stations[capture.station].T_world_base, capture.T_base_hand, X)
 
     @property
     def has_joints(self) -> bool:

@@ -65,9 +65,11 @@ def test_a_code_seen_only_from_an_arm_held_near_shot_moves_to_where_a_far_view_s
     # the decoding capture has an ICP edge: it is held, nothing to do
     assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {1, 2}, 0.004) == {}
     moved = relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004)
-    assert moved == {"CODE": 1}
-    assert np.linalg.norm(lm.p_world - p_true) < 0.0015  # 1 px at 0.7 m is 1.2 mm
-    assert np.sqrt(np.linalg.eigvalsh(lm.cov_world)).min() >= 0.0015 - 1e-9  # no tighter than a depth landmark
+    assert {key: m.views for key, m in moved.items()} == {"CODE": 1}
+    new = moved["CODE"].landmark
+    assert np.array_equal(lm.p_world, start)  # the graph's landmark is left as it was
+    assert np.linalg.norm(new.p_world - p_true) < 0.0015  # 1 px at 0.7 m is 1.2 mm
+    assert np.sqrt(np.linalg.eigvalsh(new.cov_world)).min() >= 0.0015 - 1e-9  # no tighter than a depth landmark
     # an estimate far beyond its own sigma is not dragged onto whatever is seen near it
     lm.p_world, lm.cov_world = p_true + np.array([0.02, 0.0, 0.0]), (0.002**2) * np.eye(3)
     assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004) == {}
@@ -75,4 +77,4 @@ def test_a_code_seen_only_from_an_arm_held_near_shot_moves_to_where_a_far_view_s
     # a view from another crawler station carries that station's error: not used when stations are given
     lm.p_world, lm.cov_world = start.copy(), (0.004**2) * np.eye(3)
     assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004, station_of={1: 0, 2: 1}) == {}
-    assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004, station_of={1: 0, 2: 0}) == {"CODE": 1}
+    assert relocate_in_other_views(graph, [obs], wall, CAMERA, read, {1, 2}, {2}, 0.004, station_of={1: 0, 2: 0})["CODE"].views == 1

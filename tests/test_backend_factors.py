@@ -10,7 +10,8 @@ from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDer
 
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.factors import arm_prior_factor, icp_noise, qr_point_factors
-from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
+from posegraph_map.backend.graph import CaptureInput, refine_graph
+from posegraph_map.datatypes import Station
 from posegraph_map.backend.synthetic import PAPER_T_HAND_CAMERA, plane_information
 from posegraph_map.datatypes import IcpEdge, QRObservation
 from posegraph_map.geometry import invert, make_T, matrix_from_rotvec, se3_exp, se3_log
@@ -157,7 +158,7 @@ def test_priors_alone_return_nominal_and_prior_covariance():
     """Only arm, station and hand-eye priors: the solution is the nominal; marginals equal the priors."""
     config = BackendConfig()
     T_hc = PAPER_T_HAND_CAMERA
-    stations = [StationInput(0, np.eye(4), 0.0, 0.0), StationInput(1, make_T(None, [1.0, 0, 0]), 0.05, 0.02)]
+    stations = [Station(0, np.eye(4), 0.0, 0.0), Station(1, make_T(None, [1.0, 0, 0]), 0.05, 0.02)]
     captures = [_one_capture(T_hc), CaptureInput(1, 1, make_T(None, [0.2, 0.0, 0.5]), np.diag([1e-6] * 3 + [4e-6] * 3))]
     result = refine_graph(captures, stations, T_hc, [], [], config)
     np.testing.assert_allclose(result.T_hand_camera, T_hc, atol=1e-9)
@@ -175,7 +176,7 @@ def test_station_prior_pulls_against_its_sigma():
     rng = np.random.default_rng(5)
     T_hc = PAPER_T_HAND_CAMERA
     true_base1 = make_T(matrix_from_rotvec([0.0, 0.0, 0.01]), [1.02, 0.0, 0.0])
-    stations = [StationInput(0, np.eye(4), 0.0, 0.0), StationInput(1, make_T(None, [1.0, 0, 0]), 0.05, 0.02)]
+    stations = [Station(0, np.eye(4), 0.0, 0.0), Station(1, make_T(None, [1.0, 0, 0]), 0.05, 0.02)]
     cov = np.diag([1e-8] * 3 + [1e-8] * 3)
     captures, qr = [], []
     landmarks = [np.array([0.5 + 0.1 * k, 0.8, 0.2 + 0.05 * (k % 3)]) for k in range(6)]

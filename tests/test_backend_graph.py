@@ -7,7 +7,8 @@ import pytest
 
 from posegraph_map.backend.association import associate, triangulate_rays
 from posegraph_map.backend.config import BackendConfig
-from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
+from posegraph_map.backend.graph import CaptureInput, refine_graph
+from posegraph_map.datatypes import Station
 from posegraph_map.backend.synthetic import make_scene
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import invert, pose_error, se3_exp, se3_log
@@ -182,9 +183,9 @@ def test_triangulate_rays_exact():
 def test_no_fixed_station_is_an_input_error():
     cap = CaptureInput(0, 0, np.eye(4), np.eye(6) * 1e-6)
     with pytest.raises(InputError, match="fixes the map frame"):
-        refine_graph([cap], [StationInput(0, np.eye(4), 0.05, 0.02)], np.eye(4), [], [], BackendConfig())
+        refine_graph([cap], [Station(0, np.eye(4), 0.05, 0.02)], np.eye(4), [], [], BackendConfig())
     with pytest.raises(InputError, match="unknown station"):
-        refine_graph([CaptureInput(0, 3, np.eye(4), np.eye(6) * 1e-6)], [StationInput(0, np.eye(4), 0, 0)], np.eye(4), [], [])
+        refine_graph([CaptureInput(0, 3, np.eye(4), np.eye(6) * 1e-6)], [Station(0, np.eye(4), 0, 0)], np.eye(4), [], [])
 
 
 @pytest.mark.slow

@@ -62,7 +62,7 @@ def _point(n, total):
 def test_report_tables_targets_and_plots(tmp_path):
     rows = [
         _row("posegraph-map", "posegraph-map", 1.0, 4.0, 1.0, 0.1),
-        _row("seed (paper)", "seed", 6.0, 9.0, 7.0, 1.0),
+        _row("paper method", "paper", 6.0, 9.0, 7.0, 1.0),
         _row("opencv-park", "opencv", 4.0, 8.0, 3.0, 0.05),
     ]
     results = {
@@ -77,8 +77,8 @@ def test_report_tables_targets_and_plots(tmp_path):
     text = out.read_text()
     assert "| **posegraph-map** | 1.00 | 2.0 | 9/10 |" in text
     targets = {r[0]: r[2] for r in rp._targets(results)}
-    assert targets["paper: posegraph-map ≥ 3× more accurate than the seed in QR RMSE"] == "met"  # 6.0 / 1.0
-    assert targets["paper: posegraph-map ≥ 3× more accurate than the seed in map p95"] == "**not met**"  # 9 / 4
+    assert targets["paper: posegraph-map ≥ 3× more accurate than the paper's method in QR RMSE"] == "met"  # 6.0 / 1.0
+    assert targets["paper: posegraph-map ≥ 3× more accurate than the paper's method in map p95"] == "**not met**"  # 9 / 4
     assert targets["paper: hand-eye error below every OpenCV method's"] == "**not met**"  # 0.1 deg > park's 0.05
     assert targets["paper: end to end under 20 s on 2 cores"] == "met"
     assert targets["1000 captures: end to end under 5 min"] == "**not met**"

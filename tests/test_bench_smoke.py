@@ -53,26 +53,26 @@ def test_every_method_runs_and_is_scored(tiny_session, tmp_path):
 
     acc = run_accuracy(tiny_session, workers=1)
     names = [r["method"] for r in acc["rows"]]
-    expected = ["posegraph-map", "seed (paper)", *(f"opencv-{m}" for m in ALL_METHODS), "open3d-multiway",
+    expected = ["posegraph-map", "paper method", *(f"opencv-{m}" for m in ALL_METHODS), "open3d-multiway",
                 *(f"posegraph-map {v}" for v in ABLATIONS.values())]
     assert names == expected
     rows = {r["method"]: r for r in acc["rows"]}
-    for name in ("posegraph-map", "seed (paper)", "open3d-multiway"):
+    for name in ("posegraph-map", "paper method", "open3d-multiway"):
         r = rows[name]
         assert r["codes_found"] >= 1, name
         assert 0 < r["qr_rmse_mm"] < 200, name
         assert 0 < r["map_p95_mm"] < 200, name
         assert r["seconds"] > 0
-    for name in ("posegraph-map", "seed (paper)"):  # (multiway's sliding cameras bend a least-squares gauge fit)
+    for name in ("posegraph-map", "paper method"):  # (multiway's sliding cameras bend a least-squares gauge fit)
         r = rows[name]
         # the gauge is fitted to the cameras (least squares): their median error hardly grows
         assert 0 <= r["gauge_free_camera_median_mm"] <= 1.2 * r["camera_position_median_mm"] + 0.1, name
         assert 0 < r["gauge_free_map_p95_mm"] < 200, name
-    # the seed keeps the nominal hand-eye; posegraph-map with it fixed must report the same error
-    seed, fixed = rows["seed (paper)"], rows["posegraph-map hand-eye fixed at nominal"]
-    assert fixed["hand_eye_mm"] == pytest.approx(seed["hand_eye_mm"], abs=0.05)
-    assert fixed["identifiable_hand_eye_mm"] == pytest.approx(seed["identifiable_hand_eye_mm"], abs=0.05)
-    assert math.isfinite(seed["identifiable_hand_eye_mm"])
+    # the paper's method keeps the nominal hand-eye; posegraph-map with it fixed must report the same error
+    paper, fixed = rows["paper method"], rows["posegraph-map hand-eye fixed at nominal"]
+    assert fixed["hand_eye_mm"] == pytest.approx(paper["hand_eye_mm"], abs=0.05)
+    assert fixed["identifiable_hand_eye_mm"] == pytest.approx(paper["identifiable_hand_eye_mm"], abs=0.05)
+    assert math.isfinite(paper["identifiable_hand_eye_mm"])
     # every OpenCV method either answered or says why not
     for m in ALL_METHODS:
         r = rows[f"opencv-{m}"]

@@ -43,16 +43,16 @@ def small_paper(tmp_path_factory):
     return session, out, json.loads((out / "report.json").read_text())
 
 
-def test_every_code_is_mapped_and_beats_the_seed_method(small_paper):
+def test_every_code_is_mapped_and_beats_the_paper_method(small_paper):
     session, out, report = small_paper
     truth = yaml.safe_load((session / "truth" / "faults.yaml").read_text()) if (session / "truth" / "faults.yaml").exists() else {}
     assert not truth  # no planted faults here
-    ours, seed = report["accuracy"]["posegraph_map"], report["accuracy"]["seed_method"]
+    ours, paper = report["accuracy"]["posegraph_map"], report["accuracy"]["paper_method"]
     assert ours["qr"]["codes_found"] == ours["qr"]["codes_true"]
-    assert ours["qr"]["rmse_mm"] < seed["qr"]["rmse_mm"]
-    assert ours["hand_eye"]["rotation_deg"] < seed["hand_eye"]["rotation_deg"]
-    assert ours["cameras"]["position_median_mm"] < seed["cameras"]["position_median_mm"]
-    assert ours["map"]["p95_mm"] < seed["map"]["p95_mm"]
+    assert ours["qr"]["rmse_mm"] < paper["qr"]["rmse_mm"]
+    assert ours["hand_eye"]["rotation_deg"] < paper["hand_eye"]["rotation_deg"]
+    assert ours["cameras"]["position_median_mm"] < paper["cameras"]["position_median_mm"]
+    assert ours["map"]["p95_mm"] < paper["map"]["p95_mm"]
     # the reported QR sigmas are not wildly over-confident
     assert max(ours["qr"]["mean_normalised_sq_error_xyz"]) < 10.0
 

@@ -149,8 +149,9 @@ def test_bearing_only_code_is_placed_where_its_ray_meets_a_sparse_fused_wall():
     ]
     graph = SimpleNamespace(landmarks=landmarks, T_world_camera={7: T, 8: T})
     placed = place_bearing_landmarks(graph, [obs, far], wall, radius_m=0.004)
-    assert placed == ["CODE"]  # the ray pointing away from the wall meets nothing: left where it was
-    code, lost = landmarks[0], landmarks[1]
+    assert list(placed) == ["CODE"]  # the ray pointing away from the wall meets nothing: left where it was
+    code, lost = placed["CODE"], landmarks[1]
+    assert np.array_equal(landmarks[0].p_world, start)  # new landmarks are returned, the graph's are not changed
     assert np.linalg.norm(code.p_world - p_true) < 0.001
     assert not code.weakly_determined and lost.weakly_determined
     assert np.array_equal(lost.p_world, start)
@@ -160,7 +161,7 @@ def test_bearing_only_code_is_placed_where_its_ray_meets_a_sparse_fused_wall():
 
 def test_most_poses_disagreeing_with_fk_blames_the_arm_model_not_the_captures(tiny_session):
     from posegraph_map.geometry import make_T
-    from posegraph_map.pipeline import arm_model_mismatch, hand_pose_mismatches
+    from posegraph_map.stages.arm_priors import arm_model_mismatch, hand_pose_mismatches
     from posegraph_map.session import load_session
 
     session = load_session(tiny_session(n_captures=6, with_joints=True))
@@ -195,9 +196,10 @@ def test_rejected_arm_model_means_reported_poses_even_for_source_auto(tiny_sessi
     cfg = PipelineConfig(workers=1).model_copy(deep=True)
     cfg.arm.source, cfg.arm.self_calibrate = "auto", "on"
     result = refine(session, cfg, fuse_map=False)
-    assert result.report["hand_pose_source"] == "reported"
-    assert result.report["arm_calibration"] is None
-    assert result.report["capture_flags"] == {}  # no capture is blamed
+    assert result.arm_priors.source == "reported" and not result.arm_priors.fk_trusted
+    assert result.config.arm.source == "auto"  # the decision is returned, the configuration left as given
+    assert result.arm_calibration is None
+    assert result.capture_flags == {}  # no capture is blamed
     assert any("does not describe this arm" in w and "using the reported poses" in w for w in result.warnings)
 
 

@@ -17,8 +17,8 @@ REPORT = {
     "timings_s": {"load": 0.5, "qr": 1.5, "solve": 3.0},
     "warnings": ["capture 7: no depth [check cable]"],
     "truth": {"qr_error_mm": {"median": 1.2, "p95": 3.0, "max": 4.2},
-              "seed_qr_error_mm": {"median": 12.0, "p95": 30.5, "max": 41.0},
-              "hand_eye_translation_error_mm": 0.9, "seed_hand_eye_translation_error_mm": 5.4},
+              "paper_method_qr_error_mm": {"median": 12.0, "p95": 30.5, "max": 41.0},
+              "hand_eye_translation_error_mm": 0.9, "paper_method_hand_eye_translation_error_mm": 5.4},
 }
 
 
@@ -39,7 +39,7 @@ def test_summary_shows_counts_hand_eye_residuals_timings_and_accuracy():
     assert "5.00" in text  # total of the stage times
     assert "30%" in text and "60%" in text  # qr and solve shares
     assert "median 1.20, p95 3.00, max 4.20" in text
-    assert "10.0x" in text and "6.0x" in text  # seed / this on the median and on a plain value
+    assert "10.0x" in text and "6.0x" in text  # paper / this on the median and on a plain value
 
 
 def test_summary_of_an_empty_report_does_not_fail():
@@ -58,7 +58,7 @@ def test_markdown_has_the_same_content():
 
 
 def test_truth_summary_shows_the_gauge_free_and_identifiable_figures_with_ratios():
-    from posegraph_map.pipeline import truth_summary
+    from posegraph_map.stages.report import truth_summary
     from posegraph_map.viz.summary import _truth_rows
 
     def method(k):
@@ -72,8 +72,8 @@ def test_truth_summary_shows_the_gauge_free_and_identifiable_figures_with_ratios
             "hand_eye_identifiable": {"translation_mm": 1.0 * k, "rotation_deg": 0.05 * k},
         }
 
-    rows = {label: (ours, seed, ratio) for label, ours, seed, ratio in _truth_rows(truth_summary(
-        {"posegraph_map": method(1.0), "seed_method": method(4.0)}))}
+    rows = {label: (ours, paper, ratio) for label, ours, paper, ratio in _truth_rows(truth_summary(
+        {"posegraph_map": method(1.0), "paper_method": method(4.0)}))}
     assert rows["qr gauge free error (mm)"] == ("rms 1.50", "rms 6.00", "4.0x")
     assert rows["map gauge free error (mm)"][2] == "4.0x"
     assert rows["hand eye identifiable rotation error (deg)"][2] == "4.0x"

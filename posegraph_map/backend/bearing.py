@@ -18,8 +18,10 @@ Two steps put the code where the better-held cameras see it:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -27,6 +29,14 @@ from posegraph_map.datatypes import CameraIntrinsics, QRObservation
 from posegraph_map.geometry import invert, transform_points
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MovedLandmark:
+    """A landmark re-placed from other views (a new object: the graph's own is left as it was)."""
+
+    landmark: object  # backend.graph.Landmark
+    views: int
 
 
 def ray_surface_hit(tree, points: np.ndarray, origin: np.ndarray, d: np.ndarray, radius_m: float) -> tuple[float, float] | None:
@@ -77,18 +87,20 @@ def _covariance(d: np.ndarray, sigma_along_m: float, sigma_lateral_m: float) -> 
     return sigma_along_m**2 * np.outer(d, d) + sigma_lateral_m**2 * (basis @ basis.T)
 
 
-def place_bearing_landmarks(graph, observations: list[QRObservation], map_points: np.ndarray, radius_m: float) -> list[str]:
-    """Put bearing-only landmarks where their refined rays meet the fused wall; returns the keys placed.
+def place_bearing_landmarks(graph, observations: list[QRObservation], map_points: np.ndarray, radius_m: float) -> dict:
+    """Put bearing-only landmarks where their refined rays meet the fused wall.
+
+    Returns {key: the placed landmark} (new objects; ``graph.landmarks`` is not changed).
 
     Covariance: lateral from the bearing sigma and the typical camera-pose sigma, along the
     ray from the spread of that surface and of the ranges of the different views.
     """
     if len(map_points) == 0:
-        return []
+        return {}
     from scipy.spatial import cKDTree
 
     tree = None
-    placed = []
+    placed = {}
     sigma_pose = _typical_landmark_sigma_m(graph)
     by_capture_text: dict[tuple[int, str], QRObservation] = {(o.capture_id, o.text): o for o in observations}
     for lm in graph.landmarks:
@@ -119,8 +131,7 @@ def place_bearing_landmarks(graph, observations: list[QRObservation], map_points
         spread = float(np.std([h[1] for h in hits])) if len(hits) > 1 else 0.0
         sigma_along = max(float(np.mean([h[2] for h in hits])) / np.sqrt(len(hits)), spread, 0.002)
         sigma_lat = max(rng * float(np.mean([h[3] for h in hits])), 0.0005, sigma_pose)
-        lm.p_world, lm.cov_world, lm.weakly_determined = p, _covariance(d, sigma_along, sigma_lat), False
-        placed.append(lm.key)
+        placed[lm.key] = dataclasses.replace(lm, p_world=p, cov_world=_covariance(d, sigma_along, sigma_lat), weakly_determined=False)
     return placed
 
 
@@ -178,7 +189,7 @@ def relocate_in_other_views(
     max_range_m: float = 1.2,
     station_of: dict[int, int] | None = None,
     gate_m: float = 0.015,
-) -> dict[str, int]:
+) -> dict[str, MovedLandmark]:
     """Re-place codes seen only by cameras the arm alone holds, from captures with depth that see them undecoded.
 
     A landmark qualifies when none of the captures that decoded it is in ``held_captures``
@@ -191,7 +202,8 @@ def relocate_in_other_views(
     neighbour's frame). ``gate_m`` bounds the move: the decoding camera and the other views
     share a station, so they disagree by the arm's relative error, not by the landmark's
     absolute sigma (which carries the station's). Views must agree with each other within a
-    third of it. Returns {landmark key: views used} for the landmarks moved. Run after
+    third of it. Returns {landmark key: the moved landmark (a new object) and the views used}
+    for the landmarks moved; ``graph.landmarks`` is not changed. Run after
     ``place_bearing_landmarks``.
     """
     if len(map_points) == 0:
@@ -204,7 +216,7 @@ def relocate_in_other_views(
     for o in observations:
         quads.setdefault(o.capture_id, []).append(np.asarray(o.corners_px, float))
     by_capture_text = {(o.capture_id, o.text): o for o in observations}
-    moved: dict[str, int] = {}
+    moved: dict[str, MovedLandmark] = {}
     for lm in graph.landmarks:
         if set(lm.capture_ids) & held_captures or lm.weakly_determined:
             continue
@@ -262,8 +274,8 @@ def relocate_in_other_views(
         d /= np.linalg.norm(d)
         sigma_along = max(float(np.mean([h[3] for h in hits])) / np.sqrt(len(hits)), 0.001)
         sigma_lat = max(float(np.mean([h[2] for h in hits])) / camera.fx, sigma_pose)  # 1 px, and the cameras' own
-        lm.p_world, lm.cov_world = p, _covariance(d, max(sigma_along, sigma_pose), sigma_lat)
-        moved[lm.key] = len(hits)
+        cov = _covariance(d, max(sigma_along, sigma_pose), sigma_lat)
+        moved[lm.key] = MovedLandmark(dataclasses.replace(lm, p_world=p, cov_world=cov), len(hits))
     return moved
 
 

@@ -39,8 +39,9 @@ from scipy.stats import chi2
 from posegraph_map.backend.association import LandmarkGroup, associate
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.factors import arm_prior_factor, icp_noise, pose_sigmas, qr_point_factors, robust
-from posegraph_map.datatypes import IcpEdge, QRObservation
+from posegraph_map.datatypes import IcpEdge, QRObservation, Station
 from posegraph_map.errors import InputError
+from posegraph_map.geometry import compose_T_world_camera
 
 log = logging.getLogger(__name__)
 
@@ -64,20 +65,6 @@ class CaptureInput:
     station: int
     T_base_hand: np.ndarray  # 4x4, reported or forward kinematics
     cov_hand: np.ndarray  # 6x6, hand tangent space, rotation first
-
-
-@dataclass
-class StationInput:
-    """One crawler stop: nominal T_world_base and its per-axis sigmas (both 0 = fixed, the gauge)."""
-
-    id: int
-    T_world_base: np.ndarray
-    sigma_translation_m: float
-    sigma_rotation_rad: float
-
-    @property
-    def fixed(self) -> bool:
-        return self.sigma_translation_m == 0 and self.sigma_rotation_rad == 0
 
 
 @dataclass
@@ -166,7 +153,7 @@ H = gtsam.symbol("h", 0)
 # --------------------------------------------------------------------------- validation
 
 
-def _check_inputs(captures: list[CaptureInput], stations: list[StationInput]) -> dict[int, StationInput]:
+def _check_inputs(captures: list[CaptureInput], stations: list[Station]) -> dict[int, Station]:
     by_id = {}
     for st in stations:
         if st.id in by_id:
@@ -224,7 +211,7 @@ def _build(
     # cameras and arm priors
     for cap in captures:
         st = stations[cap.station]
-        T_world_camera = st.T_world_base @ cap.T_base_hand @ T_hand_camera_nominal
+        T_world_camera = compose_T_world_camera(st.T_world_base, cap.T_base_hand, T_hand_camera_nominal)
         values.insert(C(cap.id), gtsam.Pose3(T_world_camera))
         base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cap.cov_hand, dtype=float))
         noise = robust(base, config.robust_kernel, config.arm_robust_k)
@@ -528,7 +515,7 @@ def _variance_factor(chi2: float, dof: int, values: gtsam.Values) -> dict:
 
 def refine_graph(
     captures: list[CaptureInput],
-    stations: list[StationInput],
+    stations: list[Station],
     T_hand_camera_nominal: np.ndarray,
     qr: list[QRObservation],
     edges: list[IcpEdge],
@@ -543,7 +530,8 @@ def refine_graph(
     by_station = _check_inputs(captures, stations)
     T_hand_camera_nominal = np.asarray(T_hand_camera_nominal, dtype=float)
     T_wc_nominal = {
-        cap.id: by_station[cap.station].T_world_base @ cap.T_base_hand @ T_hand_camera_nominal for cap in captures
+        cap.id: compose_T_world_camera(by_station[cap.station].T_world_base, cap.T_base_hand, T_hand_camera_nominal)
+        for cap in captures
     }
     groups, assoc_warnings = associate(qr, T_wc_nominal, config)
     warnings += assoc_warnings

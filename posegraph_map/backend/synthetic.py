@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from posegraph_map.backend.graph import CaptureInput, StationInput
+from posegraph_map.backend.graph import CaptureInput
+from posegraph_map.datatypes import Station
 from posegraph_map.datatypes import CameraIntrinsics, IcpEdge, QRObservation
 from posegraph_map.geometry import Rz, invert, make_T, matrix_from_rotvec, perturb, se3_exp
 
@@ -25,7 +26,7 @@ INTRINSICS = CameraIntrinsics(640, 480, 612.4, 610.6, 314.3, 237.8)
 @dataclass
 class SyntheticScene:
     captures: list[CaptureInput]
-    stations: list[StationInput]
+    stations: list[Station]
     T_hand_camera_nominal: np.ndarray
     qr: list[QRObservation]
     edges: list[IcpEdge]
@@ -99,10 +100,10 @@ def make_scene(
     for k in range(n_stations):
         nominal = make_T(None, [k * station_spacing_m, 0.0, 0.0])
         if k == 0:
-            stations.append(StationInput(0, nominal, 0.0, 0.0))
+            stations.append(Station(0, nominal, 0.0, 0.0))
             truth_S[0] = nominal
         else:
-            stations.append(StationInput(k, nominal, station_sigma_translation_m, station_sigma_rotation_rad))
+            stations.append(Station(k, nominal, station_sigma_translation_m, station_sigma_rotation_rad))
             truth_S[k] = perturb(nominal, station_offset_translation_m, station_offset_rotation_rad, rng)
 
     x_lo, x_hi = -0.35, (n_stations - 1) * station_spacing_m + 0.35

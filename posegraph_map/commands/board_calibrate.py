@@ -34,7 +34,7 @@ def calibrate_on_board(session, board, out: Path, cfg, easy_handeye: Path | None
     from posegraph_map.boards.calibrate import calibrate_board_session, calibration_report
     from posegraph_map.exports import cameras_tum_text, easy_handeye_text
     from posegraph_map.importers.images import session_mount
-    from posegraph_map.pipeline import json_default
+    from posegraph_map.stages.report import json_default
     from posegraph_map.session import write_hand_eye_yaml
 
     mount = session_mount(session)

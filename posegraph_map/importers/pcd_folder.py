@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -32,6 +30,7 @@ from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import EULER_CONVENTIONS, EulerConvention, T_from_xyz_euler, euler_from_matrix, make_T, rotation_problem
 from posegraph_map.importers.pcd import read_organized_pcd
+from posegraph_map.importers.writing import new_session_folder
 from posegraph_map.session import (
     MAX_HAND_REACH_M,
     Capture,
@@ -264,11 +263,7 @@ def import_pcd_folder(
     T_hand_camera, _ = read_hand_eye_yaml(Path(hand_eye_yaml) if hand_eye_yaml is not None else NOMINAL_HAND_EYE)
 
     # 2. clouds -> images in a temporary folder beside SESSION
-    created_parents = [p for p in reversed(session_dir.parents) if not p.exists()]
-    tmp = session_dir.parent / f".{session_dir.name}.importing-{os.getpid()}"
-    try:
-        (tmp / "color").mkdir(parents=True)
-        (tmp / "depth").mkdir()
+    with new_session_folder(session_dir) as tmp:
         captures: list[Capture] = []
         fits: list[tuple[Path, IntrinsicsFit]] = []
         shape = None
@@ -308,17 +303,6 @@ def import_pcd_folder(
         )
         write_session(session, tmp)
         load_session(tmp)  # read back with the reader every other tool uses
-        if session_dir.exists():
-            raise InputError(session_dir, "appeared while importing; refusing to overwrite")
-        os.rename(tmp, session_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        for parent in reversed(created_parents):
-            try:
-                parent.rmdir()
-            except OSError:
-                break
-        raise
     return load_session(session_dir)
 
 

@@ -14,7 +14,6 @@ import io
 import logging
 import math
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from posegraph_map.atomic import atomic_folder
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import T_from_xyz_euler, euler_from_matrix, pose_error
 from posegraph_map.kinematics import DHArm
@@ -158,12 +158,7 @@ def simulate(
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "already exists and is not empty; refusing to write a session into it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with atomic_folder(out) as tmp:
         if workers is None:
             workers = min(2, os.cpu_count() or 1)
         plan = plan_scan(config, seed=seed, scale=scale, workers=workers)
@@ -171,12 +166,6 @@ def simulate(
             raise InputError(None, f"scenario {config.name!r}: no reachable camera pose, nothing to render")
         _render_all(plan, tmp, layout, workers, progress)
         _write_metadata(plan, tmp, layout, scale)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return _summary(plan, out, layout, scale, time.perf_counter() - t0)
 
 

@@ -19,14 +19,14 @@ optional; what is missing is shown as "-" or left out::
       "warnings": ["capture 7: no depth"],
       "truth": {                                          # only when the session has truth/
         "qr_error_mm": {"median": 1.1, "p95": 3.0, "max": 4.2},
-        "seed_qr_error_mm": {"median": 12.0, "p95": 30.5, "max": 41.0},
-        "camera_translation_error_mm": {...}, "seed_camera_translation_error_mm": {...},
-        "hand_eye_translation_error_mm": 0.9, "seed_hand_eye_translation_error_mm": 5.4,
+        "paper_method_qr_error_mm": {"median": 12.0, "p95": 30.5, "max": 41.0},
+        "camera_translation_error_mm": {...}, "paper_method_camera_translation_error_mm": {...},
+        "hand_eye_translation_error_mm": 0.9, "paper_method_hand_eye_translation_error_mm": 5.4,
       },
     }
 
 In ``truth`` each metric ``X`` (a number, or a dict of statistics such as median / p95 /
-max / rms) is shown against ``seed_X``, the same metric for the seed paper's method
+max / rms) is shown against ``paper_method_X``, the same metric for the paper's method
 (reported arm poses, nominal hand-eye), when present. The unit is the name's suffix
 (``_mm``, ``_deg``, ``_m``).
 """
@@ -38,6 +38,8 @@ from typing import Any, Iterable
 
 from rich.console import Console
 from rich.table import Table
+
+from posegraph_map.stages.report import PAPER_PREFIX
 
 STAT_ORDER = ("median", "mean", "rms", "p95", "max")
 UNITS = {"_mm": "mm", "_deg": "deg", "_m": "m", "_s": "s", "_rad": "rad"}
@@ -85,10 +87,10 @@ def summary_markdown(report: dict) -> str:
         lines.append(f"| **total** | {_fmt(sum(float(s) for s in timings.values()), 2)} |")
     truth = report.get("truth") or {}
     if truth:
-        lines += ["", "## Accuracy against truth", "", "| metric | this method | seed method | seed / this |",
+        lines += ["", "## Accuracy against truth", "", "| metric | this method | paper method | paper / this |",
                   "|---|---|---|---|"]
-        for name, ours, seed, ratio in _truth_rows(truth):
-            lines.append(f"| {name} | {ours} | {seed} | {ratio} |")
+        for name, ours, paper, ratio in _truth_rows(truth):
+            lines.append(f"| {name} | {ours} | {paper} | {ratio} |")
     warnings = report.get("warnings") or []
     if warnings:
         lines += ["", "## Warnings", ""] + [f"- {w}" for w in warnings]
@@ -159,22 +161,22 @@ def _truth_table(truth: dict[str, Any]) -> Table:
     table = Table(title="Accuracy against truth (simulator)")
     table.add_column("metric")
     table.add_column("this method", justify="right")
-    table.add_column("seed method", justify="right")
-    table.add_column("seed / this", justify="right")
-    for name, ours, seed, ratio in _truth_rows(truth):
-        table.add_row(name, ours, seed, ratio)
+    table.add_column("paper method", justify="right")
+    table.add_column("paper / this", justify="right")
+    for name, ours, paper, ratio in _truth_rows(truth):
+        table.add_row(name, ours, paper, ratio)
     return table
 
 
 def _truth_rows(truth: dict[str, Any]) -> Iterable[tuple[str, str, str, str]]:
-    """(metric label with unit, this method, seed method, seed / this on the median or value)."""
+    """(metric label with unit, this method, paper method, paper / this on the median or value)."""
     for key, value in truth.items():
-        if key.startswith("seed_"):
-            if key[len("seed_") :] in truth:
+        if key.startswith(PAPER_PREFIX):
+            if key[len(PAPER_PREFIX) :] in truth:
                 continue  # shown beside its own metric
-            name, ours, seed = key[len("seed_") :], None, value
+            name, ours, paper = key[len(PAPER_PREFIX) :], None, value
         else:
-            name, ours, seed = key, value, truth.get(f"seed_{key}")
+            name, ours, paper = key, value, truth.get(PAPER_PREFIX + key)
         unit = next((u for suffix, u in UNITS.items() if name.endswith(suffix)), "")
         label = name
         for suffix in UNITS:
@@ -182,8 +184,8 @@ def _truth_rows(truth: dict[str, Any]) -> Iterable[tuple[str, str, str, str]]:
                 label = label[: -len(suffix)]
                 break
         label = f"{label.replace('_', ' ')} ({unit})" if unit else label.replace("_", " ")
-        ratio = _ratio(seed, ours) if "error" in name else "-"  # a ratio of counts would read backwards
-        yield label, _stats(ours), _stats(seed), ratio
+        ratio = _ratio(paper, ours) if "error" in name else "-"  # a ratio of counts would read backwards
+        yield label, _stats(ours), _stats(paper), ratio
 
 
 def _stage_name(key: str) -> str:
@@ -196,8 +198,8 @@ def _headline(value: Any) -> float | None:
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
-def _ratio(seed: Any, ours: Any) -> str:
-    a, b = _headline(seed), _headline(ours)
+def _ratio(paper: Any, ours: Any) -> str:
+    a, b = _headline(paper), _headline(ours)
     if a is None or b is None or b <= 0 or not math.isfinite(a / b):
         return "-"
     return f"{a / b:.1f}x"

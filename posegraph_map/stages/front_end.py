@@ -1,0 +1,102 @@
+"""Stage 1, the front-end: per capture, decode and locate QR codes and prepare a small cloud.
+
+Runs on ``config.workers`` processes; the full-resolution images are not kept. The state a
+worker needs (session, config) lives in a ``FrontEndWorker`` object, handed to each process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from posegraph_map.config import PipelineConfig
+from posegraph_map.datatypes import QRObservation
+from posegraph_map.errors import InputError
+from posegraph_map.progress import Progress
+from posegraph_map.session import Session
+
+
+@dataclass
+class CaptureFrontEnd:
+    """What the front-end keeps of one capture (small: no full-resolution image)."""
+
+    capture_id: int
+    observations: list[QRObservation]
+    cloud: object | None  # clouds.PreparedCloud, None when the depth image is empty
+    valid_depth_fraction: float
+    timings: dict[str, float]
+    qr_rejected: list[str] = field(default_factory=list)
+
+
+FrontEnd = dict[int, CaptureFrontEnd]
+"""The front-end of a session: capture id -> what was kept of it."""
+
+
+@dataclass(frozen=True)
+class FrontEndWorker:
+    """Turns one capture (by its index in ``session.captures``) into a ``CaptureFrontEnd``."""
+
+    session: Session
+    config: PipelineConfig
+
+    def __call__(self, capture_index: int) -> CaptureFrontEnd:
+        from posegraph_map.clouds.prepare import CloudCache, prepare_cloud
+        from posegraph_map.qr.detect import detect_codes
+
+        session, cfg = self.session, self.config
+        capture = session.captures[capture_index]
+        t0 = time.perf_counter()
+        color = session.read_color(capture)
+        depth = session.read_depth(capture)
+        t_read = time.perf_counter() - t0
+        valid = float(np.count_nonzero(depth)) / depth.size
+        detection = detect_codes(color, session.camera, depth if valid > 0 else None, capture.id, cfg.qr)
+        t1 = time.perf_counter()
+        cloud = None
+        if valid > 0:
+            if cfg.cache_dir is not None:
+                cache = CloudCache(cfg.cache_dir)
+                cloud = cache.get_or_compute(
+                    [session.root / capture.color, session.root / capture.depth],
+                    lambda: prepare_cloud(depth, session.camera, color, cfg.clouds),
+                    extra=cfg.clouds.model_dump_json(),
+                )
+            else:
+                cloud = prepare_cloud(depth, session.camera, color, cfg.clouds)
+            if len(cloud) == 0:
+                cloud = None
+        timings = {"read_s": t_read, "qr_s": detection.timings.get("total", 0.0), "cloud_s": time.perf_counter() - t1}
+        rejected = [f"{r.text!r} ({r.reason})" for r in detection.rejected]
+        return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected)
+
+
+def run_front_end(session: Session, config: PipelineConfig, progress: Progress) -> FrontEnd:
+    """Every capture through a ``FrontEndWorker``, on ``config.workers`` processes (forked)."""
+    n = len(session.captures)
+    worker = FrontEndWorker(session, config)
+    out: FrontEnd = {}
+    with progress.stage("front-end: QR codes and clouds", total=n) as advance:
+        if config.workers <= 1 or n < 4:
+            results = map(worker, range(n))
+            for r in results:
+                out[r.capture_id] = r
+                advance(1)
+        else:
+            ctx = multiprocessing.get_context("fork")
+            with ProcessPoolExecutor(config.workers, mp_context=ctx) as pool:
+                for r in pool.map(worker, range(n), chunksize=max(1, min(8, n // (4 * config.workers)))):
+                    out[r.capture_id] = r
+                    advance(1)
+    return out
+
+
+def empty_depth_captures(session: Session, front: FrontEnd) -> list[int]:
+    """Captures whose depth image is all zeros; raises when that is every capture."""
+    empty = [cid for cid, fe in front.items() if fe.valid_depth_fraction == 0.0]
+    if len(empty) == len(front):
+        raise InputError(session.root / "captures.csv", "every depth image of the session is empty (all zeros)")
+    return empty

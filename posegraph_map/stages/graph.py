@@ -1,0 +1,48 @@
+"""Stage 4, the factor graph: arm, station and hand-eye priors, QR landmarks, ICP edges.
+
+With trusted joints and ``arm.self_calibrate`` not off, the graph is solved again after each
+round of a DH-correction fit (``arm_priors.self_calibrate_arm``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from posegraph_map.config import PipelineConfig
+from posegraph_map.datatypes import IcpEdge, QRObservation
+from posegraph_map.progress import Progress
+from posegraph_map.session import Session
+from posegraph_map.stages.arm_priors import ArmPriors, self_calibrate_arm
+from posegraph_map.stages.front_end import FrontEnd
+
+
+@dataclass(frozen=True)
+class SolvedGraph:
+    """The refined graph, the QR observations it was given, and the arm self-calibration (or None)."""
+
+    graph: object  # backend.GraphResult
+    observations: list[QRObservation]
+    arm_calibration: dict | None
+
+
+def solve_graph(
+    session: Session, front: FrontEnd, priors: ArmPriors, edges: list[IcpEdge], config: PipelineConfig, progress: Progress
+) -> SolvedGraph:
+    """Refine every pose, the hand-eye and the QR landmarks (``backend.graph.refine_graph``)."""
+    from posegraph_map.backend.graph import CaptureInput, refine_graph
+
+    stations = list(session.stations.values())
+    observations = [o for fe in front.values() for o in fe.observations] if config.use_qr_factors else []
+
+    def solve(T_base_hand: dict[int, np.ndarray]):
+        captures = [CaptureInput(c.id, c.station, T_base_hand[c.id], priors.cov_hand[c.id]) for c in session.captures]
+        return refine_graph(captures, stations, session.T_hand_camera, observations, edges, config.backend)
+
+    with progress.stage("factor graph", total=None):
+        graph = solve(priors.T_base_hand)
+        calibration = None
+        if priors.fk_trusted and config.arm.self_calibrate != "off":
+            graph, calibration = self_calibrate_arm(session, graph, priors.cov_hand, config, solve)
+    return SolvedGraph(graph, observations, calibration)

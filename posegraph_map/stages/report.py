@@ -1,0 +1,149 @@
+"""report.json: counts, stage timings, residuals, warnings, and accuracy against truth when known.
+
+With ``truth/`` the paper's method (``paper_method``) is scored beside posegraph-map; every
+headline figure X then has its ``paper_method_X`` counterpart in ``report["truth"]``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from posegraph_map.geometry import angle_between_rad, invert
+from posegraph_map.session import Truth
+
+PAPER_PREFIX = "paper_method_"
+"""Prefix of the paper method's figures in ``report["truth"]`` (the summary table reads it)."""
+
+
+def build_report(result, truth: Truth | None) -> dict:
+    """The whole report of a ``RunResult`` (``truth``: the session's, or None)."""
+    g = result.graph
+    s = result.session
+    d_he = invert(s.T_hand_camera) @ g.T_hand_camera
+    sig = np.sqrt(np.clip(np.diag(g.cov_hand_eye), 0, None))
+    front = result.front_end
+    outlier_counts = _count(o.get("type", "?") for o in g.outliers)
+    residuals = {k: {**v, "outliers": outlier_counts.get(k, 0)} for k, v in g.residuals.items()}
+    capture_flags = {str(k): v for k, v in result.capture_flags.items()}
+    report = {
+        "session": s.name,
+        "captures": {"total": len(s.captures), "used": len(g.T_world_camera),
+                     "with_depth": sum(fe.cloud is not None for fe in front.values())},
+        "stations": len(s.stations),
+        "hand_pose_source": result.arm_priors.source,
+        "arm_calibration": result.arm_calibration,
+        "codes_relocated_from_other_views": result.relocated_codes,
+        "capture_flags": capture_flags,
+        "codes": {
+            "found": len(g.landmarks),
+            "observations": sum(len(fe.observations) for fe in front.values()),
+            "bearing_only": sum(o.bearing_only for fe in front.values() for o in fe.observations),
+            "by_decoder": _count(o.decoder for fe in front.values() for o in fe.observations),
+            "rejected": {str(cid): fe.qr_rejected for cid, fe in front.items() if fe.qr_rejected},
+        },
+        "icp": {"pairs_tried": result.icp_pairs_tried, "edges_kept": len(result.edges),
+                "rank_histogram": _count(e.rank for e in result.edges)},
+        "hand_eye": {
+            "change_translation_mm": float(np.linalg.norm(d_he[:3, 3]) * 1e3),
+            "change_rotation_deg": float(np.degrees(angle_between_rad(np.eye(3), d_he[:3, :3]))),
+            "sigma_translation_mm": float(np.linalg.norm(sig[3:]) * 1e3),
+            "sigma_rotation_deg": float(np.degrees(np.linalg.norm(sig[:3]))),
+            "sigma_rotation_deg_xyz": [float(v) for v in np.degrees(sig[:3])],
+            "sigma_translation_mm_xyz": [float(v) for v in sig[3:] * 1e3],
+            "observability": g.hand_eye_observability,
+        },
+        "residuals": residuals,
+        "outliers": g.outliers,
+        "flagged_captures": sorted(set(g.flagged_captures) | {int(k) for k in capture_flags}),
+        "optimizer": {"cost_per_iteration": [float(c) for c in g.cost_per_iteration], "variance": g.variance},
+        "map_points": int(len(result.map_points)),
+        "timings_s": {k: float(v) for k, v in result.timings.items() if k.endswith("_s") and k != "total_s"},
+        "total_s": float(result.timings.get("total_s", 0.0)),
+        "front_end_per_capture_s": {
+            k: _stats(fe.timings[k] for fe in front.values()) for k in ("read_s", "qr_s", "cloud_s")
+        },
+        "warnings": result.warnings,
+    }
+    if truth is not None and result.config.output.evaluate_truth:
+        report["accuracy"] = accuracy(result, truth)
+        report["truth"] = truth_summary(report["accuracy"])
+    return report
+
+
+def accuracy(result, truth: Truth) -> dict:
+    """posegraph-map and the paper's method against the truth, side by side."""
+    from posegraph_map import evaluation as ev
+    from posegraph_map.paper_method import merged_cloud, paper_method
+
+    g, s = result.graph, result.session
+    paper = paper_method(s, result.front_end)
+    ours_codes = [ev.MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
+    paper_codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
+    paper_pts, _ = merged_cloud(result.front_end, paper.T_world_camera, 200_000)
+    out = {}
+    for key, codes, T, X, pts in (("posegraph_map", ours_codes, g.T_world_camera, g.T_hand_camera, result.map_points),
+                                  ("paper_method", paper_codes, paper.T_world_camera, s.T_hand_camera, paper_pts)):
+        out[key] = {
+            "qr": ev.qr_accuracy(codes, truth.qr_codes),
+            "hand_eye": ev.pose_accuracy(X, truth.T_hand_camera),
+            "cameras": ev.camera_accuracy(T, truth.T_world_camera),
+            "map": ev.map_accuracy(pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
+            **ev.identifiable_accuracy(s, truth, codes, T, X, pts),
+        }
+    return out
+
+
+def truth_summary(accuracy: dict) -> dict:
+    """The headline figures, each followed by the paper method's (``paper_method_`` prefix), for the summary table."""
+    out: dict = {}
+    for prefix, key in (("", "posegraph_map"), (PAPER_PREFIX, "paper_method")):
+        a = accuracy[key]
+        q, he, cam, m = a["qr"], a["hand_eye"], a["cameras"], a.get("map", {})
+        out[f"{prefix}qr_error_mm"] = {k: q.get(f"{k}_mm") for k in ("median", "rmse", "max") if f"{k}_mm" in q}
+        out[f"{prefix}qr_codes_found"] = q.get("codes_found")
+        out[f"{prefix}hand_eye_translation_error_mm"] = he["translation_mm"]
+        out[f"{prefix}hand_eye_rotation_error_deg"] = he["rotation_deg"]
+        out[f"{prefix}camera_position_error_mm"] = {k: cam.get(f"position_{k}_mm") for k in ("median", "max")}
+        out[f"{prefix}camera_rotation_error_deg"] = {k: cam.get(f"rotation_{k}_deg") for k in ("median", "max")}
+        if m.get("points"):
+            out[f"{prefix}map_to_wall_error_mm"] = {"median": m["median_mm"], "p95": m["p95_mm"]}
+        g, hi = a.get("without_unobservable_base_z") or {}, a.get("hand_eye_identifiable") or {}
+        # what the data could have fixed (README, "Accuracy on the simulator")
+        if "qr_rmse_mm" in g:
+            out[f"{prefix}qr_gauge_free_error_mm"] = {"rms": g["qr_rmse_mm"]}
+        if "camera_position_median_mm" in g:
+            out[f"{prefix}camera_gauge_free_error_mm"] = {"median": g["camera_position_median_mm"]}
+        if "map_p95_mm" in g:
+            out[f"{prefix}map_gauge_free_error_mm"] = {"p95": g["map_p95_mm"]}
+        if hi:
+            out[f"{prefix}hand_eye_identifiable_translation_error_mm"] = hi["translation_mm"]
+            out[f"{prefix}hand_eye_identifiable_rotation_error_deg"] = hi["rotation_deg"]
+    # order: each metric followed by the paper method's
+    return {k: out[k] for name in [k for k in out if not k.startswith(PAPER_PREFIX)] for k in (name, PAPER_PREFIX + name)}
+
+
+def json_default(o):
+    """``json.dumps(default=...)`` for numpy arrays and scalars and paths."""
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _count(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[str(v)] = out.get(str(v), 0) + 1
+    return out
+
+
+def _stats(values) -> dict:
+    v = np.asarray(list(values), dtype=float)
+    if v.size == 0:
+        return {"count": 0}
+    return {"count": int(v.size), "median": float(np.median(v)), "max": float(np.max(v))}
