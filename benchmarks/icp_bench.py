@@ -23,7 +23,8 @@ import numpy as np
 
 from posegraph_map.clouds import CloudConfig, prepare_cloud, register_all, register_pair
 from posegraph_map.clouds.registration import icp_gauss_newton, icp_open3d
-from posegraph_map.clouds.synthetic import D435_640, CylinderWall, PlaneWall, random_view_pair, render_depth
+from posegraph_map.testing import D435_640
+from posegraph_map.testing.clouds import CylinderWall, PlaneWall, random_view_pair, render_depth
 from posegraph_map.geometry import invert, perturb, se3_log
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "geotransformer_3dmatch_demo"

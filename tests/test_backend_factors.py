@@ -12,7 +12,7 @@ from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.factors import arm_prior_factor, icp_noise, qr_point_factors
 from posegraph_map.backend.graph import CaptureInput, refine_graph
 from posegraph_map.datatypes import Station
-from posegraph_map.backend.synthetic import PAPER_T_HAND_CAMERA, plane_information
+from posegraph_map.testing.graph_scene import PAPER_T_HAND_CAMERA, plane_information
 from posegraph_map.datatypes import IcpEdge, QRObservation
 from posegraph_map.geometry import invert, make_T, matrix_from_rotvec, se3_exp, se3_log
 

@@ -9,7 +9,7 @@ from posegraph_map.backend.association import associate, triangulate_rays
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.graph import CaptureInput, refine_graph
 from posegraph_map.datatypes import Station
-from posegraph_map.backend.synthetic import make_scene
+from posegraph_map.testing.graph_scene import make_scene
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import invert, pose_error, se3_exp, se3_log
 

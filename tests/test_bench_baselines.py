@@ -10,6 +10,7 @@ import pytest
 from posegraph_map.baselines import opencv_handeye as he
 from posegraph_map.datatypes import CameraIntrinsics, QRObservation
 from posegraph_map.geometry import angle_between_rad, invert, make_T, matrix_from_rotvec, se3_exp
+from posegraph_map.testing import look_at
 
 VISP = Path(__file__).resolve().parents[2] / "shared" / "data" / "visp_handeye_franka_d435" / "data-eye-in-hand"
 CAMERA = CameraIntrinsics(640, 480, 612.4, 610.6, 314.3, 237.8)
@@ -171,13 +172,6 @@ def _corner_scene(rng: np.random.Generator, n: int = 60000) -> tuple[np.ndarray,
     return np.concatenate(pts), np.concatenate(nrm)
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    return make_T(np.column_stack([x, np.cross(z, x), z]), eye)
-
-
 def test_multiway_registration_pulls_perturbed_cameras_back_together():
     from posegraph_map.baselines.multiway import multiway_registration
 
@@ -187,7 +181,7 @@ def test_multiway_registration_pulls_perturbed_cameras_back_together():
     for k in range(8):
         a = np.radians(20 + 7 * k)
         eye = np.array([0.3 + 1.4 * np.cos(a), 0.3 + 1.4 * np.sin(a), 0.9 + 0.05 * k])
-        T = _look_at(eye, np.array([0.45, 0.45, 0.2]))
+        T = look_at(eye, np.array([0.45, 0.45, 0.2]), up=np.array([0.0, 0.0, -1.0]))
         truth[k] = T
         init[k] = T if k == 0 else T @ _random_pose(rng, np.radians(1.0), 0.01)
         p_cam = (P - T[:3, 3]) @ T[:3, :3]

@@ -12,7 +12,8 @@ from posegraph_map.clouds.information import (
     point_to_plane_residuals,
     truncate_information,
 )
-from posegraph_map.clouds.synthetic import D435_640, CylinderWall, PlaneWall, look_at, random_view_pair, render_depth
+from posegraph_map.testing import D435_640, look_at
+from posegraph_map.testing.clouds import CylinderWall, PlaneWall, random_view_pair, render_depth
 from posegraph_map.geometry import invert, perturb, se3_exp, se3_log
 
 CFG = CloudConfig()

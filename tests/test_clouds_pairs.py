@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from posegraph_map.clouds import CloudConfig, PairsConfig, candidate_pairs, predicted_overlap
-from posegraph_map.clouds.synthetic import D435_640, look_at
+from posegraph_map.testing import D435_640, look_at
 from posegraph_map.geometry import Ry, make_T
 
 

@@ -7,7 +7,8 @@ import pytest
 
 from posegraph_map.clouds import CloudCache, CloudConfig, PrepareConfig, PreparedCloud, backproject, prepare_cloud
 from posegraph_map.clouds.prepare import block_downsample, voxel_downsample
-from posegraph_map.clouds.synthetic import D435_640, PlaneWall, look_at, render_depth
+from posegraph_map.testing import D435_640, look_at
+from posegraph_map.testing.clouds import PlaneWall, render_depth
 from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import transform_points

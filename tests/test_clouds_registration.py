@@ -20,7 +20,8 @@ from posegraph_map.clouds import (
     register_pairs,
 )
 from posegraph_map.clouds.prepare import estimate_normals
-from posegraph_map.clouds.synthetic import D435_640, PlaneWall, look_at, render_depth
+from posegraph_map.testing import D435_640, look_at
+from posegraph_map.testing.clouds import PlaneWall, render_depth
 from posegraph_map.geometry import invert, make_T, pose_error, se3_exp, se3_log, transform_points
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "geotransformer_3dmatch_demo"

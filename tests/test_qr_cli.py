@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from posegraph_map.cli import main
-from posegraph_map.qr.synthetic import D435_COLOR_1280 as K
-from posegraph_map.qr.synthetic import look_at_code, render_view
+from posegraph_map.testing import D435_COLOR_1280 as K
+from posegraph_map.testing.qr_views import look_at_code, render_view
 
 
 def _write_view(folder: Path, name: str, text: str, seed: int, distance_m: float = 0.3):

@@ -10,8 +10,8 @@ from posegraph_map.qr import QRConfig, detect_codes, locate_code
 from posegraph_map.qr import detect as detect_module
 from posegraph_map.qr.corners import is_convex, quad_center, refine_corners_by_edges
 from posegraph_map.qr.opencv_decoder import OpenCvResult
-from posegraph_map.qr.synthetic import D435_COLOR_1280 as K
-from posegraph_map.qr.synthetic import look_at_code, render_view
+from posegraph_map.testing import D435_COLOR_1280 as K
+from posegraph_map.testing.qr_views import look_at_code, render_view
 from posegraph_map.qr.zxing_decoder import read_qr, render_qr_modules
 
 

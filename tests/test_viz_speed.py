@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 
-from posegraph_map.viz.benchmark import run_benchmark
+from benchmarks.viz_bench import run_benchmark
 
 log = logging.getLogger(__name__)
 

@@ -13,6 +13,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from posegraph_map.testing import D435_COLOR_1280, look_at
 from posegraph_map.viz.wall_map import WallCode
 
 WallShape = Literal["flat", "concave", "convex"]
@@ -115,13 +116,8 @@ def write_example_map(out_png, width_px: int = 1200) -> None:
 def look_at_wall(angle_rad: float, height_m: float, distance_m: float = 0.9) -> np.ndarray:
     """T_world_camera of a camera ``distance_m`` in front of the concave wall, facing it (OpenCV axes)."""
     forward = np.array([np.sin(angle_rad), np.cos(angle_rad), 0.0])
-    down = np.array([0.0, 0.0, -1.0])
-    right = np.cross(down, forward)
-    centre = np.array([0.0, WALL_DISTANCE_M - RADIUS_M, height_m])
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([right, down, forward])
-    T[:3, 3] = centre + (RADIUS_M - distance_m) * forward
-    return T
+    eye = np.array([0.0, WALL_DISTANCE_M - RADIUS_M, height_m]) + (RADIUS_M - distance_m) * forward
+    return look_at(eye, eye + forward, up=np.array([0.0, 0.0, -1.0]))
 
 
 def render_camera(T_world_camera: np.ndarray, intrinsics, color_noise: float = 2.0, seed: int = 0):
@@ -167,13 +163,12 @@ def code_quad_px(T_world_camera: np.ndarray, intrinsics, code: WallCode) -> np.n
 
 def write_example_recording(path, n_captures: int = 25, seed: int = 0) -> None:
     """A recording of a synthetic 25-capture scan of the concave wall, for the README screenshot."""
-    from posegraph_map.datatypes import CameraIntrinsics
     from posegraph_map.geometry import invert, make_T, matrix_from_rotvec
     from posegraph_map.viz.recorder import make_recorder
     from posegraph_map.viz.summary import summary_markdown
 
     rng = np.random.default_rng(seed)
-    K = CameraIntrinsics(1280, 720, 918.6, 916.0, 631.4, 356.7)
+    K = D435_COLOR_1280
     T_hand_camera = make_T(np.diag([-1.0, -1.0, 1.0]), [0.0, 0.055, -0.065])
     recorder = make_recorder("save", path)
     recorder.log_setup("synthetic concave wall", K, {0: make_T(t=[0.0, 0.0, 0.0])})
@@ -189,8 +184,8 @@ def write_example_recording(path, n_captures: int = 25, seed: int = 0) -> None:
     cov = np.array([np.diag(rng.uniform(0.5e-3, 2e-3, 3) ** 2) for _ in codes])
     recorder.log_landmarks([c.text for c in codes], estimate, cov, truth)
     points, colors, _ = synthetic_wall("concave", 300_000, seed=seed)
-    T_seed_error = make_T(matrix_from_rotvec([0.0, 0.0, 0.01]), [0.02, -0.015, 0.01])  # the seed's drift
-    before = points @ T_seed_error[:3, :3].T + T_seed_error[:3, 3]
+    T_drift = make_T(matrix_from_rotvec([0.0, 0.0, 0.01]), [0.02, -0.015, 0.01])  # the unrefined map's drift
+    before = points @ T_drift[:3, :3].T + T_drift[:3, 3]
     recorder.log_map("before", before, colors)
     recorder.log_map("after", points, colors)
     centres = np.array([T[:3, 3] for T in poses])
@@ -219,5 +214,5 @@ if __name__ == "__main__":
     import sys
 
     if len(sys.argv) != 3 or sys.argv[1] not in ("map", "recording"):
-        sys.exit("usage: python -m posegraph_map.viz.synthetic map|recording OUT_FILE")
+        sys.exit("usage: python -m benchmarks.example_wall map|recording OUT_FILE")
     (write_example_map if sys.argv[1] == "map" else write_example_recording)(sys.argv[2])

@@ -15,9 +15,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from posegraph_map.datatypes import CameraIntrinsics
-from posegraph_map.geometry import make_T
+from posegraph_map.testing import D435_640, look_at
 
-D435_640 = CameraIntrinsics(640, 480, 612.4, 610.6, 314.3, 237.8)
 
 
 @dataclass(frozen=True)
@@ -53,16 +52,6 @@ class CylinderWall:
     def normal(self, points_world: np.ndarray) -> np.ndarray:
         d = np.stack([points_world[:, 0], np.zeros(len(points_world)), points_world[:, 2] + self.radius_m], axis=1)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
-    """T_world_camera of an OpenCV camera at ``eye`` looking at ``target`` (y roughly along ``up``)."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(up, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return make_T(np.stack([x, y, z], axis=1), eye)
 
 
 def depth_sigma_m(z_m: np.ndarray, f_px: float, subpixel: float = 0.08, baseline_m: float = 0.05) -> np.ndarray:

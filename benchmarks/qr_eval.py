@@ -1,7 +1,7 @@
 """Check the QR front-end against a simulated session's truth (``truth/``): decode rate by code
 size, 3D error and covariance honesty by distance and viewing angle, time per capture.
 
-    python -m posegraph_map.qr.evaluate SESSION [--config JSON]
+    python -m benchmarks.qr_eval SESSION [--config JSON]
 
 Prints markdown tables. Reads the session and its truth; writes nothing.
 """

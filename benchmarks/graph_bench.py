@@ -1,6 +1,6 @@
 """Timing and accuracy of ``refine_graph`` on a seeded synthetic scene.
 
-    python -m posegraph_map.backend.benchmark --stations 5 --captures-per-station 200 --landmarks 80
+    python -m benchmarks.graph_bench --stations 5 --captures-per-station 200 --landmarks 80
 
 prints one JSON object: counts, wall and CPU seconds per stage, iterations, and errors
 against the scene's ground truth (hand-eye, landmarks, cameras, stations).
@@ -18,7 +18,7 @@ import numpy as np
 from posegraph_map.backend.association import associate
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.graph import refine_graph
-from posegraph_map.backend.synthetic import make_scene
+from posegraph_map.testing.graph_scene import make_scene
 from posegraph_map.geometry import pose_error
 
 

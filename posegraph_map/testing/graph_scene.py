@@ -15,12 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from posegraph_map.backend.graph import CaptureInput
-from posegraph_map.datatypes import Station
-from posegraph_map.datatypes import CameraIntrinsics, IcpEdge, QRObservation
+from posegraph_map.datatypes import CameraIntrinsics, IcpEdge, QRObservation, Station
 from posegraph_map.geometry import Rz, invert, make_T, matrix_from_rotvec, perturb, se3_exp
+from posegraph_map.testing import D435_640
 
 PAPER_T_HAND_CAMERA = make_T(Rz(np.pi), [0.0, 0.055, -0.065])
-INTRINSICS = CameraIntrinsics(640, 480, 612.4, 610.6, 314.3, 237.8)
 
 
 @dataclass
@@ -34,7 +33,7 @@ class SyntheticScene:
     truth_T_world_base: dict[int, np.ndarray]
     truth_T_hand_camera: np.ndarray
     truth_landmarks: dict[str, np.ndarray]  # text (or text#k for planted repeats) -> p_world
-    intrinsics: CameraIntrinsics = INTRINSICS
+    intrinsics: CameraIntrinsics = D435_640
     notes: dict = field(default_factory=dict)
 
 
@@ -114,7 +113,7 @@ def make_scene(
 
     cov_hand = np.diag([arm_sigma_rotation_rad**2] * 3 + [arm_sigma_translation_m**2] * 3)
     captures, truth_W, qr = [], {}, []
-    K = INTRINSICS
+    K = D435_640
     cid = 0
     for k in range(n_stations):
         for _ in range(captures_per_station):

@@ -1,6 +1,6 @@
 """Time the inspection outputs on a synthetic run of the demo's size.
 
-    python -m posegraph_map.viz.benchmark [--captures 25] [--points 300000] [--out DIR]
+    python -m benchmarks.viz_bench [--captures 25] [--points 300000] [--out DIR]
 
 Logs N captures of 1280x720 colour + depth, two 300k-point maps, landmarks, edges and
 the optimizer trace to a .rrd file, then renders the wall map of the same cloud, and
@@ -19,10 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.geometry import make_T, matrix_from_rotvec
-
-D435 = CameraIntrinsics(1280, 720, 918.6, 916.0, 631.4, 356.7)
+from posegraph_map.testing import D435_COLOR_1280 as D435
 
 
 def synthetic_inputs(n_captures: int, n_points: int, seed: int = 0) -> dict:

@@ -15,8 +15,8 @@ import numpy as np
 
 from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.qr.zxing_decoder import render_qr_modules
+from posegraph_map.testing import D435_COLOR_1280
 
-D435_COLOR_1280 = CameraIntrinsics(1280, 720, 918.6, 916.0, 631.4, 356.7)
 
 
 @dataclass
