@@ -56,18 +56,19 @@ def test_fit_with_noise_reduces_the_hand_error_and_reports_sigmas():
 def test_sag_model_matches_the_simulated_deflection_and_is_absent_without_masses():
     from dataclasses import replace
 
+    from posegraph_map.simulator.arm_truth import IdealSag
     from posegraph_map.simulator.config import RobotConfig
-    from posegraph_map.simulator.robot import GravitySag
+    from posegraph_map.simulator.dh_chain import JACO2_NOMINAL
 
     arm = load_arm("kinova-j2n6s300")
     assert len(arm.masses) == 5
-    sag = GravitySag.from_config(arm, RobotConfig())
+    sag = IdealSag.from_config(JACO2_NOMINAL, RobotConfig())  # the ideal world plants the estimator's own sag model
     delta = np.zeros(len(ac.parameters(arm)))
     delta[-2:] = sag.compliance_rad_per_nm
     rng = np.random.default_rng(2)
     for q in _poses(rng, 5):
-        # the simulator deflects the link angles by the same torque model (same masses)
-        assert np.allclose(ac.corrected_joints(arm, delta, q) - q, sag.deflection_rad(arm, q), atol=1e-12)
+        # the ideal simulator deflects the link angles by the same torque model (same masses)
+        assert np.allclose(ac.corrected_joints(arm, delta, q) - q, sag.deflection_rad(JACO2_NOMINAL, q), atol=1e-7)  # the tables differ by < 1 um (rounding)
     bare = replace(arm, masses=())
     assert ac.parameters(bare) == ac.DH_PARAMETERS
     assert np.array_equal(ac.corrected_joints(bare, np.zeros(8), HOME), HOME)

@@ -22,7 +22,10 @@ from posegraph_map.simulator import ScenarioConfig, load_scenario, simulate
 from posegraph_map.simulator.config import RobotConfig
 from posegraph_map.simulator.plan import plan_scan
 from posegraph_map.simulator.render import DEPTH_MODES
-from posegraph_map.simulator.robot import FastChain, GravitySag, body_jacobian, true_arm
+from posegraph_map.simulator.arm_truth import as_built_arm, ideal_arm
+from posegraph_map.simulator.config import ArmTruthConfig
+from posegraph_map.simulator.dh_chain import JACO2_NOMINAL
+from posegraph_map.simulator.robot import FastChain, body_jacobian
 
 TINY = {
     "name": "tiny",
@@ -41,7 +44,16 @@ def tiny_config(**changes) -> ScenarioConfig:
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
+    """The ideal world: exact camera, arm errors only in the estimator's parameters (tests of the machinery)."""
     out = tmp_path_factory.mktemp("sim") / "tiny"
+    summary = simulate(tiny_config(ideal=True), out, seed=3, workers=1)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def tiny_as_built(tmp_path_factory):
+    """The default world: arm and camera as built, unlike what the session states."""
+    out = tmp_path_factory.mktemp("sim") / "tiny-as-built"
     summary = simulate(tiny_config(), out, seed=3, workers=1)
     return out, summary
 
@@ -136,8 +148,9 @@ def _kinds(out: Path) -> dict[int, str]:
 # --------------------------------------------------------------------------- kinematics
 
 
-def test_fk_of_true_joints_with_true_arm_reproduces_true_camera_to_1e9(tiny):
-    out, summary = tiny
+@pytest.mark.parametrize("world", ["tiny", "tiny_as_built"])
+def test_fk_of_true_joints_with_true_arm_reproduces_true_camera_to_1e9(world, request):
+    out, summary = request.getfixturevalue(world)
     truth = load_truth(out)
     arm = load_arm(out / "truth" / "arm_true.yaml")
     with open(out / "truth" / "joints.csv") as fh:
@@ -155,37 +168,44 @@ def test_fk_of_true_joints_with_true_arm_reproduces_true_camera_to_1e9(tiny):
         assert np.max(np.abs(T - summary.T_world_camera_true[cid])) < 1e-9
 
 
-def test_reported_pose_is_fk_of_reported_joints_with_the_nominal_arm(tiny):
-    out, _ = tiny
+@pytest.mark.parametrize("world", ["tiny", "tiny_as_built"])
+def test_reported_pose_is_fk_of_reported_joints_with_the_nominal_arm(world, request):
+    out, _ = request.getfixturevalue(world)
     session = load_session(out)
-    nominal = load_arm("kinova-j2n6s300")
+    estimator_model = load_arm("kinova-j2n6s300")  # the same public table, rounded to 1 um in calib/
     for c in session.captures:
-        assert np.max(np.abs(nominal.forward(c.joints_rad) - c.T_base_hand)) < 1e-9
+        assert np.max(np.abs(JACO2_NOMINAL.forward(c.joints_rad) - c.T_base_hand)) < 1e-9
+        assert np.max(np.abs(estimator_model.forward(c.joints_rad) - c.T_base_hand)) < 2e-6
 
 
 def test_analytic_jacobians_match_numerical():
-    arm = load_arm("kinova-j2n6s300")
+    arm = JACO2_NOMINAL
     chain = FastChain(arm)
     rng = np.random.default_rng(1)
+    estimator_model = load_arm("kinova-j2n6s300")
     for _ in range(5):
         q = rng.uniform(0, 2 * math.pi, 6)
-        J_num = arm.jacobian(q)
-        assert np.max(np.abs(body_jacobian(arm, q) - J_num)) < 1e-7
+        J_num = estimator_model.jacobian(q)
+        assert np.max(np.abs(body_jacobian(arm, q) - J_num)) < 1e-5
         _, J_fast = chain.error_and_jacobian(q, arm.forward(q))
-        assert np.max(np.abs(J_fast - J_num)) < 1e-7
+        assert np.max(np.abs(J_fast - body_jacobian(arm, q))) < 1e-12
+        assert np.max(np.abs(J_fast - J_num)) < 1e-5
         assert np.max(np.abs(chain.frames(q)[-1] - arm.forward(q))) < 1e-12
 
 
-def test_arm_error_has_the_size_and_correlation_of_a_real_arm():
-    nominal = load_arm("kinova-j2n6s300")
-    config = RobotConfig()
+@pytest.mark.parametrize("world", ["ideal", "as-built"])
+def test_arm_error_has_the_size_and_correlation_of_a_real_arm(world):
+    nominal = JACO2_NOMINAL
     rng = np.random.default_rng(5)
-    arm = true_arm(nominal, config, rng)
-    sag = GravitySag.from_config(arm, config)
+    if world == "ideal":
+        arm = ideal_arm(nominal, RobotConfig(), rng)
+    else:
+        arm = as_built_arm(nominal, ArmTruthConfig(), 0.0, rng)
+    gravity = np.array([0.0, 0.0, -9.81])
 
     def error_vector(q_link):
-        q_enc = q_link - sag.deflection_rad(arm, q_link)
-        T_rep, T_true = nominal.forward(q_enc), arm.forward(q_link)
+        q_enc = q_link + sum(arm.error_terms(q_link, np.ones(6), gravity).values())
+        T_rep, T_true = nominal.forward(q_enc), arm.geometry.forward(q_link)
         return T_rep[:3, 3] - T_true[:3, 3]
 
     base = np.array([4.8, 2.92, 1.0, 4.2, 1.45, 1.32])
@@ -202,8 +222,9 @@ def test_arm_error_has_the_size_and_correlation_of_a_real_arm():
     assert np.median(diffs) < 0.2 * np.median(errs), "nearby poses must have similar (correlated) errors"
 
 
-def test_session_arm_error_magnitude(tiny):
-    _, summary = tiny
+@pytest.mark.parametrize("world", ["tiny", "tiny_as_built"])
+def test_session_arm_error_magnitude(world, request):
+    _, summary = request.getfixturevalue(world)
     t = summary.hand_error_translation_m
     assert 0.001 < np.median(t) < 0.012 and np.max(t) < 0.02
     assert 0.02 < np.degrees(np.median(summary.hand_error_rotation_rad)) < 1.5
@@ -263,8 +284,8 @@ def test_shipped_scenarios_validate(name):
 
 
 @pytest.mark.slow
-def test_same_seed_same_bytes_regardless_of_workers(tmp_path, tiny):
-    out1, _ = tiny
+def test_same_seed_same_bytes_regardless_of_workers(tmp_path, tiny_as_built):
+    out1, _ = tiny_as_built
     out2 = tmp_path / "again"
     simulate(tiny_config(), out2, seed=3, workers=2)
     assert file_hashes(out1) == file_hashes(out2)
@@ -294,9 +315,8 @@ def test_pcd_layout_round_trips_through_the_pcd_reader(tmp_path):
     session = import_pcd_folder(out, tmp_path / "imported", station_yaml=out / "stations.yaml")
     assert len(session.captures) == summary.captures
     assert abs(session.camera.fx - 612.4) < 0.5 and abs(session.camera.cx - 314.3) < 0.5
-    nominal = load_arm("kinova-j2n6s300")
     for c in session.captures:
-        assert np.max(np.abs(c.T_base_hand - nominal.forward(summary.q_reported_rad[c.id]))) < 1e-9
+        assert np.max(np.abs(c.T_base_hand - JACO2_NOMINAL.forward(summary.q_reported_rad[c.id]))) < 1e-9
 
 
 def test_cli_refuses_non_empty_out_and_unknown_scenario(tmp_path):

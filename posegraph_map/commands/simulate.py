@@ -22,6 +22,14 @@ Examples:
   posegraph-map simulate faults /tmp/sim-faults --seed 3 --resolution 640x480
 
   posegraph-map simulate paper /tmp/paper-pcd --layout pcd   # then: posegraph-map import-pcd
+
+  posegraph-map simulate paper /tmp/paper-ideal --ideal      # the old world, for tests of the machinery
+
+By default the simulated arm and camera are "as built": every DH parameter, compliance,
+backlash, drive and encoder errors, intrinsics, distortion, depth scale and colour-depth
+registration differ from what session.yaml states (truth/arm_errors.yaml and
+truth/sensor_errors.yaml list the planted values). --ideal plants only the parameters the
+estimator models and a camera exactly as stated.
 """
 
 
@@ -36,6 +44,7 @@ def register(app: typer.Typer) -> None:
         resolution: str = typer.Option(None, "--resolution", help="Colour resolution: 640x480, 1280x720 or 1920x1080 (default: the scenario's)."),
         workers: int = typer.Option(None, "--workers", help="Render processes (default: 2, or 1 for tiny scenarios)."),
         as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+        ideal: bool = typer.Option(False, "--ideal", help="The old ideal world: arm errors only in the estimator's own parameters, camera exactly as stated."),
     ) -> None:
         from rich.progress import Progress
 
@@ -50,7 +59,8 @@ def register(app: typer.Typer) -> None:
             def progress(done: int, total: int) -> None:
                 bar.update(task, completed=done, total=total)
 
-            summary = simulate(scenario, out, seed=seed, scale=scale, layout=layout, resolution=resolution, workers=workers, progress=progress)
+            summary = simulate(scenario, out, seed=seed, scale=scale, layout=layout, resolution=resolution, workers=workers, progress=progress,
+                               ideal=True if ideal else None)
         info = summary.as_dict()
         if as_json:
             typer.echo(json.dumps(info, indent=2))

@@ -83,22 +83,58 @@ class StationSpec(_Model):
 
 
 class RobotConfig(_Model):
-    """Crawler placement errors, JACO2 arm errors and the hand-eye error."""
+    """Crawler placement errors, the ideal world's JACO2 arm errors, encoder noise and the hand-eye error."""
 
     wall_distance_m: float = Field(0.55, gt=0.2, description="base origin to the wall along its normal, metres")
     station_error_translation_m: float = Field(0.03, ge=0, description="1-sigma true-vs-nominal station offset per axis (x, y), metres")
     station_error_rotation_deg: float = Field(1.5, ge=0, description="1-sigma true-vs-nominal station yaw, degrees (tilts are a third of it)")
     station_sigma_translation_m: float = Field(0.05, ge=0, description="sigma_translation written to session.yaml for stations > 0, metres")
     station_sigma_rotation_rad: float = Field(0.035, ge=0, description="sigma_rotation written to session.yaml for stations > 0, radians")
-    link_length_error_mm: tuple[float, float] = Field((1.0, 3.0), description="range of |true - nominal| DH a/d errors, millimetres")
-    joint_offset_error_deg: tuple[float, float] = Field((0.1, 0.3), description="range of |true - nominal| joint offsets, degrees")
+    link_length_error_mm: tuple[float, float] = Field((1.0, 3.0), description="ideal world: range of |true - nominal| of the non-zero DH a/d, millimetres")
+    joint_offset_error_deg: tuple[float, float] = Field((0.1, 0.3), description="ideal world: range of |true - nominal| joint offsets, degrees")
     sag_at_full_torque_deg: tuple[float, float] = Field(
-        (0.4, 0.3), description="gravity deflection of joints 2 and 3 with the arm stretched horizontally, degrees"
+        (0.4, 0.3), description="ideal world: gravity deflection of joints 2 and 3 with the arm stretched horizontally, degrees"
     )
     encoder_noise_deg: float = Field(0.01, ge=0, description="1-sigma white noise on each reported joint angle, degrees")
     hand_eye_error_translation_mm: float = Field(6.0, ge=0, description="length of the true-vs-nominal hand-eye offset, millimetres")
     hand_eye_error_rotation_deg: float = Field(1.0, ge=0, description="angle of the true-vs-nominal hand-eye rotation, degrees")
     reach_m: float = Field(0.9, gt=0, description="shoulder-to-hand distance beyond which a pose is not attempted, metres")
+
+
+class ArmTruthConfig(_Model):
+    """The simulated arm as built (not --ideal): errors drawn per seed, outside the estimator's model.
+
+    Every DH parameter of every joint is perturbed, the zero-nominal ones and the twists
+    included; each error's size is uniform in the range, its sign random.
+    """
+
+    dh_length_error_mm: tuple[float, float] = Field((0.75, 2.25), description="range of |true - nominal| of every DH a and d, millimetres (mean 1.5)")
+    dh_angle_error_deg: tuple[float, float] = Field(
+        (0.075, 0.225), description="range of |true - nominal| of every DH twist alpha and joint offset, degrees (mean 0.15)"
+    )
+    mass_scale: tuple[float, float] = Field((0.9, 1.1), description="each link mass of the simulator's own mass table is scaled by a factor in this range")
+    compliance_deg_per_nm: tuple[float, float] = Field((0.015, 0.03), description="range of the joint 1-3 compliance, degrees per N m of gravity torque")
+    wrist_compliance_deg_per_nm: tuple[float, float] = Field((0.03, 0.06), description="range of the joint 4-5 compliance, degrees per N m")
+    backlash_deg: tuple[float, float] = Field((0.01, 0.03), description="range of each joint's backlash (full width; the link lags the encoder by half of it in the direction of the last move), degrees")
+    periodic_error_deg: tuple[float, float] = Field(
+        (0.005, 0.015), description="range of the amplitude of the harmonic drive's once- and twice-per-turn transmission error, degrees"
+    )
+    encoder_eccentricity_deg: tuple[float, float] = Field((0.005, 0.015), description="range of the amplitude of the once-per-turn encoder eccentricity error, degrees")
+    floor_tilt_deg: tuple[float, float] = Field(
+        (0.2, 0.6), description="range of the angle between gravity and the world's -z (the start zone's floor is not level), degrees"
+    )
+
+
+class SensorTruthConfig(_Model):
+    """The simulated D435 as built (not --ideal): what it really is against what session.yaml states."""
+
+    focal_error_percent: tuple[float, float] = Field((0.3, 0.5), description="range of |true / stated - 1| of fx and fy (each its own draw), percent")
+    principal_point_error_px: tuple[float, float] = Field((1.0, 3.0), description="range of |true - stated| of cx and cy, pixels")
+    radial_k1: tuple[float, float] = Field((0.005, 0.015), description="range of |k1| of the true (rendered, never stated) radial distortion")
+    radial_k2: tuple[float, float] = Field((0.0, 0.005), description="range of |k2| of the true radial distortion")
+    depth_scale_error_percent: tuple[float, float] = Field((0.2, 0.5), description="range of |true / stated - 1| of the metres per depth unit, percent")
+    misregistration_mm: tuple[float, float] = Field((0.5, 1.0), description="range of the offset of the frame the registered depth is seen from, millimetres")
+    misregistration_deg: tuple[float, float] = Field((0.08, 0.12), description="range of the rotation of that frame against the colour camera, degrees")
 
 
 class CaptureConfig(_Model):
@@ -126,7 +162,7 @@ class CaptureConfig(_Model):
 class ImagingConfig(_Model):
     """The D435-like colour and depth image formation."""
 
-    resolution: Literal["640x480", "1280x720", "1920x1080"] = Field("1280x720", description="colour resolution (calib/d435_color.yaml preset)")
+    resolution: Literal["640x480", "1280x720", "1920x1080"] = Field("1280x720", description="colour resolution (the D435 factory intrinsics in simulator/sensor_truth.py)")
     depth_mode: Literal["848x480", "1280x720"] = Field(
         "848x480", description="depth stream whose noise and minimum range are modelled (f 427.3 px / 0.17 m, or 644.9 px / 0.25 m)"
     )
@@ -170,6 +206,13 @@ class ScenarioConfig(_Model):
     captures: CaptureConfig = Field(default_factory=CaptureConfig, description="far sweep and near shots")
     imaging: ImagingConfig = Field(default_factory=ImagingConfig, description="colour and depth image formation")
     faults: FaultsConfig = Field(default_factory=FaultsConfig, description="planted faults (none by default)")
+    ideal: bool = Field(
+        False, description="the old, ideal world for tests of the machinery: the arm errs only in the parameters the "
+        "estimator models (robot.link_length_error_mm, robot.joint_offset_error_deg, robot.sag_at_full_torque_deg), "
+        "the camera is exactly what session.yaml states; arm_truth and sensor_truth are ignored"
+    )
+    arm_truth: ArmTruthConfig = Field(default_factory=ArmTruthConfig, description="the arm as built (unless ideal)")
+    sensor_truth: SensorTruthConfig = Field(default_factory=SensorTruthConfig, description="the camera as built (unless ideal)")
 
     @model_validator(mode="after")
     def _check(self) -> "ScenarioConfig":

@@ -4,7 +4,9 @@
 draw comes from a generator seeded by ``(seed, purpose)``. It decides the true and nominal
 station poses, the true arm and hand-eye, where the codes are, and for every capture the
 true camera pose, the true joints (IK with the true arm), the encoder reading and the
-reported hand pose (FK of the encoder reading with the nominal arm).
+reported hand pose (FK of the encoder reading with the nominal arm). The true arm and
+camera come from ``arm_truth`` and ``sensor_truth`` (or their ideal forms when
+``config.ideal``); nothing here reads the estimator's models or calibration files.
 """
 
 from __future__ import annotations
@@ -17,27 +19,26 @@ import numpy as np
 
 from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.geometry import Rz, invert, make_T, matrix_from_rotvec
-from posegraph_map.kinematics import DHArm, load_arm
 from posegraph_map.session import Station
+from posegraph_map.simulator.arm_truth import TrueArm, as_built_arm, ideal_arm
 from posegraph_map.simulator.config import ScenarioConfig
+from posegraph_map.simulator.dh_chain import JACO2_NOMINAL, SHOULDER_HEIGHT_M, DHChain
 from posegraph_map.simulator.robot import (
     SEED_CONFIGS_RAD,
     FastChain,
-    GravitySag,
     frame_origins,
     perturbed_hand_eye,
     perturbed_station,
     solve_ik,
-    true_arm,
 )
+from posegraph_map.simulator.sensor_truth import STATED_HAND_EYE, TrueSensor, as_built_sensor, ideal_sensor, stated_camera
 from posegraph_map.simulator.texture import PrintedCode, qr_modules
 from posegraph_map.simulator.wall import WallModel, build_wall
 
 log = logging.getLogger(__name__)
 
-SHOULDER_HEIGHT_M = 0.2755  # JACO2 D1: joint 2 above the base
 PARALLEL_PLAN_MIN_POSES = 200  # below this, starting worker processes costs more than it saves
-PURPOSE = {"arm": 1, "hand_eye": 2, "stations": 3, "codes": 4, "far": 5, "near": 6, "ik": 7, "encoder": 8, "faults": 9, "texture": 10}
+PURPOSE = {"arm": 1, "hand_eye": 2, "stations": 3, "codes": 4, "far": 5, "near": 6, "ik": 7, "encoder": 8, "faults": 9, "texture": 10, "sensor": 11}
 
 
 def rng_for(seed: int, purpose: str, *index: int) -> np.random.Generator:
@@ -65,12 +66,12 @@ class CapturePlan:
 class ScanPlan:
     config: ScenarioConfig
     seed: int
-    camera: CameraIntrinsics
+    camera: CameraIntrinsics  # what session.yaml states
     wall: WallModel
     codes: list[PrintedCode]
-    nominal_arm: DHArm
-    true_arm: DHArm
-    sag: GravitySag
+    nominal_arm: DHChain  # what the controller's FK uses
+    true_arm: DHChain  # the true geometry (arm_errors.geometry)
+    arm_errors: TrueArm  # everything between link angles and encoder readings
     T_hand_camera_nominal: np.ndarray
     T_hand_camera_true: np.ndarray
     stations_nominal: dict[int, Station]
@@ -78,6 +79,7 @@ class ScanPlan:
     captures: list[CapturePlan]
     faults: dict
     dropped_poses: int = 0
+    sensor: TrueSensor | None = None  # how images really form (None: exactly as stated)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -106,26 +108,6 @@ def _rotate_towards(a: np.ndarray, b: np.ndarray, max_angle_rad: float) -> np.nd
     if n < 1e-9:
         return b
     return matrix_from_rotvec(axis / n * max_angle_rad) @ b
-
-
-def load_camera(resolution: str) -> CameraIntrinsics:
-    import yaml
-
-    from posegraph_map.kinematics import CALIB_DIR
-
-    data = yaml.safe_load((CALIB_DIR / "d435_color.yaml").read_text())["presets"][resolution]
-    return CameraIntrinsics(
-        int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]),
-        tuple(float(v) for v in data["distortion"]), float(data["depth_scale"]),
-    )
-
-
-def load_nominal_hand_eye() -> np.ndarray:
-    from posegraph_map.kinematics import CALIB_DIR
-    from posegraph_map.session import read_hand_eye_yaml
-
-    T, _ = read_hand_eye_yaml(CALIB_DIR / "hand_eye_nominal.yaml")
-    return T
 
 
 def station_frame(wall: WallModel, u_m: float, distance_m: float) -> np.ndarray:
@@ -289,15 +271,19 @@ def _fixed_orientation_pose(plan: ScanPlan, station: int, T_world_camera: np.nda
 
 def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0, workers: int = 1) -> ScanPlan:
     """Plan the whole scan; ``workers`` > 1 plans stations in parallel (same result)."""
-    camera = load_camera(config.imaging.resolution)
+    camera = stated_camera(config.imaging.resolution)
     first_u = config.stations[0].u_m
     wall = build_wall(config.wall, first_u, config.robot.wall_distance_m)
     stations_u = [s.u_m for s in config.stations]
 
-    nominal = load_arm("kinova-j2n6s300")
-    arm_true = true_arm(nominal, config.robot, rng_for(seed, "arm"))
-    sag = GravitySag.from_config(arm_true, config.robot)
-    X_nom = load_nominal_hand_eye()
+    nominal = JACO2_NOMINAL
+    if config.ideal:
+        arm = ideal_arm(nominal, config.robot, rng_for(seed, "arm"))
+        sensor = ideal_sensor(camera)
+    else:
+        arm = as_built_arm(nominal, config.arm_truth, config.robot.encoder_noise_deg, rng_for(seed, "arm"))
+        sensor = as_built_sensor(camera, config.sensor_truth, rng_for(seed, "sensor"))
+    X_nom = STATED_HAND_EYE.copy()
     X_true = perturbed_hand_eye(X_nom, config.robot, rng_for(seed, "hand_eye"))
 
     rng_st = rng_for(seed, "stations")
@@ -313,7 +299,7 @@ def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0, workers
         st_nom[sid] = Station(sid, T_nom, config.robot.station_sigma_translation_m, config.robot.station_sigma_rotation_rad)
         st_true[sid] = Station(sid, perturbed_station(T_nom, config.robot, rng_st), 0.0, 0.0)
 
-    plan = ScanPlan(config, seed, camera, wall, [], nominal, arm_true, sag, X_nom, X_true, st_nom, st_true, [], {})
+    plan = ScanPlan(config, seed, camera, wall, [], nominal, arm.geometry, arm, X_nom, X_true, st_nom, st_true, [], {}, sensor=sensor)
     solvers: dict[int, _Solver] = {}
 
     def reachable(station: int, code: PrintedCode) -> bool:
@@ -404,12 +390,16 @@ def _plan_captures(plan: ScanPlan, stations_u: list[float], scale: float, worker
         plan.dropped_poses += dropped
         if sid > 0:
             time_s += cc.seconds_per_station_move
+        gravity = _gravity_in_base(plan, sid)
+        q_prev = np.array(SEED_CONFIGS_RAD[0])  # every station starts from the Kinova home pose
+        direction = np.ones(6)
         for kind, ci, _C, q_link in poses:
             cid = len(plan.captures)
             T_bh_true = plan.true_arm.forward(q_link)
             T_wc = plan.stations_true[sid].T_world_base @ T_bh_true @ plan.T_hand_camera_true
-            sag = plan.sag.deflection_rad(plan.true_arm, q_link)
-            q_enc = q_link - sag + rng_enc.normal(0, math.radians(cfg.robot.encoder_noise_deg), 6)
+            direction = _move_direction(q_prev, q_link, direction)
+            q_prev = q_link
+            q_enc = plan.arm_errors.encoder_reading(q_link, direction, gravity, rng_enc)
             T_rep = plan.nominal_arm.forward(q_enc)
             use_jpeg = rng_img.uniform() < cfg.imaging.jpeg_fraction
             quality = int(rng_img.integers(cfg.imaging.jpeg_quality[0], cfg.imaging.jpeg_quality[1] + 1))
@@ -418,6 +408,19 @@ def _plan_captures(plan: ScanPlan, stations_u: list[float], scale: float, worker
             )
             time_s += cc.seconds_per_capture
     log.info("planned %d captures (%d poses unreachable, dropped)", len(plan.captures), plan.dropped_poses)
+
+
+def _gravity_in_base(plan: ScanPlan, station: int) -> np.ndarray:
+    """Gravity (m/s^2) in the station's TRUE base frame (the ideal world: an upright base)."""
+    if plan.config.ideal:
+        return np.array([0.0, 0.0, -9.81])
+    return plan.stations_true[station].T_world_base[:3, :3].T @ plan.arm_errors.gravity_world
+
+
+def _move_direction(q_from: np.ndarray, q_to: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """Sign of each joint's move (the shorter way round); a joint that does not move keeps its last direction."""
+    dq = (np.asarray(q_to) - np.asarray(q_from) + math.pi) % (2 * math.pi) - math.pi
+    return np.where(np.abs(dq) > 1e-9, np.sign(dq), previous)
 
 
 def _plant_faults(plan: ScanPlan) -> None:

@@ -1,8 +1,11 @@
 """Raycast the wall for a D435-like colour camera and a registered depth image.
 
-Rays are built in numpy on OpenCV's pixel-centre convention, ``((x - cx)/fx, (y - cy)/fy, 1)``,
+Rays are built in numpy on OpenCV's pixel-centre convention from the camera AS BUILT
+(``sensor_truth.TrueSensor``: true focal lengths, principal point and radial distortion),
 with a camera-frame z of 1, so open3d's ``t_hit`` is the depth Z itself (not the ray
-length). Colour: texture at each hit's (u, v), supersampled where QR codes are in view,
+length). The registered depth is cast separately on the stated pixel grid from the frame
+it is really seen from (the colour-depth misregistration) unless the sensor is ideal, and
+written in units of the true depth scale. Colour: texture at each hit's (u, v), supersampled where QR codes are in view,
 lit by a soft ring light, then optical blur, gain, vignetting, gamma, shot and read noise.
 Depth: D435 stereo noise ``sigma = Z^2 * subpixel / (f_depth * baseline)``, mostly
 spatially correlated, quantised to the depth unit, with the invalid regions of a D435.
@@ -15,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.geometry import invert, transform_points
 from posegraph_map.simulator.config import ImagingConfig
+from posegraph_map.simulator.sensor_truth import TrueSensor
 from posegraph_map.simulator.texture import PrintedCode, WallTexture
 from posegraph_map.simulator.wall import WallModel
 
@@ -41,22 +44,24 @@ class RenderJob:
 class Renderer:
     """Owns an open3d RaycastingScene of the wall; one per process."""
 
-    def __init__(self, wall: WallModel, texture: WallTexture, camera: CameraIntrinsics, imaging: ImagingConfig):
+    def __init__(self, wall: WallModel, texture: WallTexture, sensor: TrueSensor, imaging: ImagingConfig):
         import open3d as o3d
 
         self.wall = wall
         self.texture = texture
-        self.camera = camera
+        self.sensor = sensor
+        self.camera = sensor.stated  # what the session states (the pcd layout back-projects with it)
         self.imaging = imaging
         verts, tris = wall.mesh_arrays()
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
         self._o3d = o3d
-        H, W = camera.height, camera.width
-        xs = (np.arange(W) - camera.cx) / camera.fx
-        ys = (np.arange(H) - camera.cy) / camera.fy
+        H, W = sensor.height, sensor.width
+        xs = (np.arange(W) - sensor.cx) / sensor.fx
+        ys = (np.arange(H) - sensor.cy) / sensor.fy
         X, Y = np.meshgrid(xs, ys)
-        self.dirs_camera = np.stack([X, Y, np.ones_like(X)], axis=-1).reshape(-1, 3).astype(np.float32)
+        self.dirs_camera = sensor.colour_rays()
+        self.dirs_depth = None if sensor.is_ideal else sensor.depth_rays()
         self._rays = np.empty((H * W, 6), np.float32)
         r2 = (X**2 + Y**2) / (xs.max() ** 2 + ys.max() ** 2)
         self.vignette = (1.0 - 0.15 * r2).astype(np.float32)
@@ -101,7 +106,7 @@ class Renderer:
 
     def _codes_in_view(self, T_world_camera: np.ndarray) -> list[tuple[PrintedCode, tuple[int, int, int, int], float]]:
         """Codes whose printed square (with quiet zone) may be in view: (code, pixel box x0 y0 x1 y1, module size in px)."""
-        cam = self.camera
+        cam = self.sensor
         T_cw = invert(T_world_camera)
         out = []
         for code in self.texture.codes:
@@ -130,7 +135,7 @@ class Renderer:
         derivatives of (u, v) across the image, which is exact for a flat facet and avoids
         casting more rays. Pixels at the wall's silhouette are cast again per subpixel.
         """
-        cam = self.camera
+        cam = self.sensor
         H, W = cam.height, cam.width
         visible = self._codes_in_view(T_world_camera)
         codes = [v[0] for v in visible]
@@ -187,6 +192,18 @@ class Renderer:
         dn = dn + noise_sd * rng.standard_normal(dn.shape, dtype=np.float32)
         return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
+    def registered_depth(self, T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H x W depth Z in metres on the stated grid, seen from the true depth frame; H x W cos of incidence)."""
+        T_world_depth = T_world_camera @ self.sensor.T_camera_depth
+        t, prim, d, _c = self._cast(T_world_depth, self.dirs_depth)
+        cos = np.zeros(len(t), np.float32)
+        hit = np.isfinite(t)
+        if np.any(hit):
+            dh = d[hit]
+            cos[hit] = np.abs(np.einsum("ij,ij->i", dh, self.tri_normals[prim[hit].astype(np.int64)])) / np.linalg.norm(dh, axis=1)
+        H, W = self.sensor.height, self.sensor.width
+        return t.reshape(H, W).astype(np.float64), cos.reshape(H, W)
+
     def depth_image(self, z_m: np.ndarray, rng: np.random.Generator, job: RenderJob, cos_incidence: np.ndarray | None = None) -> np.ndarray:
         import cv2
 
@@ -205,7 +222,7 @@ class Renderer:
         white = rng.standard_normal((H, W)).astype(np.float32)
         cf = im.correlated_fraction
         noisy = z + sigma * (math.sqrt(cf) * field + math.sqrt(1 - cf) * white)
-        units = np.rint(noisy / cam.depth_scale)
+        units = np.rint(noisy / self.sensor.depth_unit_m)
         invalid = ~valid | (z < z_min) | (z > im.max_depth_m)
         if cos_incidence is not None:  # stereo matching fails at grazing incidence (beyond ~80 deg)
             invalid |= cos_incidence < 0.17
@@ -226,6 +243,8 @@ class Renderer:
         """(RGB uint8 H x W x 3, depth uint16 H x W, depth Z float H x W before noise)."""
         rng = np.random.default_rng([job.seed, 424242, job.capture_id])
         radiance, z, cos_incidence = self.render_linear(job.T_world_camera)
+        if self.dirs_depth is not None:
+            z, cos_incidence = self.registered_depth(job.T_world_camera)
         rgb = self.colour_image(radiance, rng, job)
         depth = self.depth_image(z, rng, job, cos_incidence)
         return rgb, depth, z
@@ -243,8 +262,8 @@ def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarr
     return cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
 
 
-def depth_to_points(depth_units: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
-    """H x W x 3 camera-frame points (metres), NaN where the depth is 0."""
+def depth_to_points(depth_units: np.ndarray, camera) -> np.ndarray:
+    """H x W x 3 camera-frame points (metres), NaN where the depth is 0, by the STATED intrinsics ``camera``."""
     H, W = depth_units.shape
     z = depth_units.astype(np.float64) * camera.depth_scale
     xs = (np.arange(W) - camera.cx) / camera.fx

@@ -1,29 +1,19 @@
-"""The simulated robot: true vs nominal JACO2 parameters, gravity sag, encoders, IK.
+"""The simulated robot's motion: fast DH chains, inverse kinematics, station and hand-eye errors.
 
-The arm's TRUE joints ``q_link`` (the link angles after gravity deflection) with the TRUE
-DH parameters give the true hand pose. The encoders read the motor side,
-``q_encoder = q_link - sag(q_link)``, plus a little noise; the controller REPORTS
-``FK_nominal(q_encoder)``. So the reported-vs-true error is systematic (link lengths,
-joint offsets, sag) and correlated between nearby poses, like a real arm's.
+IK runs on the TRUE chain (``arm_truth``) so the true link angles reach the planned camera
+pose; what the encoders then read and the controller reports is ``arm_truth``'s business.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from posegraph_map.geometry import adjoint, invert, make_T, matrix_from_rotvec, se3_exp
-from posegraph_map import kinematics
-from posegraph_map.kinematics import DHArm, LumpedMass
 from posegraph_map.simulator.config import RobotConfig
+from posegraph_map.simulator.dh_chain import DHChain
 
-# Lumped JACO2 link masses (kg) at points of the DH chain: (frame index, fraction of the
-# way to the next frame origin). Rough values from Kinova's j2n6s300 URDF inertials.
-_LUMPED_MASSES = tuple(
-    LumpedMass(f, frac, m) for f, frac, m in ((1, 0.5, 0.85), (3, 0.5, 0.61), (4, 0.5, 0.41), (5, 0.5, 0.41), (6, 0.0, 1.10))
-)
 # Loose JACO2 limits on joints 2 and 3 (radians, this DH model's q): 47..313 deg, 19..341 deg.
 JOINT_LIMITS_RAD = {1: (math.radians(47), math.radians(313)), 2: (math.radians(19), math.radians(341))}
 SEED_CONFIGS_RAD = (
@@ -35,34 +25,34 @@ SEED_CONFIGS_RAD = (
 )
 
 
-def frame_origins(arm: DHArm, q_rad: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+def frame_origins(arm: DHChain, q_rad: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
     """Cumulative transforms T_base_frame_i for i = 0..6 and the hand pose."""
     Ts = arm.frames(q_rad)
     return Ts, Ts[-1]
 
 
-def body_jacobian(arm: DHArm, q_rad: np.ndarray) -> np.ndarray:
-    """Analytic 6 x dof body Jacobian, rotation first: T(q + dq) ~= T(q) Exp(J dq) (matches DHArm.jacobian)."""
+def body_jacobian(arm: DHChain, q_rad: np.ndarray) -> np.ndarray:
+    """Analytic 6 x dof body Jacobian, rotation first: T(q + dq) ~= T(q) Exp(J dq)."""
     Ts, T = frame_origins(arm, q_rad)
     Ad_inv = adjoint(invert(T))
     J = np.zeros((6, arm.dof))
-    for i, joint in enumerate(arm.joints):
+    for i in range(arm.dof):
         w = Ts[i][:3, 2]
         o = Ts[i][:3, 3]
-        J[:, i] = joint.theta_sign * (Ad_inv @ np.concatenate([w, np.cross(o, w)]))
+        J[:, i] = arm.theta_sign[i] * (Ad_inv @ np.concatenate([w, np.cross(o, w)]))
     return J
 
 
 class FastChain:
-    """The DH chain of a DHArm, vectorised over joints: fast FK and Jacobian for IK loops."""
+    """A DHChain vectorised over joints: fast FK and Jacobian for IK loops."""
 
-    def __init__(self, arm: DHArm):
-        self.a = np.array([j.a_m for j in arm.joints])
-        self.d = np.array([j.d_m for j in arm.joints])
-        self.ca = np.cos([j.alpha_rad for j in arm.joints])
-        self.sa = np.sin([j.alpha_rad for j in arm.joints])
-        self.sign = np.array([j.theta_sign for j in arm.joints])
-        self.offset = np.array([j.theta_offset_rad for j in arm.joints])
+    def __init__(self, arm: DHChain):
+        self.a = np.array(arm.a_m)
+        self.d = np.array(arm.d_m)
+        self.ca = np.cos(arm.alpha_rad)
+        self.sa = np.sin(arm.alpha_rad)
+        self.sign = np.array(arm.theta_sign)
+        self.offset = np.array(arm.theta_offset_rad)
         self.n = arm.dof
 
     def frames(self, q_rad: np.ndarray) -> np.ndarray:
@@ -165,66 +155,6 @@ def solve_ik(
 
 
 # --------------------------------------------------------------------------- errors
-
-
-def _signed(rng: np.random.Generator, lo: float, hi: float, n: int) -> np.ndarray:
-    return rng.uniform(lo, hi, n) * rng.choice([-1.0, 1.0], n)
-
-
-def true_arm(nominal: DHArm, config: RobotConfig, rng: np.random.Generator) -> DHArm:
-    """Nominal DH parameters with link-length and joint-offset errors (the arm as built)."""
-    n = nominal.dof
-    lo, hi = (x * 1e-3 for x in config.link_length_error_mm)
-    d_a = np.array([_signed(rng, lo, hi, 1)[0] if abs(j.a_m) > 0 else 0.0 for j in nominal.joints])
-    d_d = np.array([_signed(rng, lo, hi, 1)[0] if abs(j.d_m) > 0 else 0.0 for j in nominal.joints])
-    lo_o, hi_o = (math.radians(x) for x in config.joint_offset_error_deg)
-    d_off = _signed(rng, lo_o, hi_o, n)
-    arm = nominal.with_errors(d_a, d_d, d_off)
-    return DHArm(nominal.name + "-true", arm.joints)
-
-
-@dataclass(frozen=True)
-class GravitySag:
-    """Joint deflection proportional to the gravity torque on joints 2 and 3."""
-
-    compliance_rad_per_nm: tuple[float, float]  # joints 2 and 3
-
-    @staticmethod
-    def from_config(arm: DHArm, config: RobotConfig) -> "GravitySag":
-        # Reference: arm stretched horizontally (q2 = q3 = pi/2 puts upper arm and forearm level).
-        q_ref = np.array([0.0, math.pi / 2, math.pi, 0.0, math.pi, 0.0])
-        tau = gravity_torques(arm, _stretched_horizontal(arm, q_ref))
-        c = tuple(math.radians(s) / max(abs(t), 1e-6) for s, t in zip(config.sag_at_full_torque_deg, tau))
-        return GravitySag(c)
-
-    def deflection_rad(self, arm: DHArm, q_link_rad: np.ndarray) -> np.ndarray:
-        tau = gravity_torques(arm, q_link_rad)
-        d = np.zeros(arm.dof)
-        for k, i in enumerate((1, 2)):
-            d[i] = self.compliance_rad_per_nm[k] * tau[k] / arm.joints[i].theta_sign
-        return d
-
-
-def _stretched_horizontal(arm: DHArm, q_guess: np.ndarray) -> np.ndarray:
-    """Find q2, q3 that put the wrist at the shoulder's height, farthest out (numerically)."""
-    best, best_r = q_guess, -1.0
-    chain = FastChain(arm)
-    for q2 in np.linspace(0.9, 5.4, 46):
-        for q3 in np.linspace(0.4, 5.9, 56):
-            q = np.array([0.0, q2, q3, 0.0, math.pi, 0.0])
-            Ts = chain.frames(q)
-            p = Ts[4][:3, 3]
-            if abs(p[2] - Ts[1][2, 3]) < 0.03:
-                r = float(np.hypot(p[0], p[1]))
-                if r > best_r:
-                    best, best_r = q, r
-    return best
-
-
-def gravity_torques(arm: DHArm, q_link_rad: np.ndarray) -> tuple[float, float]:
-    """Gravity torques (N m) about the axes of joints 2 and 3 from lumped link masses."""
-    tau = kinematics.gravity_torques(arm, q_link_rad, _LUMPED_MASSES)
-    return float(tau[0]), float(tau[1])
 
 
 def perturbed_hand_eye(T_hand_camera_nominal: np.ndarray, config: RobotConfig, rng: np.random.Generator) -> np.ndarray:

@@ -24,9 +24,9 @@ import yaml
 from posegraph_map.atomic import atomic_folder
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import T_from_xyz_euler, euler_from_matrix, pose_error
-from posegraph_map.kinematics import DHArm
 from posegraph_map.session import Capture, QRTruth, Session, Truth, pose_to_yaml, write_session, write_truth
 from posegraph_map.simulator.config import ScenarioConfig, load_scenario
+from posegraph_map.simulator.dh_chain import DHChain
 from posegraph_map.simulator.plan import ScanPlan, plan_scan
 from posegraph_map.simulator.render import Renderer, RenderJob, depth_to_points
 from posegraph_map.simulator.texture import WallTexture
@@ -59,8 +59,8 @@ class SimulationSummary:
     hand_error_rotation_rad: np.ndarray
     q_true_rad: dict[int, np.ndarray]  # true link angles per capture
     q_reported_rad: dict[int, np.ndarray]
-    true_arm: DHArm
-    nominal_arm: DHArm
+    true_arm: DHChain
+    nominal_arm: DHChain
     T_hand_camera_true: np.ndarray
     T_world_base_true: dict[int, np.ndarray]
     T_world_camera_true: dict[int, np.ndarray]
@@ -90,7 +90,7 @@ _WORKER_CTX: dict = {}
 
 def _init_worker(payload: dict) -> None:
     global _RENDERER, _WORKER_CTX
-    _RENDERER = Renderer(payload["wall"], payload["texture"], payload["camera"], payload["imaging"])
+    _RENDERER = Renderer(payload["wall"], payload["texture"], payload["sensor"], payload["imaging"])
     _WORKER_CTX = payload
 
 
@@ -136,6 +136,7 @@ def simulate(
     resolution: str | None = None,
     workers: int | None = None,
     progress=None,
+    ideal: bool | None = None,
 ) -> SimulationSummary:
     """Simulate ``scenario`` (a ScenarioConfig, a name under datasets/ or a YAML path) into ``out``.
 
@@ -145,12 +146,16 @@ def simulate(
     number of processes that plan stations and render captures (default: up to 2; the
     output is the same for any number). Workers are spawned, so a script that calls this
     with workers > 1 needs the usual ``if __name__ == "__main__":`` guard. ``progress(done, total)``
-    is called after each capture.
+    is called after each capture. ``ideal`` (default: the scenario's ``ideal``) simulates
+    the old world whose arm errs only in the estimator's own parameters and whose camera is
+    exactly as stated, for tests of the machinery.
     """
     t0 = time.perf_counter()
     config = scenario if isinstance(scenario, ScenarioConfig) else load_scenario(scenario)
     if resolution is not None:
         config = config.with_overrides(**{"imaging.resolution": resolution})
+    if ideal is not None:
+        config = config.with_overrides(ideal=bool(ideal))
     if layout not in ("session", "pcd"):
         raise InputError(None, f"unknown layout {layout!r} (use 'session' or 'pcd')", "--layout")
     if scale <= 0 or not math.isfinite(scale):
@@ -200,7 +205,7 @@ def _render_all(plan: ScanPlan, root: Path, layout: str, workers: int | None, pr
     if layout == "session":
         (root / "color").mkdir()
         (root / "depth").mkdir()
-    payload = {"wall": plan.wall, "texture": _texture(plan), "camera": plan.camera, "imaging": plan.config.imaging,
+    payload = {"wall": plan.wall, "texture": _texture(plan), "sensor": plan.sensor, "imaging": plan.config.imaging,
                "root": str(root), "layout": layout}
     n = len(plan.captures)
     if n < 8:
@@ -263,7 +268,7 @@ def _write_metadata(plan: ScanPlan, root: Path, layout: str, scale: float) -> No
 
 
 def _write_extras(plan: ScanPlan, folder: Path, scale: float) -> None:
-    """Optional truth files: true joints and arm, planted faults, the resolved scenario."""
+    """Optional truth files: true joints and arm, planted arm and sensor errors, faults, the resolved scenario."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["id", "station", "kind", "target", "q1", "q2", "q3", "q4", "q5", "q6"])
@@ -273,11 +278,15 @@ def _write_extras(plan: ScanPlan, folder: Path, scale: float) -> None:
     (folder / "joints.csv").write_text(buf.getvalue())
     arm = {
         "format": "posegraph-map/arm-dh@1", "model": plan.true_arm.name, "joint_units": "radians",
-        "joints": [{"a_m": float(j.a_m), "d_m": float(j.d_m), "alpha_rad": float(j.alpha_rad), "theta_sign": float(j.theta_sign), "theta_offset_rad": float(j.theta_offset_rad)}
-                   for j in plan.true_arm.joints],
+        "joints": plan.true_arm.as_rows(),
     }
     head = "# True DH parameters of the simulated arm (load with kinematics.load_arm(path)); joints.csv holds the true link angles.\n"
     (folder / "arm_true.yaml").write_text(head + yaml.safe_dump(arm, sort_keys=False))
+    head = ("# What the simulated arm plants between true link angles (joints.csv) and encoder readings (captures.csv q1..q6):\n"
+            "# q_enc = q_link - compliance * tau_gravity / sign + backlash / 2 * sign(last move) - periodic(q) + eccentricity(q) + noise.\n")
+    (folder / "arm_errors.yaml").write_text(head + yaml.safe_dump(plan.arm_errors.describe(), sort_keys=False))
+    (folder / "sensor_errors.yaml").write_text("# The simulated camera as built against session.yaml's camera.\n"
+                                               + yaml.safe_dump(plan.sensor.describe(), sort_keys=False))
     codes_uv = {"codes": [{"text": c.text, "size_m": c.size_m, "u_m": c.u_center_m, "v_m": c.v_center_m, "modules": int(c.modules.shape[0])}
                           for c in plan.codes]}
     (folder / "codes_uv.yaml").write_text(yaml.safe_dump(codes_uv, sort_keys=False))
