@@ -273,3 +273,18 @@ def test_as_built_sensor_draws_are_seeded_and_in_range():
     xy = np.column_stack([(uv[:, 0] - a.cx) / a.fx, (uv[:, 1] - a.cy) / a.fy])
     assert np.allclose(a.distort(a.undistort(xy)), xy, atol=1e-12)  # both ways
     assert 0.3 < a.describe()["distortion_at_top_left_corner_px"] < 15
+
+
+def test_cli_ideal_switch_simulates_the_old_world(tmp_path):
+    from posegraph_map.cli import main
+
+    scenario = tmp_path / "one-shot.yaml"
+    scenario.write_text(yaml.safe_dump({**TINY, "captures": {"far_per_station": 1, "near_per_code": 0}}))
+    assert main(["simulate", str(scenario), str(tmp_path / "ideal"), "--ideal", "--workers", "1"]) == 0
+    arm = yaml.safe_load((tmp_path / "ideal" / "truth" / "arm_errors.yaml").read_text())
+    sensor = yaml.safe_load((tmp_path / "ideal" / "truth" / "sensor_errors.yaml").read_text())
+    assert arm["model"] == "ideal" and sensor["model"] == "ideal"
+    assert sensor["as_built"]["fx"] == sensor["stated"]["fx"] and sensor["misregistration_mm"] == 0.0
+    assert np.count_nonzero(arm["dh_error"]["alpha_deg"]) == 0  # the old world never touched a twist
+    resolved = yaml.safe_load((tmp_path / "ideal" / "truth" / "scenario.yaml").read_text())
+    assert resolved["scenario"]["ideal"] is True
