@@ -2,6 +2,11 @@
 
 Library code raises these; only the CLI turns them into a one-line message and
 exit status 2 (see ``posegraph_map.cli``).
+
+Every error here crosses process boundaries intact: a front-end worker raises it, the
+process pool pickles it back, and the parent re-raises the same message. An exception
+whose ``__init__`` takes more than the message must say how to rebuild itself
+(``__reduce__``), or unpickling fails with ``TypeError: __init__() missing ... argument``.
 """
 
 from __future__ import annotations
@@ -32,6 +37,10 @@ class InputError(PosegraphMapError):
         head = ": ".join(parts)
         message = f"{head}: {problem}" if head else problem
         super().__init__(" ".join(message.split()))  # always one line
+
+    def __reduce__(self):
+        # rebuild from the constructor's own arguments (``args`` holds only the joined message)
+        return (type(self), (self.path, self.problem, self.where))
 
 
 class RotationError(ValueError):

@@ -27,11 +27,17 @@ ARM_MODELS = {"kinova-j2n6s300": "jaco2_j2n6s300.yaml"}
 
 @dataclass(frozen=True)
 class DHJoint:
+    """One revolute joint. ``continuous`` joints turn without end (any accumulated angle is valid);
+    a limited joint's reported angle lies in ``[lower_rad, upper_rad]`` (None = no limits known)."""
+
     a_m: float
     d_m: float
     alpha_rad: float
     theta_sign: float = 1.0
     theta_offset_rad: float = 0.0
+    continuous: bool = False
+    lower_rad: float | None = None
+    upper_rad: float | None = None
 
 
 @dataclass(frozen=True)
@@ -83,6 +89,22 @@ class DHArm:
         """T_base_hand for joint angles in radians."""
         T = np.eye(4)
         for Ti in self.joint_transforms(q_rad):
+            T = T @ Ti
+        return T
+
+    def forward_many(self, q_rad: np.ndarray) -> np.ndarray:
+        """N x 4 x 4 T_base_hand for N x dof joint angles in radians (``forward`` of every row, vectorised)."""
+        q = np.asarray(q_rad, dtype=float).reshape(-1, self.dof)
+        T = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+        for k, joint in enumerate(self.joints):
+            theta = joint.theta_sign * q[:, k] + joint.theta_offset_rad
+            ct, st = np.cos(theta), np.sin(theta)
+            ca, sa = np.cos(joint.alpha_rad), np.sin(joint.alpha_rad)
+            Ti = np.zeros((len(q), 4, 4))
+            Ti[:, 0, 0], Ti[:, 0, 1], Ti[:, 0, 2], Ti[:, 0, 3] = ct, -st * ca, st * sa, joint.a_m * ct
+            Ti[:, 1, 0], Ti[:, 1, 1], Ti[:, 1, 2], Ti[:, 1, 3] = st, ct * ca, -ct * sa, joint.a_m * st
+            Ti[:, 2, 1], Ti[:, 2, 2], Ti[:, 2, 3] = sa, ca, joint.d_m
+            Ti[:, 3, 3] = 1.0
             T = T @ Ti
         return T
 
@@ -157,16 +179,7 @@ def load_arm(model: str | Path) -> DHArm:
         raise InputError(path, f"unknown arm model {str(model)!r} (known: {known}, or a path to a DH YAML file)")
     try:
         data = yaml.safe_load(path.read_text())
-        joints = tuple(
-            DHJoint(
-                a_m=float(j["a_m"]),
-                d_m=float(j["d_m"]),
-                alpha_rad=float(j["alpha_rad"]),
-                theta_sign=float(j.get("theta_sign", 1.0)),
-                theta_offset_rad=float(j.get("theta_offset_rad", 0.0)),
-            )
-            for j in data["joints"]
-        )
+        joints = tuple(_parse_joint(j) for j in data["joints"])
         masses = tuple(
             LumpedMass(int(m["frame"]), float(m["fraction"]), float(m["mass_kg"])) for m in data.get("lumped_masses") or ()
         )
@@ -180,4 +193,30 @@ def load_arm(model: str | Path) -> DHArm:
     for k, j in enumerate(joints):
         if not all(np.isfinite([j.a_m, j.d_m, j.alpha_rad, j.theta_sign, j.theta_offset_rad])):
             raise InputError(path, "has a NaN or infinite parameter", f"joints[{k}]")
+        if j.lower_rad is not None and not (np.isfinite([j.lower_rad, j.upper_rad]).all() and j.lower_rad < j.upper_rad):
+            raise InputError(path, "limits_rad must be two finite numbers, lower first", f"joints[{k}]")
+        if j.continuous and j.lower_rad is not None:
+            raise InputError(path, "a continuous joint has no limits_rad", f"joints[{k}]")
     return DHArm(str(data.get("model", path.stem)), joints, masses)
+
+
+def _parse_joint(j: dict) -> DHJoint:
+    """One ``joints:`` entry: DH numbers, then ``continuous: true`` or ``limits_rad: [lower, upper]`` (both optional)."""
+    if not isinstance(j, dict):
+        raise TypeError(f"each joint must be a mapping, got {j!r}")
+    limits = j.get("limits_rad")
+    if limits is not None and (not isinstance(limits, (list, tuple)) or len(limits) != 2):
+        raise ValueError(f"limits_rad must be [lower, upper], got {limits!r}")
+    continuous = j.get("continuous", False)
+    if not isinstance(continuous, bool):
+        raise ValueError(f"continuous must be true or false, got {continuous!r}")
+    return DHJoint(
+        a_m=float(j["a_m"]),
+        d_m=float(j["d_m"]),
+        alpha_rad=float(j["alpha_rad"]),
+        theta_sign=float(j.get("theta_sign", 1.0)),
+        theta_offset_rad=float(j.get("theta_offset_rad", 0.0)),
+        continuous=continuous,
+        lower_rad=None if limits is None else float(limits[0]),
+        upper_rad=None if limits is None else float(limits[1]),
+    )

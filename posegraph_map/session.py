@@ -53,7 +53,7 @@ ARM_KEYS = ("model", "orientation")
 POSE_KEYS = ("translation", "rotation")
 STATION_KEYS = ("id", "translation", "rotation", "sigma_translation", "sigma_rotation")
 MAX_HAND_REACH_M = 3.0  # |p| beyond this for a 1 m arm says the numbers are millimetres
-MAX_ANGLE_RAD = 4 * math.pi  # beyond this an angle is almost surely in degrees
+MAX_HAND_ANGLE_RAD = 4 * math.pi  # Euler angles of the hand: controllers report them within one turn
 
 
 # --------------------------------------------------------------------------- records
@@ -311,7 +311,7 @@ def _parse_session_yaml(path: Path) -> dict:
 # --------------------------------------------------------------------------- captures.csv
 
 
-def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orientation: str, check_files: bool) -> list[Capture]:
+def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orientation: str, check_files: bool) -> tuple[list[Capture], list[str]]:
     if not path.is_file():
         raise InputError(path, "file is missing")
     text = path.read_text(encoding="utf-8-sig")
@@ -337,6 +337,7 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
     extra_cols = [h for h in header if h not in known]
 
     captures: list[Capture] = []
+    rows_where: list[str] = []  # "line N (id I)" of each capture, for errors found after parsing
     seen: dict[int, int] = {}
     last_time = -math.inf
     for line_no, row in enumerate(reader, start=2):
@@ -385,13 +386,15 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
                 path, f"hand position |p| = {reach:.4g} m is beyond any arm's reach: are these millimetres? (the spec wants metres)", where
             )
         angles = np.array([number(c) for c in ("rx", "ry", "rz")])
-        if np.any(np.abs(angles) > MAX_ANGLE_RAD):
-            raise InputError(path, f"hand angles {angles.tolist()} are too large for radians: are these degrees?", where)
+        if np.any(np.abs(angles) > MAX_HAND_ANGLE_RAD):
+            raise InputError(
+                path, f"hand angles {angles.tolist()} are beyond two turns, more than any controller reports for the hand's "
+                "orientation: are these degrees? (the spec wants radians)", where,
+            )
         joints = None
         if present_joints:
+            # any finite value: a continuous joint reports its accumulated angle (check_joint_units tells degrees)
             joints = np.array([number(c) for c in JOINT_COLUMNS])
-            if np.any(np.abs(joints) > MAX_ANGLE_RAD):
-                raise InputError(path, f"joint angles {joints.tolist()} are too large for radians: are these degrees?", where)
         files = {}
         for kind in ("color", "depth"):
             rel = cell(kind)
@@ -407,9 +410,26 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
                 extra={h: row[col[h]] for h in extra_cols},
             )
         )
+        rows_where.append(where)
     if not captures:
         raise InputError(path, "has no capture rows")
-    return captures
+    return captures, rows_where
+
+
+def check_joint_units(path: Path, arm, captures: list[Capture], rows_where: list[str]) -> None:
+    """Refuse joint angles that cannot be radians (``joint_units``: joint limits, then forward kinematics)."""
+    from posegraph_map.joint_units import degrees_problem, fk_mismatch_rows
+
+    with_joints = [k for k, c in enumerate(captures) if c.joints_rad is not None]
+    if not with_joints:
+        return
+    q = np.array([captures[k].joints_rad for k in with_joints])
+    T = np.array([captures[k].T_base_hand for k in with_joints])
+    fk_missed = {with_joints[k] for k in fk_mismatch_rows(arm, q, T)}
+    for k in with_joints:
+        problem = degrees_problem(arm, captures[k].joints_rad, captures[k].T_base_hand, check_fk=k in fk_missed)
+        if problem is not None:
+            raise InputError(path, problem, rows_where[k])
 
 
 def load_session(root: str | Path, check_files: bool = True) -> Session:
@@ -418,16 +438,31 @@ def load_session(root: str | Path, check_files: bool = True) -> Session:
     if not root.is_dir():
         raise InputError(root, "session folder does not exist")
     meta = _parse_session_yaml(root / SESSION_YAML)
-    captures = _parse_captures(root / CAPTURES_CSV, root, meta["stations"], meta["orientation"], check_files)
-    return Session(root=root, captures=captures, **meta)
+    captures, rows_where = _parse_captures(root / CAPTURES_CSV, root, meta["stations"], meta["orientation"], check_files)
+    session = Session(root=root, captures=captures, **meta)
+    if session.has_joints:
+        arm = _session_arm(session)
+        check_joint_units(root / CAPTURES_CSV, arm, captures, rows_where)
+    return session
+
+
+def _session_arm(session: Session):
+    """The arm model named in session.yaml, with an error that names session.yaml when it cannot be used."""
+    try:
+        arm = session.load_arm()
+    except InputError as err:
+        if Path(str(session.arm_model)).suffix.lower() in (".yaml", ".yml") and err.path is not None and err.path.is_file():
+            raise  # a DH file that exists but is broken: the error names that file
+        raise InputError(session.root / SESSION_YAML, err.problem, "arm.model") from err
+    if arm.dof != len(JOINT_COLUMNS):
+        raise InputError(session.root / SESSION_YAML, f"arm model {session.arm_model!r} has {arm.dof} joints, captures.csv has 6", "arm.model")
+    return arm
 
 
 def validate_session(session: Session, progress=None) -> dict:
     """Open every image of the session; return a summary. Raises InputError on the first bad one."""
     if session.has_joints:
-        arm = session.load_arm()  # the joint columns need a readable arm model
-        if arm.dof != len(JOINT_COLUMNS):
-            raise InputError(session.root / SESSION_YAML, f"arm model {session.arm_model!r} has {arm.dof} joints, captures.csv has 6", "arm.model")
+        _session_arm(session)  # the joint columns need a readable arm model
     empty_depth = []
     valid_fraction = []
     for capture in session.captures:

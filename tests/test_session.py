@@ -457,9 +457,8 @@ def test_joint_columns_need_a_readable_arm(tiny_session, capsys, model, arm_text
     if arm_text is not None:
         (root / model).write_text(arm_text)
     replace_text("session.yaml", "model: kinova-j2n6s300", f"model: {model}")(root)
-    s = load_session(root)
-    with pytest.raises(InputError) as info:
-        validate_session(s)
+    with pytest.raises(InputError) as info:  # load_session needs the arm to tell degrees from radians
+        load_session(root)
     assert words in str(info.value)
     assert cli.main(["validate", str(root)]) == 2
     assert words in capsys.readouterr().err
