@@ -18,6 +18,7 @@ import io
 import logging
 import math
 import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -54,6 +55,9 @@ POSE_KEYS = ("translation", "rotation")
 STATION_KEYS = ("id", "translation", "rotation", "sigma_translation", "sigma_rotation")
 MAX_HAND_REACH_M = 3.0  # |p| beyond this for a 1 m arm says the numbers are millimetres
 MAX_HAND_ANGLE_RAD = 4 * math.pi  # Euler angles of the hand: controllers report them within one turn
+# An accumulated joint angle may be many turns, but beyond this (about 160,000 turns) a float64 no
+# longer holds the angle within a turn to 1e-10 rad, and no controller has turned that far.
+MAX_JOINT_ANGLE_RAD = 1e6
 
 
 # --------------------------------------------------------------------------- records
@@ -134,32 +138,92 @@ class Session:
         return read_depth_image(self.root / capture.depth, self.camera, f"capture {capture.id}")
 
 
+# --------------------------------------------------------------------------- reading files
+
+
+def file_problem(path: Path) -> str | None:
+    """Why ``path`` is not a readable regular file (as text), or None when it is one."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return "does not exist"
+    except (OSError, ValueError) as err:  # a symlink loop, a name too long, a NUL byte in the name
+        return f"cannot be opened ({_reason(err)})"
+    if stat.S_ISDIR(mode):
+        return "is a folder, not a file"
+    if not stat.S_ISREG(mode):
+        return "is not a regular file"
+    return None
+
+
+def read_input_bytes(path: Path, missing: str = "file is missing", where: str | None = None) -> bytes:
+    """The bytes of a user's file; every way it can fail to be read becomes an InputError naming it."""
+    problem = file_problem(path)
+    if problem == "does not exist":
+        raise InputError(path, missing, where)
+    if problem is not None:
+        raise InputError(path, problem, where)
+    try:
+        return path.read_bytes()
+    except OSError as err:
+        raise InputError(path, f"cannot be read ({_reason(err)})", where) from err
+
+
+def read_input_text(path: Path, missing: str = "file is missing", where: str | None = None) -> str:
+    """A user's text file: UTF-8, an optional byte-order mark dropped."""
+    data = read_input_bytes(path, missing, where)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise InputError(path, f"is not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start})", f"line {line}") from None
+
+
+def _reason(err: BaseException) -> str:
+    return getattr(err, "strerror", None) or str(err) or type(err).__name__
+
+
 # --------------------------------------------------------------------------- images
 
 
-def read_color_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
+def _decode_image(path: Path, kind: str, where: str | None) -> np.ndarray:
     import cv2
 
-    if not path.is_file():
-        raise InputError(path, "colour image file is missing", where)
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
+    data = read_input_bytes(path, f"{kind} image file is missing", where)
+    if not data:
+        raise InputError(path, f"{kind} image file is empty (0 bytes)", where)
+    # imdecode, not imread: the same decoders, but no libpng/OpenCV noise on stderr for a broken file
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
         raise InputError(path, "cannot be read as an image", where)
-    if camera is not None and bgr.shape[:2] != (camera.height, camera.width):
+    return image
+
+
+def read_color_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
+    """HxWx3 uint8 RGB. Grey, grey+alpha and RGBA 8-bit images are read as RGB (alpha dropped)."""
+    import cv2
+
+    image = _decode_image(path, "colour", where)
+    if image.dtype != np.uint8:
+        raise InputError(path, f"colour image must be 8-bit, got {image.dtype} (is this a depth image?)", where)
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    if camera is not None and image.shape[:2] != (camera.height, camera.width):
         raise InputError(
-            path, f"colour image is {bgr.shape[1]}x{bgr.shape[0]}, session.yaml camera says {camera.width}x{camera.height}", where
+            path, f"colour image is {image.shape[1]}x{image.shape[0]}, session.yaml camera says {camera.width}x{camera.height}", where
         )
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if channels == 1:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    if channels == 2:  # grey + alpha
+        return cv2.cvtColor(np.ascontiguousarray(image[:, :, 0]), cv2.COLOR_GRAY2RGB)
+    if channels == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if channels == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    raise InputError(path, f"colour image has {channels} channels", where)
 
 
 def read_depth_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
-    import cv2
-
-    if not path.is_file():
-        raise InputError(path, "depth image file is missing", where)
-    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if depth is None:
-        raise InputError(path, "cannot be read as an image", where)
+    depth = _decode_image(path, "depth", where)
     if depth.ndim != 2 or depth.dtype != np.uint16:
         raise InputError(path, f"depth must be a single-channel 16-bit PNG, got dtype {depth.dtype} with shape {depth.shape}", where)
     if camera is not None and depth.shape != (camera.height, camera.width):
@@ -255,10 +319,13 @@ def _stations_to_yaml(stations: dict[int, Station]) -> list[dict]:
 
 
 def _read_yaml(path: Path) -> Any:
-    if not path.is_file():
-        raise InputError(path, "file is missing")
+    text = read_input_text(path)
+    if not text.strip():
+        raise InputError(path, "is empty")
     try:
-        return yaml.safe_load(path.read_text())
+        return yaml.safe_load(text)
+    except RecursionError:
+        raise InputError(path, "is not valid YAML (nested too deeply)") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else None
@@ -312,14 +379,14 @@ def _parse_session_yaml(path: Path) -> dict:
 
 
 def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orientation: str, check_files: bool) -> tuple[list[Capture], list[str]]:
-    if not path.is_file():
-        raise InputError(path, "file is missing")
-    text = path.read_text(encoding="utf-8-sig")
+    text = read_input_text(path)
     reader = csv.reader(io.StringIO(text))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
         raise InputError(path, "is empty (expected a header row)") from None
+    except csv.Error as err:
+        raise InputError(path, f"is not a readable CSV file ({err})", "line 1") from None
     for col in REQUIRED_COLUMNS:
         if col not in header:
             close = difflib.get_close_matches(col, header, n=1, cutoff=0.6)
@@ -340,7 +407,7 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
     rows_where: list[str] = []  # "line N (id I)" of each capture, for errors found after parsing
     seen: dict[int, int] = {}
     last_time = -math.inf
-    for line_no, row in enumerate(reader, start=2):
+    for line_no, row in _csv_rows(path, reader):
         if not row or all(not v.strip() for v in row):
             continue
         where_row = f"line {line_no}"
@@ -380,7 +447,7 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
             raise InputError(path, f"time {time_s} s goes backwards (previous row: {last_time} s)", where)
         last_time = time_s
         xyz = np.array([number(c) for c in ("x", "y", "z")])
-        reach = float(np.linalg.norm(xyz))
+        reach = math.hypot(*xyz)  # no overflow warning for 1e308
         if reach > MAX_HAND_REACH_M:
             raise InputError(
                 path, f"hand position |p| = {reach:.4g} m is beyond any arm's reach: are these millimetres? (the spec wants metres)", where
@@ -395,13 +462,20 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
         if present_joints:
             # any finite value: a continuous joint reports its accumulated angle (check_joint_units tells degrees)
             joints = np.array([number(c) for c in JOINT_COLUMNS])
+            if np.any(np.abs(joints) > MAX_JOINT_ANGLE_RAD):
+                k = int(np.argmax(np.abs(joints)))
+                raise InputError(
+                    path, f"q{k + 1} = {joints[k]:g} rad is beyond {MAX_JOINT_ANGLE_RAD:g} rad (160,000 turns): no joint turns "
+                    "that far, and a number that large no longer holds an angle", where,
+                )
         files = {}
         for kind in ("color", "depth"):
             rel = cell(kind)
             if not rel:
                 raise InputError(path, f"empty {kind} path", where)
-            if check_files and not (root / rel).is_file():
-                raise InputError(path, f"{kind} image '{rel}' does not exist", where)
+            problem = file_problem(root / rel) if check_files else None
+            if problem is not None:
+                raise InputError(path, f"{kind} image '{rel}' {problem}", where)
             files[kind] = rel
         captures.append(
             Capture(
@@ -414,6 +488,18 @@ def _parse_captures(path: Path, root: Path, stations: dict[int, Station], orient
     if not captures:
         raise InputError(path, "has no capture rows")
     return captures, rows_where
+
+
+def _csv_rows(path: Path, reader) -> Iterable[tuple[int, list[str]]]:
+    """(line number, row) of each data row; a malformed CSV line (a NUL byte, a runaway quote) is an InputError."""
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as err:
+            raise InputError(path, f"is not a readable CSV file ({err})", f"line {reader.line_num}") from None
+        yield reader.line_num, row
 
 
 def check_joint_units(path: Path, arm, captures: list[Capture], rows_where: list[str]) -> None:
@@ -639,13 +725,14 @@ class Truth:
 
 
 def _read_table(path: Path, required: Iterable[str]) -> list[tuple[int, dict[str, str]]]:
-    if not path.is_file():
-        raise InputError(path, "file is missing")
-    reader = csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig")))
-    for c in required:
-        if reader.fieldnames is None or c not in reader.fieldnames:
-            raise InputError(path, f"missing column '{c}'", "header")
-    return [(k + 2, row) for k, row in enumerate(reader)]
+    reader = csv.DictReader(io.StringIO(read_input_text(path)))
+    try:
+        for c in required:
+            if reader.fieldnames is None or c not in reader.fieldnames:
+                raise InputError(path, f"missing column '{c}'", "header")
+        return [(k + 2, row) for k, row in enumerate(reader)]
+    except csv.Error as err:
+        raise InputError(path, f"is not a readable CSV file ({err})", f"line {reader.line_num}") from None
 
 
 def qr_truth_csv_text(codes: list[QRTruth]) -> str:
