@@ -137,6 +137,19 @@ class Session:
         """HxW uint16 depth image of a capture (0 = no depth)."""
         return read_depth_image(self.root / capture.depth, self.camera, f"capture {capture.id}")
 
+    def read_image_bytes(self, capture: Capture) -> tuple[bytes, bytes]:
+        """(colour, depth) encoded bytes of a capture, to hash before decoding (``decode_images``)."""
+        where = f"capture {capture.id}"
+        return read_image_bytes(self.root / capture.color, "colour", where), read_image_bytes(self.root / capture.depth, "depth", where)
+
+    def decode_images(self, capture: Capture, color_bytes: bytes, depth_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
+        """(RGB uint8, depth uint16) of a capture from the bytes ``read_image_bytes`` returned."""
+        where = f"capture {capture.id}"
+        return (
+            decode_color_image(color_bytes, self.root / capture.color, self.camera, where),
+            decode_depth_image(depth_bytes, self.root / capture.depth, self.camera, where),
+        )
+
 
 # --------------------------------------------------------------------------- reading files
 
@@ -186,12 +199,17 @@ def _reason(err: BaseException) -> str:
 # --------------------------------------------------------------------------- images
 
 
-def _decode_image(path: Path, kind: str, where: str | None) -> np.ndarray:
-    import cv2
-
+def read_image_bytes(path: Path, kind: str, where: str | None = None) -> bytes:
+    """The encoded bytes of a ``kind`` ('colour' or 'depth') image file (hashable for the front-end cache)."""
     data = read_input_bytes(path, f"{kind} image file is missing", where)
     if not data:
         raise InputError(path, f"{kind} image file is empty (0 bytes)", where)
+    return data
+
+
+def _decode(data: bytes, path: Path, where: str | None) -> np.ndarray:
+    import cv2
+
     # imdecode, not imread: the same decoders, but no libpng/OpenCV noise on stderr for a broken file
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
@@ -199,11 +217,11 @@ def _decode_image(path: Path, kind: str, where: str | None) -> np.ndarray:
     return image
 
 
-def read_color_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
-    """HxWx3 uint8 RGB. Grey, grey+alpha and RGBA 8-bit images are read as RGB (alpha dropped)."""
+def decode_color_image(data: bytes, path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
+    """HxWx3 uint8 RGB from encoded bytes. Grey, grey+alpha and RGBA 8-bit images are read as RGB (alpha dropped)."""
     import cv2
 
-    image = _decode_image(path, "colour", where)
+    image = _decode(data, path, where)
     if image.dtype != np.uint8:
         raise InputError(path, f"colour image must be 8-bit, got {image.dtype} (is this a depth image?)", where)
     channels = 1 if image.ndim == 2 else image.shape[2]
@@ -222,8 +240,9 @@ def read_color_image(path: Path, camera: CameraIntrinsics | None = None, where: 
     raise InputError(path, f"colour image has {channels} channels", where)
 
 
-def read_depth_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
-    depth = _decode_image(path, "depth", where)
+def decode_depth_image(data: bytes, path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
+    """HxW uint16 depth from encoded bytes (0 = no depth)."""
+    depth = _decode(data, path, where)
     if depth.ndim != 2 or depth.dtype != np.uint16:
         raise InputError(path, f"depth must be a single-channel 16-bit PNG, got dtype {depth.dtype} with shape {depth.shape}", where)
     if camera is not None and depth.shape != (camera.height, camera.width):
@@ -231,6 +250,14 @@ def read_depth_image(path: Path, camera: CameraIntrinsics | None = None, where: 
             path, f"depth image is {depth.shape[1]}x{depth.shape[0]}, session.yaml camera says {camera.width}x{camera.height}", where
         )
     return depth
+
+
+def read_color_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
+    return decode_color_image(read_image_bytes(path, "colour", where), path, camera, where)
+
+
+def read_depth_image(path: Path, camera: CameraIntrinsics | None = None, where: str | None = None) -> np.ndarray:
+    return decode_depth_image(read_image_bytes(path, "depth", where), path, camera, where)
 
 
 # --------------------------------------------------------------------------- parsing helpers

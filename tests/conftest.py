@@ -16,6 +16,7 @@ images. All randomness is seeded.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -122,3 +123,15 @@ def tiny_session(tmp_path):
         return make_tiny_session(tmp_path / name, images=images, empty_depth_ids=empty_depth_ids, **kwargs)
 
     return make
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache_home(tmp_path_factory):
+    """Every test (and every command a test starts) caches under a temporary XDG_CACHE_HOME, never ~/.cache."""
+    old = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("xdg-cache"))
+    yield
+    if old is None:
+        os.environ.pop("XDG_CACHE_HOME", None)
+    else:
+        os.environ["XDG_CACHE_HOME"] = old
