@@ -24,6 +24,9 @@ EXAMPLES = {
     "posegraph_map.baselines.opencv_handeye.HandEyeError": lambda: _cls("posegraph_map.baselines.opencv_handeye", "HandEyeError")(
         "too few poses"
     ),
+    "posegraph_map.boards.graph.BoardCalibrationError": lambda: _cls("posegraph_map.boards.graph", "BoardCalibrationError")(
+        "too few views"
+    ),
 }
 
 
