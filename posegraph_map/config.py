@@ -51,19 +51,24 @@ class ArmPriorConfig(BaseModel):
     )
     self_calibrate: Literal["auto", "on", "off"] = Field(
         "auto",
-        description="Estimate the arm's systematic DH errors (joint offsets 2-5, a2, d3-d5, and the gravity-sag "
-        "compliance of joints 2-3 when the arm model lists link masses) from the scan by alternating the graph "
-        "with a DH fit: 'auto' = when the session has joint columns q1..q6.",
+        description="Estimate the arm's systematic errors inside the graph: one arm-model variable (the DH "
+        "parameters and gravity-sag compliances the scan identifies, chosen from the singular values of the "
+        "identification Jacobian) shared by every arm prior: 'auto' = when the session has joint columns q1..q6.",
     )
     calibration_sag: bool = Field(
-        True, description="Include the gravity-sag compliances of joints 2-3 in the self-calibration (needs link masses in the arm model)."
+        True, description="Include the gravity-sag compliances of joints 1-5 as candidates of the self-calibration (needs link masses in the arm model)."
     )
-    calibration_rounds: int = Field(5, ge=1, description="Graph / DH-fit alternations at most (count).")
-    calibration_step_tolerance: float = Field(
-        0.05, gt=0, description="Stop alternating when no correction moves by more than this fraction of its prior sigma."
+    calibration_min_singular_value: float = Field(
+        2.0, gt=0, description="A combination of arm parameters is identified only when its singular value (prior-"
+        "scaled, whitened by the re-estimated arm noise, station and hand-eye directions removed) reaches this: the "
+        "data then shrink its sigma below 1/sqrt(1 + s^2) (0.45) of the prior's (arm_model.py)."
+    )
+    calibration_max_posterior_ratio: float = Field(
+        0.5, gt=0, le=1, description="A parameter whose posterior sigma in the graph stays above this fraction of its "
+        "prior sigma is dropped and the graph re-solved (the other data, not only the arm's geometry, decide)."
     )
     calibration_sigma_offset_rad: float = Field(
-        0.01, gt=0, description="Prior 1-sigma of each joint-offset correction, radians (~0.6 deg)."
+        0.01, gt=0, description="Prior 1-sigma of each joint-offset and twist (alpha) correction, radians (~0.6 deg)."
     )
     calibration_sigma_length_m: float = Field(
         0.005, gt=0, description="Prior 1-sigma of each link-length correction, metres."

@@ -192,3 +192,80 @@ def identifiable_accuracy(
         if X_id is not None:
             out["hand_eye_identifiable"] = pose_accuracy(T_hand_camera, X_id)
     return out
+
+
+# --------------------------------------------------------------------------- sigma consistency
+
+
+def _z2_axes(errors: np.ndarray, variances: np.ndarray) -> list[float]:
+    """Mean over rows of error^2 / variance, per column (axis)."""
+    return [float(v) for v in np.mean(errors**2 / np.maximum(variances, 1e-18), axis=0)]
+
+
+def _pose_z2(T_est: dict, cov: dict, T_true: dict, G: np.ndarray) -> dict:
+    """Per-axis (err/sigma)^2 of poses moved by G: position along world axes, rotation about the pose's own axes."""
+    from posegraph_map.geometry import se3_log
+
+    ids = sorted(i for i in set(T_est) & set(T_true) & set(cov) if np.all(np.isfinite(cov[i])) and np.trace(cov[i]) > 0)
+    if not ids:
+        return {}
+    pos_err, pos_var, rot_err, rot_var = [], [], [], []
+    for i in ids:
+        T = G @ T_est[i]
+        R = T[:3, :3]
+        pos_err.append(T[:3, 3] - T_true[i][:3, 3])
+        pos_var.append(np.diag(R @ cov[i][3:, 3:] @ R.T))
+        rot_err.append(se3_log(invert(T) @ T_true[i])[:3])
+        rot_var.append(np.diag(cov[i][:3, :3]))
+    return {"count": len(ids), "position_xyz": _z2_axes(np.array(pos_err), np.array(pos_var)),
+            "rotation_xyz": _z2_axes(np.array(rot_err), np.array(rot_var))}
+
+
+def sigma_consistency(
+    session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], cov_world_camera: dict[int, np.ndarray],
+    T_world_base: dict[int, np.ndarray], cov_world_base: dict[int, np.ndarray], T_hand_camera: np.ndarray,
+    cov_hand_eye: np.ndarray,
+) -> dict:
+    """Mean (error / reported sigma)^2 per axis of QR centres, cameras, moving stations and the hand-eye (1 = honest).
+
+    ``identifiable``: after removing the base-z gauge fitted to the cameras (as
+    ``without_base_z_gauge``) and against the identifiable hand-eye, i.e. the errors the
+    reported covariances are about; ``truth``: against ``truth/`` as it is (the gauge's error
+    has no sigma, since the fixed station defines the map frame).
+    """
+    from posegraph_map.geometry import make_T, se3_log
+
+    fixed = next((st for st in session.stations.values() if st.fixed), None)
+    out: dict = {}
+    frames = {"truth": np.eye(4)}
+    if fixed is not None:
+        g = without_base_z_gauge(codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base)
+        if g:
+            G_base = make_T(Rz(np.radians(g["removed_rotation_about_base_z_deg"])), [0.0, 0.0, g["removed_shift_along_base_z_mm"] * 1e-3])
+            frames["identifiable"] = fixed.T_world_base @ G_base @ invert(fixed.T_world_base)
+    X_true = {"truth": truth.T_hand_camera}
+    if truth.arm_yaml is not None and session.has_joints:
+        from posegraph_map.kinematics import load_arm
+
+        X_id = identifiable_hand_eye(truth.T_hand_camera, session.load_arm(), load_arm(truth.arm_yaml))
+        if X_id is not None:
+            X_true["identifiable"] = X_id
+    pairs = [(e, t) for e, t in match_codes(codes, truth.qr_codes) if e.cov_world is not None and np.all(np.isfinite(e.cov_world))]
+    true_stations = {k: st.T_world_base for k, st in truth.stations.items()}
+    for name, G in frames.items():
+        entry: dict = {}
+        if pairs:
+            R = G[:3, :3]
+            err = np.array([transform_points(G, e.p_world) - t.center_world for e, t in pairs])
+            var = np.array([np.diag(R @ e.cov_world @ R.T) for e, _ in pairs])
+            entry["qr_xyz"] = _z2_axes(err, var)
+        entry["cameras"] = _pose_z2(T_world_camera, cov_world_camera, truth.T_world_camera, G)
+        moving = {k: T for k, T in T_world_base.items() if k in session.stations and not session.stations[k].fixed}
+        if moving:
+            entry["stations"] = _pose_z2(moving, cov_world_base, true_stations, G)
+        if name in X_true and np.all(np.isfinite(cov_hand_eye)):
+            xi = se3_log(invert(T_hand_camera) @ X_true[name])
+            z2 = xi**2 / np.maximum(np.diag(cov_hand_eye), 1e-18)
+            entry["hand_eye"] = {"rotation_xyz": [float(v) for v in z2[:3]], "translation_xyz": [float(v) for v in z2[3:]]}
+        out[name] = entry
+    return out

@@ -102,7 +102,7 @@ def test_glitched_arm_pose_and_wrong_qr_are_flagged():
     assert pose_error(result.T_world_camera[glitch], scene.truth_T_world_camera[glitch])[0] < 0.006
     # Both were down-weighted (noise x outlier_inflation) and the graph re-solved.
     assert all(o["down_weighted"] for o in result.outliers)
-    assert [s["stage"] for s in result.solve_stages] == ["solve", "refit 1"]
+    assert [s["stage"] for s in result.solve_stages] == ["solve", "refit 1", "variance components"]
     assert result.solve_stages[1]["down_weighted"] == 2
     assert any("capture(s) [7]" in w for w in result.warnings)
 
@@ -239,6 +239,29 @@ def test_variance_factor_is_near_one_when_the_sigmas_match_and_falls_when_they_a
     assert v["redundancy"] > 0 and 0.6 < v["variance_factor"] < 1.6, v
     # the same data with every arm prior claimed 3x too loose: the residuals look smaller
     loose = [replace(c, cov_hand=9.0 * c.cov_hand) for c in scene.captures]
-    r = refine_graph(loose, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges, BackendConfig())
+    fixed = BackendConfig(variance_components=False)
+    r = refine_graph(loose, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges, fixed)
     assert r.variance["redundancy"] == v["redundancy"]
     assert r.variance["variance_factor"] < 0.75 * v["variance_factor"]
+
+
+def test_variance_components_recover_misstated_arm_and_qr_noise(scene, result):
+    """Arm priors claimed 3x too loose and QR sigmas 2x too tight: the components find 1/9 and 4 again."""
+    from dataclasses import replace
+
+    loose = [replace(c, cov_hand=9.0 * c.cov_hand) for c in scene.captures]
+    tight_qr = [replace(o, cov_p_camera=o.cov_p_camera / 4.0) for o in scene.qr]
+    r = refine_graph(loose, scene.stations, scene.T_hand_camera_nominal, tight_qr, scene.edges, BackendConfig())
+    scales = r.variance_components["scales"]
+    # the truth is 1/9 of the stated arm variance and 4x the stated QR variance (the scene's own draw)
+    assert 0.07 < scales["arm_rotation"] < 0.16 and 0.07 < scales["arm_translation"] < 0.16, scales
+    assert 2.8 < scales["qr_point"] < 5.5, scales
+    assert 0.8 < r.variance["variance_factor"] < 1.25
+    # the re-estimated graph is the one with the true noise: same landmarks to a small fraction of their sigma
+    for a, b in zip(r.landmarks, result.landmarks):
+        assert np.linalg.norm(a.p_world - b.p_world) < 0.3 * np.sqrt(np.max(np.linalg.eigvalsh(b.cov_world)))
+    # ...and without re-estimation the too-loose arm prior leaves the landmark sigmas inflated
+    plain = refine_graph(loose, scene.stations, scene.T_hand_camera_nominal, tight_qr, scene.edges,
+                         BackendConfig(variance_components=False))
+    ratio = [np.trace(p.cov_world) / np.trace(q.cov_world) for p, q in zip(plain.landmarks, r.landmarks)]
+    assert np.median(ratio) > 1.5

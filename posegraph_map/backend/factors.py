@@ -121,3 +121,64 @@ def icp_noise(information: np.ndarray, epsilon: float) -> gtsam.noiseModel.Gauss
     """Noise model that carries the edge's (rank-deficient) information and ~nothing elsewhere."""
     info = 0.5 * (information + information.T) + epsilon * np.eye(6)
     return gtsam.noiseModel.Gaussian.Information(info)
+
+
+# --------------------------------------------------------------------------- arm prior with the arm-model variable
+
+
+def _arm_model_error(
+    M_inv: gtsam.Pose3, J_model: np.ndarray, S_fixed_inv: gtsam.Pose3 | None,
+    this: gtsam.CustomFactor, values: gtsam.Values, H,
+) -> np.ndarray:
+    """Arm prior through the shared arm-model correction ``x``: keys (W, Y, [S,] A).
+
+    The hand pose is ``M Exp(J x)`` (``arm_model``: FK at the linearisation point and the
+    identification Jacobian), so with ``v = -J x`` and ``E = M^-1 S^-1 W Y^-1``
+
+        e = Log(Exp(v) E),   de/dx = -Jr^-1(e) Ad(E^-1) Jr(v) J
+
+    (``Exp(v + dv) = Exp(v) Exp(Jr(v) dv)`` and ``Exp(u) E = E Exp(Ad(E^-1) u)``); the pose
+    Jacobians are those of ``arm_prior_factor``.
+    """
+    keys = this.keys()
+    W = values.atPose3(keys[0])
+    Y = values.atPose3(keys[1])
+    moving = S_fixed_inv is None
+    S_inv = values.atPose3(keys[2]).inverse() if moving else S_fixed_inv
+    x = values.atVector(keys[-1])
+    v = -(J_model @ x)
+    E = M_inv.compose(S_inv).compose(W).compose(Y.inverse())
+    e = gtsam.Pose3.Logmap(gtsam.Pose3.Expmap(v).compose(E))
+    if H is not None:
+        Jr_inv = gtsam.Pose3.LogmapDerivative(e)
+        J_pose = Jr_inv @ Y.AdjointMap()
+        _fill(H, 0, J_pose)
+        _fill(H, 1, -J_pose)
+        if moving:
+            _fill(H, 2, -Jr_inv @ Y.compose(W.inverse()).compose(S_inv.inverse()).AdjointMap())
+        _fill(H, len(keys) - 1, -Jr_inv @ E.inverse().AdjointMap() @ gtsam.Pose3.ExpmapDerivative(v) @ J_model)
+    return e
+
+
+def arm_model_prior_factor(
+    noise: gtsam.noiseModel.Base,
+    camera_key: int,
+    hand_eye_key: int,
+    model_key: int,
+    T_base_hand: np.ndarray,
+    jacobian: np.ndarray,
+    station_key: int | None = None,
+    T_world_base_fixed: np.ndarray | None = None,
+) -> gtsam.CustomFactor:
+    """Arm prior of one capture whose hand pose is ``T_base_hand Exp(jacobian x)``, ``x`` the arm-model variable."""
+    M_inv = gtsam.Pose3(np.asarray(T_base_hand, dtype=float)).inverse()
+    J_model = np.ascontiguousarray(jacobian, dtype=float)
+    if station_key is None:
+        if T_world_base_fixed is None:
+            raise ValueError("a fixed-station arm prior needs T_world_base_fixed")
+        S_inv = gtsam.Pose3(np.asarray(T_world_base_fixed, dtype=float)).inverse()
+        keys = [camera_key, hand_eye_key, model_key]
+    else:
+        S_inv = None
+        keys = [camera_key, hand_eye_key, station_key, model_key]
+    return gtsam.CustomFactor(noise, keys, partial(_arm_model_error, M_inv, J_model, S_inv))

@@ -38,7 +38,10 @@ from scipy.stats import chi2
 
 from posegraph_map.backend.association import LandmarkGroup, associate
 from posegraph_map.backend.config import BackendConfig
-from posegraph_map.backend.factors import arm_prior_factor, icp_noise, pose_sigmas, qr_point_factors, robust
+from posegraph_map.backend import variance as vce
+from posegraph_map.backend.factors import (
+    arm_model_prior_factor, arm_prior_factor, icp_noise, pose_sigmas, qr_point_factors, robust,
+)
 from posegraph_map.datatypes import IcpEdge, QRObservation, Station
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import compose_T_world_camera
@@ -99,6 +102,9 @@ class GraphResult:
     cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per station (zeros when fixed)
     solve_stages: list[dict] = field(default_factory=list)  # solve, outlier re-fits, hand-eye lock: iterations, costs
     variance: dict = field(default_factory=dict)  # a-posteriori variance factor: chi2, redundancy, factor
+    variance_components: dict = field(default_factory=dict)  # per factor group: scale applied, last omega / redundancy
+    arm_model: dict = field(default_factory=dict)  # names, delta (total), covariance of the shared arm-model variable
+    cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per capture, tangent of W (rotation first)
 
 
 @dataclass
@@ -114,6 +120,8 @@ class _Record:
     robust_k: float | None = None  # kernel threshold when the factor is robust (it may be down-weighted)
     index: int = -1  # position in the graph
     rebuild: Callable[[gtsam.noiseModel.Base], gtsam.NonlinearFactor] | None = None  # same factor, new noise
+    components: tuple[tuple[str, tuple[int, ...], float], ...] = ()  # (variance component, whitened rows, dof)
+    base_noise: gtsam.noiseModel.Base | None = None  # the configured noise, before variance components
 
     def with_noise(self, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
         # CustomFactor cannot be cloned from Python: arm priors are rebuilt instead.
@@ -148,6 +156,7 @@ def Q(observation_index: int) -> int:
 
 
 H = gtsam.symbol("h", 0)
+A = gtsam.symbol("a", 0)  # the shared arm-model correction (a vector)
 
 
 # --------------------------------------------------------------------------- validation
@@ -179,7 +188,8 @@ def _check_inputs(captures: list[CaptureInput], stations: list[Station]) -> dict
 
 
 def _build(
-    captures, stations, T_hand_camera_nominal, qr, groups: list[LandmarkGroup], edges, config: BackendConfig, warnings
+    captures, stations, T_hand_camera_nominal, qr, groups: list[LandmarkGroup], edges, config: BackendConfig, warnings,
+    arm_model=None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[_Record], int]:
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -206,23 +216,33 @@ def _build(
             max(st.sigma_rotation_rad, config.station_min_sigma), max(st.sigma_translation_m, config.station_min_sigma)
         )
         factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
-        add(_Record("station", factor, noise, 6, {"station": st.id}))
+        add(_Record("station", factor, noise, 6, {"station": st.id},
+                    components=(("station_rotation", (0, 1, 2), 3.0), ("station_translation", (3, 4, 5), 3.0))))
+
+    # the shared arm-model variable (corrections of the identified arm parameters) and its prior
+    if arm_model is not None:
+        k = len(arm_model.names)
+        values.insert(A, np.zeros(k))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(arm_model.prior_sigma, float))
+        add(_Record("arm_model", gtsam.PriorFactorVector(A, -np.asarray(arm_model.delta0, float), noise), noise, k, {}))
 
     # cameras and arm priors
+    arm_components = (("arm_rotation", (0, 1, 2), 3.0), ("arm_translation", (3, 4, 5), 3.0))
     for cap in captures:
         st = stations[cap.station]
-        T_world_camera = compose_T_world_camera(st.T_world_base, cap.T_base_hand, T_hand_camera_nominal)
+        T_base_hand = cap.T_base_hand if arm_model is None else arm_model.T_base_hand[cap.id]
+        T_world_camera = compose_T_world_camera(st.T_world_base, T_base_hand, T_hand_camera_nominal)
         values.insert(C(cap.id), gtsam.Pose3(T_world_camera))
         base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cap.cov_hand, dtype=float))
         noise = robust(base, config.robust_kernel, config.arm_robust_k)
-        if st.fixed:
-            make = partial(arm_prior_factor, camera_key=C(cap.id), hand_eye_key=H, T_base_hand=cap.T_base_hand,
-                           T_world_base_fixed=st.T_world_base)
+        where = {"T_world_base_fixed": st.T_world_base} if st.fixed else {"station_key": S(st.id)}
+        if arm_model is None:
+            make = partial(arm_prior_factor, camera_key=C(cap.id), hand_eye_key=H, T_base_hand=T_base_hand, **where)
         else:
-            make = partial(arm_prior_factor, camera_key=C(cap.id), hand_eye_key=H, T_base_hand=cap.T_base_hand,
-                           station_key=S(st.id))
+            make = partial(arm_model_prior_factor, camera_key=C(cap.id), hand_eye_key=H, model_key=A,
+                           T_base_hand=T_base_hand, jacobian=arm_model.jacobian[cap.id], **where)
         add(_Record("arm", make(noise), base, 6, {"capture": cap.id, "station": st.id}, robust_k=config.arm_robust_k,
-                    rebuild=make))
+                    rebuild=make, components=arm_components))
 
     # landmarks
     floor = config.qr_min_sigma_m**2 * np.eye(3)
@@ -241,7 +261,8 @@ def _build(
                     C(obs.capture_id), L(j), gtsam.Unit3(np.asarray(obs.ray_camera, float)),
                     robust(base, config.robust_kernel, config.qr_robust_k),
                 )
-                add(_Record("qr_bearing", factor, base, 2, ids, robust_k=config.qr_robust_k))
+                add(_Record("qr_bearing", factor, base, 2, ids, robust_k=config.qr_robust_k,
+                            components=(("qr_bearing", (0, 1), 2.0),)))
             else:
                 # p_camera = W^-1 L with exact Jacobians (factors.qr_point_factors); GTSAM's
                 # BearingRangeFactor3D has an approximate bearing Jacobian away from zero error,
@@ -255,7 +276,8 @@ def _build(
                 )
                 graph.add(tie)
                 residual = _point_residual(C(obs.capture_id), L(j), p_measured)
-                add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k))
+                add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k,
+                            components=(("qr_point", (0, 1, 2), 3.0),)))
 
     # ICP edges
     known = {cap.id for cap in captures}
@@ -269,7 +291,8 @@ def _build(
         factor = gtsam.BetweenFactorPose3(
             C(edge.i), C(edge.j), gtsam.Pose3(np.asarray(edge.T_i_j, float)), robust(base, config.robust_kernel, config.icp_robust_k)
         )
-        add(_Record("icp", factor, base, int(edge.rank), {"edge": k, "i": edge.i, "j": edge.j}, robust_k=config.icp_robust_k))
+        add(_Record("icp", factor, base, int(edge.rank), {"edge": k, "i": edge.i, "j": edge.j}, robust_k=config.icp_robust_k,
+                    components=(("icp", tuple(range(6)), float(edge.rank)),)))
     return graph, values, records, he_index
 
 
@@ -282,7 +305,7 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
     21.3 s CPU vs 1.5 s CPU (measured 2026-12-13, 2 cores).
     """
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
-    dims = {key: (3 if gtsam.Symbol(key).chr() in (ord("l"), ord("q")) else 6) for key in initial.keys()}
+    dims = {key: _dim(initial, key) for key in initial.keys()}
     damping_cache: dict[int, gtsam.GaussianFactorGraph] = {}
 
     def damping(exponent: int) -> gtsam.GaussianFactorGraph:  # lambda = 10**exponent
@@ -338,6 +361,13 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
     return values, costs
 
 
+def _dim(values: gtsam.Values, key: int) -> int:
+    c = gtsam.Symbol(key).chr()
+    if c == ord("a"):
+        return len(values.atVector(key))
+    return 3 if c in (ord("l"), ord("q")) else 6
+
+
 def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings: list[str]) -> gtsam.Marginals | None:
     """Marginals at ``values``; when GTSAM finds the system indeterminant, retry with a 1 km / 1000 rad prior
     on every variable (it changes nothing measurable, but lets a nearly free variable report a huge sigma)."""
@@ -346,7 +376,10 @@ def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings
     except RuntimeError as err:
         regularised = gtsam.NonlinearFactorGraph(graph)
         for key in values.keys():
-            if gtsam.Symbol(key).chr() in (ord("l"), ord("q")):
+            if gtsam.Symbol(key).chr() == ord("a"):
+                n = len(values.atVector(key))
+                regularised.add(gtsam.PriorFactorVector(key, values.atVector(key), gtsam.noiseModel.Isotropic.Sigma(n, 1e3)))
+            elif gtsam.Symbol(key).chr() in (ord("l"), ord("q")):
                 regularised.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, 1e3)))
             else:
                 regularised.add(gtsam.PriorFactorPose3(key, values.atPose3(key), gtsam.noiseModel.Isotropic.Sigma(6, 1e3)))
@@ -501,13 +534,68 @@ def _variance_factor(chi2: float, dof: int, values: gtsam.Values) -> dict:
     cannot see errors the data do not constrain (the arm's common-mode error, a station's
     prior-only directions), and scaling by it made the sigmas of ``large`` 2-4x too small.
     """
-    dims = 0
-    for key in values.keys():
-        c = chr(gtsam.Symbol(key).chr())
-        dims += 0 if c == "q" else 3 if c == "l" else 6
+    dims = sum(0 if gtsam.Symbol(key).chr() == ord("q") else _dim(values, key) for key in values.keys())
     redundancy = dof - dims
     factor = float(chi2 / redundancy) if redundancy > 0 else None  # None: no redundancy, nothing to tell
     return {"chi2": float(chi2), "redundancy": int(redundancy), "variance_factor": factor}
+
+
+# --------------------------------------------------------------------------- variance components
+
+
+def _apply_scales(graph, records: list[_Record], scales: dict[str, float], config: BackendConfig, down_weighted: set[int]) -> None:
+    """Give every factor with variance components its configured noise times the components' variance factors."""
+    for rec in records:
+        if not rec.components:
+            continue
+        if rec.base_noise is None:
+            rec.base_noise = rec.noise
+        d = np.ones(rec.base_noise.dim())
+        for name, rows, _ in rec.components:
+            d[list(rows)] = np.sqrt(scales.get(name, 1.0))
+        R = np.asarray(rec.base_noise.R()) / d[:, None]
+        rec.noise = gtsam.noiseModel.Gaussian.SqrtInformation(R)
+        effective = gtsam.noiseModel.Gaussian.SqrtInformation(R / config.outlier_inflation) if rec.index in down_weighted else rec.noise
+        graph.replace(rec.index, rec.with_noise(effective if rec.robust_k is None else robust(effective, config.robust_kernel, rec.robust_k)))
+
+
+def _variance_components(graph, records, values, config: BackendConfig, progress, down_weighted: set[int], scales: dict[str, float]):
+    """Re-estimate each group's variance factor from its residuals and re-solve until all are ~1 (``variance.py``).
+
+    Outliers (down-weighted factors) do not inform their group's noise. A group with less
+    redundancy than ``vce_min_redundancy`` keeps its scale. Returns the values, the scales and
+    one record per round.
+    """
+    history: list[dict] = []
+    if scales:
+        _apply_scales(graph, records, scales, config, down_weighted)
+        values, _ = _solve(graph, values, config, progress, "solve (variance components)")
+    for _ in range(config.vce_rounds):
+        A_, b = vce.whitened_system(graph, values)
+        offsets = vce.factor_row_offsets(graph)
+        rows: dict[str, list[int]] = defaultdict(list)
+        dof: dict[str, float] = defaultdict(float)
+        for rec in records:
+            if rec.index in down_weighted:
+                continue
+            for name, r, d in rec.components:
+                rows[name].extend(int(offsets[rec.index]) + k for k in r)
+                dof[name] += d
+        est = vce.estimate(A_, b, {n: vce.Component(np.array(rows[n]), dof[n]) for n in rows})
+        history.append({n: {"omega": e.omega, "redundancy": e.redundancy, "factor": e.factor} for n, e in est.items()})
+        changed = False
+        for name, e in est.items():
+            if e.factor is None or e.redundancy < config.vce_min_redundancy:
+                continue
+            f = float(np.clip(e.factor, 1.0 / config.vce_max_step, config.vce_max_step))
+            if abs(f - 1.0) > config.vce_tolerance:
+                scales[name] = scales.get(name, 1.0) * f
+                changed = True
+        if not changed:
+            break
+        _apply_scales(graph, records, scales, config, down_weighted)
+        values, _ = _solve(graph, values, config, progress, "solve (variance components)")
+    return values, scales, history
 
 
 # --------------------------------------------------------------------------- entry point
@@ -521,8 +609,16 @@ def refine_graph(
     edges: list[IcpEdge],
     config: BackendConfig | None = None,
     progress: Progress | None = None,
+    arm_model=None,
+    variance_scales: dict[str, float] | None = None,
 ) -> GraphResult:
-    """Jointly refine camera poses, stations, hand-eye and QR landmarks; see the module docstring."""
+    """Jointly refine camera poses, stations, hand-eye and QR landmarks; see the module docstring.
+
+    ``arm_model`` (``arm_model.ArmModelInput``): the arm priors share one arm-model correction
+    variable instead of using each capture's ``T_base_hand``. ``variance_scales``: starting
+    variance factors per group (from an earlier solve); re-estimated when
+    ``config.variance_components`` is on.
+    """
     config = config or BackendConfig()
     timings: dict[str, float] = {}
     warnings: list[str] = []
@@ -540,7 +636,7 @@ def refine_graph(
 
     t0, c0 = time.perf_counter(), time.process_time()
     graph, initial, records, he_index = _build(
-        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings
+        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings, arm_model
     )
     timings["build"] = time.perf_counter() - t0
     timings["build_cpu"] = time.process_time() - c0
@@ -565,6 +661,18 @@ def refine_graph(
                        "cost_start": refit_costs[0], "cost_end": refit_costs[-1]})
     timings["refit"] = time.perf_counter() - t0
     timings["refit_cpu"] = time.process_time() - c0
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    scales = dict(variance_scales or {})
+    vce_history: list[dict] = []
+    if config.variance_components:
+        values, scales, vce_history = _variance_components(graph, records, values, config, progress, down_weighted, scales)
+        stages.append({"stage": "variance components", "rounds": len(vce_history)})
+    elif scales:
+        _apply_scales(graph, records, scales, config, down_weighted)
+        values, _ = _solve(graph, values, config, progress, "solve (given variance components)")
+    timings["variance_components"] = time.perf_counter() - t0
+    timings["variance_components_cpu"] = time.process_time() - c0
 
     cov_prior = np.diag([config.hand_eye_sigma_rotation_rad**2] * 3 + [config.hand_eye_sigma_translation_m**2] * 3)
     marginals = None
@@ -603,6 +711,14 @@ def refine_graph(
     t0, c0 = time.perf_counter(), time.process_time()
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
     cov_world_base = _station_covariances(stations, marginals, config, warnings)
+    cov_world_camera = {} if marginals is None else {cap.id: marginals.marginalCovariance(C(cap.id)) for cap in captures}
+    arm_result: dict = {}
+    if arm_model is not None:
+        x = np.asarray(values.atVector(A), dtype=float)
+        k = len(arm_model.names)
+        arm_result = {"names": list(arm_model.names), "delta": np.asarray(arm_model.delta0, float) + x,
+                      "cov": marginals.marginalCovariance(A) if marginals is not None else np.full((k, k), np.nan),
+                      "prior_sigma": np.asarray(arm_model.prior_sigma, float)}
     residuals, outliers, variance = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
@@ -631,6 +747,9 @@ def refine_graph(
         timings=timings,
         cov_world_base=cov_world_base,
         variance=variance,
+        variance_components={"scales": scales, "rounds": vce_history},
+        arm_model=arm_result,
+        cov_world_camera=cov_world_camera,
     )
 
 

@@ -9,7 +9,6 @@ the configuration is left as given.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from posegraph_map.config import PipelineConfig
 from posegraph_map.errors import InputError
-from posegraph_map.geometry import invert, pose_error
+from posegraph_map.geometry import pose_error
 from posegraph_map.session import Session
 
 HandPoseSource = Literal["fk", "reported"]
@@ -122,30 +121,26 @@ def arm_priors(session: Session, config: PipelineConfig) -> ArmPriors:
 
 
 def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray], config: PipelineConfig, solve):
-    """Alternate the graph and a DH-correction fit (``arm_calibration``) until the cost settles.
+    """The graph with one arm-model variable shared by all arm priors (``arm_model.calibrate_in_graph``).
 
-    ``solve(T_base_hand)`` solves the graph with new hand priors. Returns the last graph and
-    {"parameters": the fitted corrections, "fit_cost_per_round": the fit's cost per round}.
+    ``solve(T_base_hand, arm_model, variance_scales)`` runs the factor graph. Returns the graph
+    and report.json's ``arm_calibration`` (identified parameters with sigmas, dropped ones and why).
+    ``graph`` (the solve with the nominal arm) is returned unchanged when no capture has joints.
     """
-    from posegraph_map import arm_calibration as ac
+    from posegraph_map import arm_model as am
 
-    arm = session.load_arm()
     a = config.arm
-    if not a.calibration_sag:
-        arm = dataclasses.replace(arm, masses=())
     joints = {c.id: c.joints_rad for c in session.captures}
-    sigma = ac.prior_sigmas(arm, a.calibration_sigma_offset_rad, a.calibration_sigma_length_m, a.calibration_sigma_compliance_rad_per_nm)
-    delta = np.zeros(len(sigma))
-    history = []
-    correction = None
-    for _ in range(config.arm.calibration_rounds):
-        Y_inv = invert(graph.T_hand_camera)
-        target = {c.id: invert(graph.T_world_base[c.station]) @ graph.T_world_camera[c.id] @ Y_inv for c in session.captures}
-        correction = ac.fit_corrections(arm, joints, target, cov_hand, sigma, delta)
-        step = np.max(np.abs((correction.values - delta) / sigma))
-        delta = correction.values
-        graph = solve({c.id: ac.corrected_forward(arm, delta, joints[c.id]) for c in session.captures})
-        history.append(correction.cost_after)
-        if step < a.calibration_step_tolerance:  # the corrections have settled (fraction of their prior sigma)
-            break
-    return graph, {"parameters": correction.as_dict() if correction else {}, "fit_cost_per_round": history}
+    if not joints:
+        return graph, None
+    settings = am.CalibrationSettings(
+        sigma_angle_rad=a.calibration_sigma_offset_rad, sigma_length_m=a.calibration_sigma_length_m,
+        sigma_compliance_rad_per_nm=a.calibration_sigma_compliance_rad_per_nm, sag=a.calibration_sag,
+        min_singular_value=a.calibration_min_singular_value, max_posterior_ratio=a.calibration_max_posterior_ratio,
+    )
+    station_of = {c.id: c.station for c in session.captures}
+
+    def solve_model(model, scales):
+        return solve({c.id: model.T_base_hand[c.id] for c in session.captures}, model, scales)
+
+    return am.calibrate_in_graph(session.load_arm(), joints, station_of, cov_hand, solve_model, settings)

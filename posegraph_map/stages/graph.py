@@ -1,7 +1,7 @@
 """Stage 4, the factor graph: arm, station and hand-eye priors, QR landmarks, ICP edges.
 
-With trusted joints and ``arm.self_calibrate`` not off, the graph is solved again after each
-round of a DH-correction fit (``arm_priors.self_calibrate_arm``).
+With trusted joints and ``arm.self_calibrate`` not off, the arm priors share one arm-model
+variable (``arm_priors.self_calibrate_arm``, ``arm_model.py``).
 """
 
 from __future__ import annotations
@@ -36,13 +36,15 @@ def solve_graph(
     stations = list(session.stations.values())
     observations = [o for fe in front.values() for o in fe.observations] if config.use_qr_factors else []
 
-    def solve(T_base_hand: dict[int, np.ndarray]):
+    def solve(T_base_hand: dict[int, np.ndarray], arm_model=None, variance_scales=None):
         captures = [CaptureInput(c.id, c.station, T_base_hand[c.id], priors.cov_hand[c.id]) for c in session.captures]
-        return refine_graph(captures, stations, session.T_hand_camera, observations, edges, config.backend)
+        return refine_graph(captures, stations, session.T_hand_camera, observations, edges, config.backend,
+                            arm_model=arm_model, variance_scales=variance_scales)
 
     with progress.stage("factor graph", total=None):
-        graph = solve(priors.T_base_hand)
         calibration = None
         if priors.fk_trusted and config.arm.self_calibrate != "off":
-            graph, calibration = self_calibrate_arm(session, graph, priors.cov_hand, config, solve)
+            graph, calibration = self_calibrate_arm(session, None, priors.cov_hand, config, solve)
+        if calibration is None:
+            graph = solve(priors.T_base_hand)
     return SolvedGraph(graph, observations, calibration)

@@ -92,6 +92,10 @@ def accuracy(result, truth: Truth) -> dict:
             "map": ev.map_accuracy(pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
             **ev.identifiable_accuracy(s, truth, codes, T, X, pts),
         }
+    out["posegraph_map"]["sigma_consistency"] = ev.sigma_consistency(
+        s, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base, g.cov_world_base,
+        g.T_hand_camera, g.cov_hand_eye,
+    )
     return out
 
 
