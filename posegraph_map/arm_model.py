@@ -180,6 +180,8 @@ def select_parameters(
 ) -> Selection:
     """Keep the parameters the workspace excites (see the module docstring); name why each other one is dropped."""
     ids = sorted(J)
+    if not params or not ids:
+        return Selection([], {}, [], {})
     whiten = {i: np.linalg.cholesky(np.linalg.inv(cov_hand[i])).T for i in ids}
     A = np.vstack([whiten[i] @ J[i] for i in ids]) * prior_sigma
     B_base, B_he = _nuisance_columns(F, station_of, ids)

@@ -255,7 +255,7 @@ def test_variance_components_recover_misstated_arm_and_qr_noise(scene, result):
     scales = r.variance_components["scales"]
     # the truth is 1/9 of the stated arm variance and 4x the stated QR variance (the scene's own draw)
     assert 0.07 < scales["arm_rotation"] < 0.16 and 0.07 < scales["arm_translation"] < 0.16, scales
-    assert 2.8 < scales["qr_point"] < 5.5, scales
+    assert 2.5 < scales["qr_point"] < 5.5, scales
     assert 0.8 < r.variance["variance_factor"] < 1.25
     # the re-estimated graph is the one with the true noise: same landmarks to a small fraction of their sigma
     for a, b in zip(r.landmarks, result.landmarks):

@@ -130,8 +130,8 @@ class BackendConfig(_Section):
         True, description="Re-estimate the noise of each factor group (arm rotation / translation, QR points, QR "
         "bearings, ICP, station rotation / translation) from its residuals and redundancy, and re-solve."
     )
-    vce_rounds: int = Field(8, ge=1, description="Variance-component re-estimations (count) at most.")
-    vce_tolerance: float = Field(0.05, gt=0, description="Stop when every group's variance factor is within this of 1.")
+    vce_rounds: int = Field(6, ge=1, description="Variance-component re-estimations (count) at most.")
+    vce_tolerance: float = Field(0.1, gt=0, description="Stop when every group's variance factor is within this of 1.")
     vce_max_step: float = Field(100.0, gt=1, description="Largest change (factor, either way) of a group's variance in one round.")
     vce_min_redundancy: float = Field(
         4.0, gt=0, description="A group with less redundancy than this (degrees of freedom) keeps its configured noise."

@@ -347,7 +347,9 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
         if progress is not None:
             progress(stage, (iteration + 1) / config.max_iterations)
         if not accepted and not converged and iteration == 0:
-            log.warning("%s: no Levenberg-Marquardt step lowered the cost; keeping the initial values", stage)
+            # after a re-weighting (outliers, variance components) the start is often the minimum already
+            (log.warning if stage == "solve" else log.debug)(
+                "%s: no Levenberg-Marquardt step lowered the cost; keeping the initial values", stage)
         if not accepted or converged:
             break
         decrease = cost - candidate_cost

@@ -10,7 +10,7 @@ and its squared whitened residual ``Omega_g = |b_g|^2``. If the group's sigmas a
 and the solve is repeated until every component is ~1. Summed over all groups the
 redundancies give the familiar ``m - n``.
 
-The trace is exact (a dense inverse of ``N``) for small graphs and a Hutchinson estimate
+The trace is exact (every row's redundancy number) for small graphs and a Hutchinson estimate
 (Rademacher probes, seeded) for large ones; a group's rows may be any subset of its factors'
 whitened rows (e.g. the rotation and the translation rows of the arm priors).
 """
@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-DENSE_LIMIT = 2500  # variables' total dimension up to which N^-1 is formed densely
+EXACT_ROWS = 4000  # rows of the whitened system up to which every redundancy number is computed
 PROBES = 48  # Hutchinson probes per group beyond it
 
 
@@ -61,24 +61,22 @@ def whitened_system(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
 
 def estimate(A: sp.csr_matrix, b: np.ndarray, components: dict[str, Component], seed: int = 0) -> dict[str, ComponentEstimate]:
     """Omega, redundancy and variance factor of every component at the solution of ``A x = b``."""
-    N = (A.T @ A).tocsc()
-    n = N.shape[0]
+    n = A.shape[1]
+    N = (A.T @ A).tocsc() + 1e-12 * sp.identity(n, format="csc")
+    # N is symmetric positive definite: a symmetric ordering without pivoting keeps the fill small
+    lu = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     out = {}
-    if n <= DENSE_LIMIT:
-        N_inv = np.linalg.inv(N.toarray() + 1e-12 * np.eye(n))
+    if A.shape[0] <= EXACT_ROWS:
+        At = A.T.toarray()
+        hat = np.einsum("ij,ji->i", A.toarray(), lu.solve(At))  # diagonal of A N^-1 A^T: 1 - redundancy numbers
         for name, c in components.items():
-            Ag = A[c.rows].toarray()
-            trace = float(np.sum((Ag @ N_inv) * Ag))
-            out[name] = _component(b, c, trace)
+            out[name] = _component(b, c, float(np.sum(hat[c.rows])))
         return out
-    lu = spla.splu(N + 1e-12 * sp.identity(n, format="csc"))
     rng = np.random.default_rng(seed)
     for name, c in components.items():
-        Ag = A[c.rows]
         Z = rng.choice([-1.0, 1.0], size=(len(c.rows), PROBES))
-        Y = np.asarray(Ag.T @ Z)
-        X = lu.solve(Y)
-        trace = float(np.mean(np.sum(Y * X, axis=0)))
+        Y = np.asarray(A[c.rows].T @ Z)
+        trace = float(np.mean(np.sum(Y * lu.solve(Y), axis=0)))
         out[name] = _component(b, c, trace)
     return out
 
