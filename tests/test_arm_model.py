@@ -9,7 +9,8 @@ import pytest
 from posegraph_map import arm_model as am
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.factors import arm_model_prior_factor, arm_prior_factor
-from posegraph_map.backend.graph import CaptureInput, StationInput, refine_graph
+from posegraph_map.backend.graph import CaptureInput, refine_graph
+from posegraph_map.datatypes import Station
 from posegraph_map.backend.synthetic import PAPER_T_HAND_CAMERA
 from posegraph_map.datatypes import IcpEdge
 from posegraph_map.geometry import invert, se3_exp, se3_log
@@ -136,7 +137,7 @@ def test_calibration_in_the_graph_recovers_planted_errors_and_their_sigmas():
     info = np.eye(6) / sigma_edge**2
     edges = [IcpEdge(i, j, invert(W[i]) @ W[j] @ se3_exp(rng.normal(0, sigma_edge, 6)), info, rank=6, fitness=1.0,
                      inlier_rmse_m=0.0, overlap=1.0) for i in q for j in q if i < j and (j - i) in (1, 7)]
-    stations = [StationInput(0, np.eye(4), 0.0, 0.0)]
+    stations = [Station(0, np.eye(4), 0.0, 0.0)]
 
     def solve(model, scales):
         captures = [CaptureInput(i, 0, model.T_base_hand[i], cov_hand[i]) for i in q]
