@@ -11,7 +11,7 @@ from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.factors import arm_model_prior_factor, arm_prior_factor
 from posegraph_map.backend.graph import CaptureInput, refine_graph
 from posegraph_map.datatypes import Station
-from posegraph_map.backend.synthetic import PAPER_T_HAND_CAMERA
+from posegraph_map.testing.graph_scene import PAPER_T_HAND_CAMERA
 from posegraph_map.datatypes import IcpEdge
 from posegraph_map.geometry import invert, se3_exp, se3_log
 from posegraph_map.kinematics import load_arm
