@@ -32,7 +32,7 @@ import numpy as np
 
 from posegraph_map.backend.factors import arm_prior_factor
 from posegraph_map.boards.config import BoardConfig
-from posegraph_map.geometry import angle_between_rad, invert, make_T, rotvec_from_matrix, skew
+from posegraph_map.geometry import angle_between_rad, invert, make_T, rotvec_from_matrix
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,15 @@ def _fill(H, index: int, J: np.ndarray) -> None:
     H[index] = np.asfortranarray(J)
 
 
+def _skew_rows(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices of the rows of v: _skew_rows(v)[k] @ w = v[k] x w."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
 def reprojection_error(
     points_board: np.ndarray, corners_px: np.ndarray, K: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values, H
 ) -> np.ndarray:
@@ -113,11 +122,10 @@ def reprojection_error(
         # dq/dxi_c = [ [q]x, -I ];  dq/dxi_b = R [ -[p]x, I ]
         Jc = np.zeros((n, 3, 6))
         Jb = np.zeros((n, 3, 6))
-        for k in range(n):
-            Jc[k, :, :3] = skew(q[k])
-            Jc[k, :, 3:] = -np.eye(3)
-            Jb[k, :, :3] = -R @ skew(points_board[k])
-            Jb[k, :, 3:] = R
+        Jc[:, :, :3] = _skew_rows(q)
+        Jc[:, :, 3:] = -np.eye(3)
+        Jb[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_rows(points_board))
+        Jb[:, :, 3:] = R
         _fill(H, 0, np.einsum("nij,njk->nik", Jp, Jc).reshape(2 * n, 6))
         _fill(H, 1, np.einsum("nij,njk->nik", Jp, Jb).reshape(2 * n, 6))
     return e.reshape(-1)
@@ -233,7 +241,7 @@ def _redundancy(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, groups:
 def _optimise(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> gtsam.Values:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
-    params.setRelativeErrorTol(1e-10)
+    params.setRelativeErrorTol(1e-9)
     params.setAbsoluteErrorTol(1e-12)
     return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
 
