@@ -208,7 +208,9 @@ def section(ein: dict | None, eth: dict | None, jhu: dict | None) -> str:
                f"| tag-corner reprojection RMS | {eth['reproj_px']:.3f} px ({eth['views']} views) |",
                f"| arm against refined tag pose, median | {eth['arm_median'][0]:.2f} mm, {eth['arm_median'][1]:.3f} deg |", "",
                "ViSP computes its tag poses with its own detector; here they come from OpenCV's AprilTag detector and the "
-               "four corners enter the graph directly (no reference bound is set by the issue for this set).", ""]
+               "four corners of one 48 mm tag enter the graph directly. ViSP's rMc is a reference, not the truth: its own "
+               "residuals are 0.51 deg / 2.35 mm per view, so the sigma count above (ours alone) overstates the "
+               "disagreement; no bound is set by the issue for this set.", ""]
     if jhu is not None:
         md += [f"### JHU handeye_calib_camodocal pose pairs ({jhu['pairs']} tip / AR-marker poses, eye to hand)", "",
                "    python -m benchmarks.real_data      # no images: the measured marker poses enter the graph as pose factors", "",
