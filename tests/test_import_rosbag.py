@@ -103,7 +103,7 @@ class _BagWriter:
         return self.T("sensor_msgs/msg/CameraInfo")(**fields)
 
 
-def write_session_as_bag(session, path, kind="ros1", hand_from="pose", compressed=False):
+def write_session_as_bag(session, path, kind="ros1", hand_from="pose", compressed=False, image_hz=10.0):
     """Play ``session`` as a recording (see the module docstring)."""
     caps = session.captures
     with _BagWriter(kind, path) as w:
@@ -131,7 +131,7 @@ def write_session_as_bag(session, path, kind="ros1", hand_from="pose", compresse
                 else:
                     tr = w.transform(ts, "j2n6s300_link_base", "j2n6s300_link_6", T_hand @ invert(HAND_TO_EE))
                     w.write("/tf", "tf2_msgs/msg/TFMessage", w.T("tf2_msgs/msg/TFMessage")(transforms=[tr]), ts)
-        for t in np.arange(T0 + 0.01, end, 0.1):  # colour and depth at 10 Hz
+        for t in np.arange(T0 + 0.01, end, 1.0 / image_hz):  # colour and depth at 10 Hz
             k = min(int((t - T0) // (STILL_S + MOVE_S)), len(caps) - 1)
             moving = (t - T0) - k * (STILL_S + MOVE_S) >= STILL_S and k < len(caps) - 1  # the arm stays at the last one
             rgb = session.read_color(caps[k])
@@ -194,3 +194,40 @@ def test_still_periods():
     assert periods[0][0] == 0.0 and abs(periods[0][1] - 1.0) < 0.11
     assert abs(periods[1][0] - 1.5) < 0.11 and abs(periods[1][1] - 2.9) < 1e-9
     assert still_periods(t, q, 0.01, 2.0) == []
+
+
+SLAMBOOK = __import__("benchmarks.real_data", fromlist=["DATA"]).DATA / "slambook2_rgbd_5frames"
+
+
+@pytest.mark.skipif(not SLAMBOOK.is_dir(), reason="slambook2 RGB-D frames not present")
+def test_real_rgbd_frames_survive_the_bag_round_trip(tmp_path):
+    """Five real 640x480 RGB-D frames (slambook2, MIT) with their poses, played as a ROS 1 bag, import back unchanged."""
+    from posegraph_map.datatypes import CameraIntrinsics
+    from posegraph_map.geometry import T_from_xyz_quat, euler_from_matrix
+    from posegraph_map.session import Capture, Session, Station, write_session
+
+    root = tmp_path / "orig"
+    (root / "color").mkdir(parents=True)
+    (root / "depth").mkdir()
+    caps = []
+    for k, line in enumerate((SLAMBOOK / "pose.txt").read_text().split("\n")[:5]):
+        v = [float(x) for x in line.split()]
+        T = T_from_xyz_quat(v[:3], v[3:])  # T_world_camera; here the "hand" is the camera itself
+        bgr = cv2.imread(str(SLAMBOOK / "color" / f"{k + 1}.png"), cv2.IMREAD_COLOR)
+        depth = cv2.imread(str(SLAMBOOK / "depth" / f"{k + 1}.pgm"), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16 and depth.any()
+        cv2.imwrite(str(root / f"color/{k}.png"), bgr)
+        cv2.imwrite(str(root / f"depth/{k}.png"), depth)
+        caps.append(Capture(k, 0, float(k), f"color/{k}.png", f"depth/{k}.png", T[:3, 3], euler_from_matrix(T[:3, :3], "kinova-euler-xyz"),
+                            T, joints_rad=np.full(6, 0.1 * k)))
+    cam = CameraIntrinsics(640, 480, 518.0, 519.0, 325.5, 253.5)
+    original = Session(root, "slambook", cam, "kinova-j2n6s300", "kinova-euler-xyz", np.eye(4), {0: Station(0, np.eye(4))}, caps)
+    write_session(original, root)
+    original = load_session(root)
+    write_session_as_bag(original, tmp_path / "rgbd.bag", image_hz=3.0)
+    s = import_rosbag(tmp_path / "rgbd.bag", tmp_path / "imported", RosbagOptions())
+    assert len(s.captures) == 5 and s.camera == cam
+    for a, b in zip(s.captures, original.captures):
+        assert np.array_equal(s.read_color(a), original.read_color(b))
+        assert np.array_equal(s.read_depth(a), original.read_depth(b))
+        assert np.allclose(a.T_base_hand, b.T_base_hand, atol=1e-9)
