@@ -1,4 +1,4 @@
-"""Write a new session folder whole or not at all (shared by the importers)."""
+"""A new session folder written whole or not at all (the importers' use of ``atomic.atomic_folder``)."""
 
 from __future__ import annotations
 
@@ -12,10 +12,9 @@ from posegraph_map.errors import InputError
 
 @contextmanager
 def new_session_folder(session_dir: Path) -> Iterator[Path]:
-    """Yield a temporary folder (with color/ and depth/) that becomes ``session_dir`` when the block succeeds.
+    """Yield a temporary folder (with ``color/`` and ``depth/``) that becomes ``session_dir`` when the block succeeds.
 
-    Refuses an existing ``session_dir``; on any error removes the temporary folder and any parent
-    folders it created (``atomic.atomic_folder``), so nothing half-written is left.
+    Refuses an existing ``session_dir``: an importer never overwrites what a user has.
     """
     session_dir = Path(session_dir)
     if session_dir.exists():
