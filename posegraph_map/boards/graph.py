@@ -146,16 +146,30 @@ def rotation_mean(Rs: list[np.ndarray]) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
 
 
-def closed_form_start(views: list[BoardView], T_hand_camera_fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T_hand_camera, T_world_board) from OpenCV's Park on the per-view target poses."""
-    from posegraph_map.baselines.opencv_handeye import HandEyeError, calibrate_hand_eye
+def park_hand_eye(T_world_hand: list[np.ndarray], T_camera_board: list[np.ndarray]) -> np.ndarray | None:
+    """``cv2.calibrateHandEye`` (Park) as the start value: T_hand_camera, or None when OpenCV fails."""
+    import cv2
 
+    def split(Ts):
+        return [np.ascontiguousarray(T[:3, :3]) for T in Ts], [np.ascontiguousarray(T[:3, 3].reshape(3, 1)) for T in Ts]
+
+    try:
+        R, t = cv2.calibrateHandEye(*split(T_world_hand), *split(T_camera_board), method=cv2.CALIB_HAND_EYE_PARK)
+    except cv2.error as err:
+        log.warning("closed-form hand-eye failed: %s", err)
+        return None
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None
+    U, _, Vt = np.linalg.svd(R)
+    return make_T(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, np.asarray(t).reshape(3))
+
+
+def closed_form_start(views: list[BoardView], T_hand_camera_fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T_hand_camera, T_world_board) from OpenCV's Park on the per-view target poses (the nominal if it fails)."""
     hands = [v.T_world_hand for v in views]
     targets = [v.T_camera_board for v in views]
-    try:
-        X = calibrate_hand_eye(hands, targets, "park")
-    except HandEyeError as err:
-        log.warning("closed-form hand-eye failed (%s); starting from the nominal", err)
+    X = park_hand_eye(hands, targets)
+    if X is None:
         X = T_hand_camera_fallback
     boards = [h @ X @ t for h, t in zip(hands, targets)]
     return X, make_T(rotation_mean([b[:3, :3] for b in boards]), np.mean([b[:3, 3] for b in boards], axis=0))
