@@ -39,3 +39,16 @@ def test_jhu_pairs_explained_at_least_as_well_as_opencv_and_camodocal():
     assert ours[0] < r["rows"]["camodocal (stored)"]["consistency"][0]
     assert ours[0] < 1.1 * min(v["consistency"][0] for v in r["rows"].values())
     assert np.all(np.isfinite(r["Y_sigma_mm"]))
+
+
+def test_the_real_data_section_is_replaced_in_place_and_kept_by_the_benchmark_report(tmp_path):
+    from benchmarks.report import _kept_sections
+
+    md = tmp_path / "B.md"
+    md.write_text("# Benchmarks\n\n## Scaling\n\nold table\n")
+    rd.update_file(md, "## Real data\n\nfirst\n")
+    rd.update_file(md, "## Real data\n\nsecond\n")
+    text = md.read_text()
+    assert text.count("## Real data") == 1 and "second" in text and "first" not in text and "old table" in text
+    md.write_text("# Benchmarks\n\n## Real data\n\nsecond\n\n## Scaling\n\nt\n")
+    assert _kept_sections(md) == "\n## Real data\n\nsecond\n"
