@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 	@bash .ci/system-deps.sh
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,ray]'  # ray: tests/test_executors.py (skips without it)
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 

@@ -58,13 +58,15 @@ class RunResult:
 
 def refine(
     session: Session, config: PipelineConfig | None = None, *, front_end: FrontEnd | None = None,
-    progress: Progress | None = None, recorder=None, fuse_map: bool = True,
+    progress: Progress | None = None, recorder=None, fuse_map: bool = True, executor=None,
 ) -> RunResult:
     """Refine a loaded session end to end; returns the result and writes nothing.
 
     ``front_end`` reuses a front-end computed earlier (same images, same QR and cloud
     config); ``recorder`` (a ``viz.recorder.Recorder``) watches the captures stream by during
-    fusion; ``fuse_map=False`` stops after the graph (hand-eye calibration only).
+    fusion; ``fuse_map=False`` stops after the graph (hand-eye calibration only); ``executor``
+    (``posegraph_map.executors``: local processes by default, or Ray) runs the per-capture
+    front-end, the per-pair ICP and the image reading of fusion; the result does not depend on it.
     """
     from posegraph_map.viz.recorder import NullRecorder
 
@@ -74,11 +76,11 @@ def refine(
     timings: dict[str, float] = {}
     check_arm_options(session, cfg)  # say so before the long front-end
     with timed(timings, "front_end_s"):
-        front = run_front_end(session, cfg, progress) if front_end is None else front_end
+        front = run_front_end(session, cfg, progress, executor) if front_end is None else front_end
     empty = empty_depth_captures(session, front)
     priors = arm_priors(session, cfg)
     with timed(timings, "icp_s"):
-        icp = icp_edges(session, front, priors, cfg, progress)
+        icp = icp_edges(session, front, priors, cfg, progress, executor)
     with timed(timings, "graph_s"):
         solved = solve_graph(session, front, priors, icp.edges, cfg, progress)
     undecoded = undecoded_views(session, solved.graph, solved.observations, cfg.expected_px_per_module)
@@ -86,7 +88,7 @@ def refine(
     fused, relocation = FusedMap(), Relocation(solved.graph.landmarks)
     if fuse_map:
         with timed(timings, "fusion_s"):
-            fused = fuse_captures(session, front, solved.graph, cfg, recorder, progress)
+            fused = fuse_captures(session, front, solved.graph, cfg, recorder, progress, executor)
         relocation = relocate_codes(session, front, solved.graph, solved.observations, icp, fused.points, cfg)
     return RunResult(
         session=session, config=cfg, graph=_with_landmarks(solved.graph, relocation.landmarks), front_end=front,
@@ -110,8 +112,9 @@ def run(
     recorder_mode: str = "save",
     recorder_url: str | None = None,
     overwrite: bool = False,
+    executor=None,
 ) -> RunResult:
-    """``posegraph-map run``: refine and write every output of the spec into OUT."""
+    """``posegraph-map run``: refine and write every output of the spec into OUT (``executor``: see ``refine``)."""
     from posegraph_map.viz.recorder import make_recorder
     from posegraph_map.viz.summary import summary_markdown
 
@@ -125,7 +128,7 @@ def run(
     check_out_dir(out, overwrite)
     with atomic_folder(out, replace=True) as tmp:
         recorder = make_recorder(recorder_mode if cfg.output.recording else "none", tmp / "recording.rrd", recorder_url)
-        result = refine(session, cfg, progress=progress, recorder=recorder)
+        result = refine(session, cfg, progress=progress, recorder=recorder, executor=executor)
         timings = result.timings
         timings.update(load)
         with timed(timings, "write_s"):

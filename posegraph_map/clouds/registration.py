@@ -277,8 +277,13 @@ def register_all(
     workers: int = 2,
     progress: ProgressCallback | None = None,
     batch_size: int = 8,
+    executor=None,
 ) -> list[PairResult]:
-    """Register every pair (accepted and rejected results, in the order of ``pairs``)."""
+    """Register every pair (accepted and rejected results, in the order of ``pairs``).
+
+    ``executor`` (``posegraph_map.executors``) runs the batches of pairs, e.g. as Ray tasks;
+    without one, ``workers`` local processes (or threads, ``registration.parallel``) do.
+    """
     cfg = config or CloudConfig()
     pose = _pose_lookup(T_world_camera)
     jobs = []
@@ -290,7 +295,16 @@ def register_all(
     batches = [jobs[k : k + batch_size] for k in range(0, total, batch_size)]
     results: list[list[PairResult] | None] = [None] * len(batches)
     done = 0
-    if workers <= 1 or len(batches) <= 1:
+    if executor is not None and not (executor.name == "local" and cfg.registration.parallel == "thread"):
+        finished = [0]
+
+        def on_done(k: int) -> None:
+            finished[0] += k
+            if progress is not None:
+                progress(min(total, finished[0] * batch_size), total)
+
+        results = executor.map(partial(_run_batch, clouds=clouds, config=cfg), batches, chunksize=1, on_done=on_done)
+    elif workers <= 1 or len(batches) <= 1:
         for b, batch in enumerate(batches):
             results[b] = _run_batch(batch, clouds, cfg)
             done += len(batch)
@@ -326,10 +340,11 @@ def register_pairs(
     config: CloudConfig | None = None,
     workers: int = 2,
     progress: ProgressCallback | None = None,
+    executor=None,
 ) -> list[IcpEdge]:
     """The accepted ICP edges of ``pairs`` (rejections are logged at debug level)."""
     out = []
-    for r in register_all(clouds, pairs, T_world_camera, config, workers, progress):
+    for r in register_all(clouds, pairs, T_world_camera, config, workers, progress, executor=executor):
         if r.edge is None:
             log.debug("edge %d-%d rejected: %s", r.i, r.j, r.rejected)
         else:

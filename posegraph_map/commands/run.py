@@ -9,6 +9,11 @@ import typer
 
 CONFIG_HELP = "YAML file with config sections (see OUT/config.yaml of any run for every key)."
 SET_HELP = "Override one setting, e.g. --set backend.robust_kernel=cauchy (repeatable; value read as YAML)."
+EXECUTOR_HELP = (
+    "Where the per-capture front-end, the per-pair ICP and fusion's image reading run: 'local' (config 'workers' "
+    "processes) or 'ray' (Ray tasks; needs pip install 'posegraph-map[ray]'). The outputs are the same."
+)
+RAY_ADDRESS_HELP = "With --executor ray: join this Ray cluster (e.g. 'auto', 'HEAD:6379', 'ray://HEAD:10001') instead of starting a local Ray."
 
 
 def _sink(spawn: bool, connect: Optional[str], serve: bool) -> tuple[str, Optional[str]]:
@@ -30,6 +35,8 @@ def run_command(
     connect: Optional[str] = typer.Option(None, "--connect", help="Send the recording to a running viewer at this URL."),
     serve: bool = typer.Option(False, "--serve", help="Serve the recording to a web viewer."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars and no summary table."),
+    executor: str = typer.Option("local", "--executor", help=EXECUTOR_HELP),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Refine a scan session and write the map, QR map, cameras, hand-eye, report, recording and wall map.
 
@@ -38,14 +45,22 @@ def run_command(
       posegraph-map run /tmp/paper --out /tmp/paper-map
 
       posegraph-map run SESSION --out OUT --set arm.sigma_translation_m=0.01 --set use_icp_edges=false
+
+      posegraph-map run SESSION --out OUT --executor ray --ray-address auto
     """
     from posegraph_map.config import load_config
+    from posegraph_map.executors import make_executor
     from posegraph_map.pipeline import run
     from posegraph_map.progress import make_progress
 
     cfg = load_config(config, set_)
     mode, url = _sink(spawn, connect, serve)
-    result = run(session, out, cfg, make_progress(quiet), recorder_mode=mode, recorder_url=url, overwrite=overwrite)
+    pool = make_executor(executor, cfg.workers, ray_address)
+    try:
+        result = run(session, out, cfg, make_progress(quiet), recorder_mode=mode, recorder_url=url, overwrite=overwrite,
+                     executor=pool)
+    finally:
+        pool.close()
     if not quiet:
         from rich.console import Console
 

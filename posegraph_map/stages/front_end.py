@@ -1,14 +1,12 @@
 """Stage 1, the front-end: per capture, decode and locate QR codes and prepare a small cloud.
 
-Runs on ``config.workers`` processes; the full-resolution images are not kept. The state a
+Runs on an executor (``config.workers`` local processes, or Ray tasks); the full-resolution images are not kept. The state a
 worker needs (session, config) lives in a ``FrontEndWorker`` object, handed to each process.
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +14,7 @@ import numpy as np
 from posegraph_map.config import PipelineConfig
 from posegraph_map.datatypes import QRObservation
 from posegraph_map.errors import InputError
+from posegraph_map.executors import Executor, LocalExecutor
 from posegraph_map.progress import Progress
 from posegraph_map.session import Session
 
@@ -74,24 +73,13 @@ class FrontEndWorker:
         return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected)
 
 
-def run_front_end(session: Session, config: PipelineConfig, progress: Progress) -> FrontEnd:
-    """Every capture through a ``FrontEndWorker``, on ``config.workers`` processes (forked)."""
+def run_front_end(session: Session, config: PipelineConfig, progress: Progress, executor: Executor | None = None) -> FrontEnd:
+    """Every capture through a ``FrontEndWorker``, on ``executor`` (default: ``config.workers`` forked processes)."""
     n = len(session.captures)
-    worker = FrontEndWorker(session, config)
-    out: FrontEnd = {}
+    executor = executor or LocalExecutor(config.workers)
     with progress.stage("front-end: QR codes and clouds", total=n) as advance:
-        if config.workers <= 1 or n < 4:
-            results = map(worker, range(n))
-            for r in results:
-                out[r.capture_id] = r
-                advance(1)
-        else:
-            ctx = multiprocessing.get_context("fork")
-            with ProcessPoolExecutor(config.workers, mp_context=ctx) as pool:
-                for r in pool.map(worker, range(n), chunksize=max(1, min(8, n // (4 * config.workers)))):
-                    out[r.capture_id] = r
-                    advance(1)
-    return out
+        results = executor.map(FrontEndWorker(session, config), range(n), on_done=advance)
+    return {r.capture_id: r for r in results}
 
 
 def empty_depth_captures(session: Session, front: FrontEnd) -> list[int]:

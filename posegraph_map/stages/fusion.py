@@ -1,6 +1,9 @@
 """Stage 5, fusion: the depth images streamed again with the refined poses into a TSDF map.
 
-The recorder watches each capture go by (image, depth, refined pose, decoded quads).
+The recorder watches each capture go by (image, depth, refined pose, decoded quads). The TSDF
+is one volume integrated in capture order (so the map does not depend on the executor); what an
+executor spreads is the reading and decoding of the images (``FrameReader``): Ray tasks read the
+next frames while this process integrates; the local executor reads them here, one by one.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from posegraph_map.config import PipelineConfig
+from posegraph_map.executors import Executor, LocalExecutor
 from posegraph_map.geometry import invert
 from posegraph_map.progress import Progress
 from posegraph_map.session import Session
@@ -24,15 +28,30 @@ class FusedMap:
     colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
 
 
-def fuse_captures(session: Session, front: FrontEnd, graph, config: PipelineConfig, recorder, progress: Progress) -> FusedMap:
-    """TSDF-fuse every capture at its refined pose (``backend.fusion.fuse``)."""
+@dataclass(frozen=True)
+class FrameReader:
+    """Reads one capture's colour and depth images (by its index in ``session.captures``)."""
+
+    session: Session
+
+    def __call__(self, capture_index: int) -> tuple[np.ndarray, np.ndarray]:
+        c = self.session.captures[capture_index]
+        return self.session.read_color(c), self.session.read_depth(c)
+
+
+def fuse_captures(
+    session: Session, front: FrontEnd, graph, config: PipelineConfig, recorder, progress: Progress,
+    executor: Executor | None = None,
+) -> FusedMap:
+    """TSDF-fuse every capture at its refined pose (``backend.fusion.fuse``); images read on ``executor``."""
     from posegraph_map.backend.fusion import fuse
 
     recorder.log_setup(session.name, session.camera, graph.T_world_base)
+    executor = executor or LocalExecutor(1)
+    images = executor.imap(FrameReader(session), range(len(session.captures)), chunksize=1, window=2 * executor.workers)
 
     def frames(advance):
-        for c in session.captures:
-            color, depth = session.read_color(c), session.read_depth(c)
+        for c, (color, depth) in zip(session.captures, images):
             T = graph.T_world_camera[c.id]
             quads = [(o.text, o.corners_px) for o in front[c.id].observations]
             recorder.log_capture(c.id, T, T @ invert(graph.T_hand_camera), color, depth, session.camera.depth_scale, quads)

@@ -26,8 +26,10 @@ class IcpEdges:
         return {e.i for e in self.edges} | {e.j for e in self.edges}
 
 
-def icp_edges(session: Session, front: FrontEnd, priors: ArmPriors, config: PipelineConfig, progress: Progress) -> IcpEdges:
-    """Register the candidate pairs; none when ``config.use_icp_edges`` is off."""
+def icp_edges(
+    session: Session, front: FrontEnd, priors: ArmPriors, config: PipelineConfig, progress: Progress, executor=None,
+) -> IcpEdges:
+    """Register the candidate pairs (on ``executor``, default local processes); none when ``config.use_icp_edges`` is off."""
     from posegraph_map.clouds.pairs import candidate_pairs
     from posegraph_map.clouds.registration import register_pairs
 
@@ -47,5 +49,6 @@ def icp_edges(session: Session, front: FrontEnd, priors: ArmPriors, config: Pipe
             advance(done - done_before[0])
             done_before[0] = done
 
-        edges = register_pairs(clouds, pairs, poses, config.clouds, workers=config.workers, progress=on_progress)
+        edges = register_pairs(clouds, pairs, poses, config.clouds, workers=config.workers, progress=on_progress,
+                               executor=executor)
     return IcpEdges(edges, len(pairs))
