@@ -166,16 +166,11 @@ class RayExecutor:
         fn_ref = ray.put(fn)
         refs = self._submit(fn_ref, _chunks(items, size))
         out = []
-        try:
-            for ref in refs:  # in order; later chunks keep running meanwhile
-                chunk = self._get(ref)
-                out.extend(chunk)
-                if on_done is not None:
-                    on_done(len(chunk))
-        except BaseException:
-            for ref in refs:
-                ray.cancel(ref)
-            raise
+        for ref in refs:  # in order; later chunks keep running meanwhile (on an error they finish unread)
+            chunk = self._get(ref)
+            out.extend(chunk)
+            if on_done is not None:
+                on_done(len(chunk))
         return out
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int = 1, window: int = 4) -> Iterator:
@@ -185,16 +180,11 @@ class RayExecutor:
         fn_ref = ray.put(fn)
         in_flight: list = []
         next_chunk = 0
-        try:
-            while next_chunk < len(chunks) or in_flight:
-                while next_chunk < len(chunks) and len(in_flight) < max(1, window):
-                    in_flight += self._submit(fn_ref, [chunks[next_chunk]])
-                    next_chunk += 1
-                ref = in_flight.pop(0)
-                yield from self._get(ref)
-        finally:
-            for ref in in_flight:
-                ray.cancel(ref)
+        while next_chunk < len(chunks) or in_flight:
+            while next_chunk < len(chunks) and len(in_flight) < max(1, window):
+                in_flight += self._submit(fn_ref, [chunks[next_chunk]])
+                next_chunk += 1
+            yield from self._get(in_flight.pop(0))
 
     def close(self) -> None:
         """Shut down the local Ray this executor started (not a cluster it joined)."""
