@@ -267,7 +267,7 @@ def _growth_limit(small: dict, big: dict) -> str:
     return f"{worst} grows {growth[worst]:.1f}× from 100 to 1000 captures"
 
 
-KEPT_SECTIONS = ("## Real data",)  # written by other commands (python -m benchmarks.real_data): kept as they are
+KEPT_SECTIONS = ("## Real data", "## Profile and floor")  # written by other commands (benchmarks.real_data, benchmarks.profile): kept as they are
 
 
 def _kept_sections(out: Path) -> str:
