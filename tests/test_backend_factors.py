@@ -192,3 +192,36 @@ def test_station_prior_pulls_against_its_sigma():
     assert result.residuals["station"]["count"] == 1
     assert result.residuals["station"]["max_whitened"] > 0.3  # the station moved ~2 cm / 0.6 deg off its nominal
     del rng
+
+
+def test_camera_model_point_factor_jacobians_and_the_first_order_sensor_model():
+    from posegraph_map.backend.factors import camera_model_columns, camera_model_point_factor
+
+    rng = np.random.default_rng(8)
+    p_true = np.array([0.12, -0.08, 0.55])
+    # a point measured through a sensor 0.3 % short in depth, 0.4 % long in focal length, k1 = 0.01
+    s, f, k1 = 0.003, 0.004, 0.01
+    x, y, z = p_true
+    r2 = (x * x + y * y) / (z * z)
+    z_m = (1 - s) * z
+    p_measured = np.array([(1 + f) * (1 + k1 * r2) * x / z * z_m, (1 + f) * (1 + k1 * r2) * y / z * z_m, z_m])
+    K = camera_model_columns(p_measured)
+    np.testing.assert_allclose(p_true + K @ np.array([s, f, k1]), p_measured, atol=1e-5)  # second order: ~5 um
+    assert np.linalg.norm(p_measured - p_true) > 1e-3
+    factor = camera_model_point_factor(gtsam.noiseModel.Unit.Create(3), 1, 2, p_measured)
+    values = gtsam.Values()
+    values.insert(1, p_true + rng.normal(0, 1e-3, 3))
+    values.insert(2, np.array([s, f, k1]) + rng.normal(0, 1e-3, 3))
+    A, _ = factor.linearize(values).jacobian()
+
+    def error(q: np.ndarray, k: np.ndarray) -> np.ndarray:
+        v = gtsam.Values()
+        v.insert(1, q), v.insert(2, k)
+        return factor.unwhitenedError(v)
+
+    numerical = np.hstack([numericalDerivative21(error, values.atPoint3(1), values.atVector(2)),
+                           numericalDerivative22(error, values.atPoint3(1), values.atVector(2))])
+    np.testing.assert_allclose(A, numerical, atol=1e-6)
+    exact = gtsam.Values()
+    exact.insert(1, p_true), exact.insert(2, np.array([s, f, k1]))
+    assert np.linalg.norm(factor.unwhitenedError(exact)) < 1e-5

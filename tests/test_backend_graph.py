@@ -265,3 +265,21 @@ def test_variance_components_recover_misstated_arm_and_qr_noise(scene, result):
                          BackendConfig(variance_components=False))
     ratio = [np.trace(p.cov_world) / np.trace(q.cov_world) for p, q in zip(plain.landmarks, r.landmarks)]
     assert np.median(ratio) > 1.5
+
+
+def test_camera_model_recovers_a_depth_scale_error_the_arm_poses_reveal(scene, result):
+    """QR points read 0.4 % short (a depth scale error): with the camera model on, the graph finds it."""
+    from dataclasses import replace
+
+    short = [replace(o, p_camera=o.p_camera * (1 - 0.004)) if o.p_camera is not None else o for o in scene.qr]
+    plain = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, short, scene.edges, BackendConfig())
+    modelled = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, short, scene.edges,
+                            BackendConfig(camera_model=True))
+    cm = modelled.camera_model
+    k = cm["names"].index("depth_scale_error")
+    sigma = np.sqrt(cm["cov"][k, k])
+    assert abs(cm["values"][k] - 0.004) < max(3 * sigma, 5e-4) and sigma < 0.002, (cm["values"], sigma)
+    err_plain = np.sqrt(np.mean(_landmark_errors_m(scene, plain.landmarks) ** 2))
+    err_modelled = np.sqrt(np.mean(_landmark_errors_m(scene, modelled.landmarks) ** 2))
+    assert err_modelled < 0.8 * err_plain
+    assert not plain.camera_model  # off by default

@@ -60,6 +60,14 @@ class BackendConfig(_Section):
     station_min_sigma: float = Field(
         1e-6, gt=0, description="Sigma (metres or radians) used when a station gives 0 for only one of its two sigmas."
     )
+    # --- camera model of the QR points (factors.camera_model_columns)
+    camera_model: bool = Field(
+        False, description="Estimate one depth-scale error, focal-length error and radial distortion k1 shared by every "
+        "QR point measurement (a D435 as built is 0.2-0.5 % off in depth scale and focal length)."
+    )
+    camera_model_sigma_depth_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the depth-scale error (fraction).")
+    camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction).")
+    camera_model_sigma_k1: float = Field(0.02, gt=0, description="Prior 1-sigma of the radial distortion k1 (unitless, r in normalised coordinates).")
     # --- data association
     association_split_distance_m: float = Field(
         0.10, gt=0, description="Observations of one QR text whose world positions (nominal poses) are farther apart "
@@ -133,6 +141,11 @@ class BackendConfig(_Section):
     vce_rounds: int = Field(6, ge=1, description="Variance-component re-estimations (count) at most.")
     vce_tolerance: float = Field(0.1, gt=0, description="Stop when every group's variance factor is within this of 1.")
     vce_max_step: float = Field(100.0, gt=1, description="Largest change (factor, either way) of a group's variance in one round.")
+    vce_min_scale: float = Field(
+        1e-6, gt=0, description="Smallest variance factor (unitless) a group may be given: 1 lets the residuals only "
+        "widen the configured noise, never narrow it (errors common to all factors of a group, such as a sensor's "
+        "scale, leave no trace in the residuals)."
+    )
     vce_min_redundancy: float = Field(
         4.0, gt=0, description="A group with less redundancy than this (degrees of freedom) keeps its configured noise."
     )

@@ -182,3 +182,44 @@ def arm_model_prior_factor(
         S_inv = None
         keys = [camera_key, hand_eye_key, station_key, model_key]
     return gtsam.CustomFactor(noise, keys, partial(_arm_model_error, M_inv, J_model, S_inv))
+
+
+# --------------------------------------------------------------------------- camera-model correction of QR points
+
+CAMERA_MODEL_PARAMETERS = ("depth_scale_error", "focal_scale_error", "radial_k1")
+
+
+def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS) -> np.ndarray:
+    """3 x k: how a camera-frame point measured from colour pixel + depth moves per unit of each sensor error.
+
+    With the pixel of the true point ``p`` read through the stated intrinsics, a depth scale
+    error ``s`` (the depth image reads ``(1 - s)`` times the true depth), a focal-length error
+    ``f`` (true focal = (1 + f) x stated, both axes) and radial distortion ``k1`` (r^2 in
+    normalised coordinates), the measured point is, to first order,
+
+        p_m = p + s (-x, -y, -z) + f (x, y, 0) + k1 r^2 (x, y, 0).
+
+    (A principal-point error is to first order a rotation of the camera: the hand-eye.)
+    """
+    x, y, z = (float(v) for v in p_camera)
+    r2 = (x * x + y * y) / (z * z)
+    cols = {"depth_scale_error": (-x, -y, -z), "focal_scale_error": (x, y, 0.0), "radial_k1": (r2 * x, r2 * y, 0.0)}
+    return np.array([cols[n] for n in names], dtype=float).T
+
+
+def _camera_model_point_error(p_measured: np.ndarray, K: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    """keys (q, k): e = q + K k - p_measured (q the true camera-frame point, k the sensor-error vector)."""
+    q = values.atPoint3(this.keys()[0])
+    k = values.atVector(this.keys()[1])
+    if H is not None:
+        _fill(H, 0, np.eye(3))
+        _fill(H, 1, K)
+    return np.asarray(q, dtype=float) + K @ k - p_measured
+
+
+def camera_model_point_factor(
+    noise: gtsam.noiseModel.Base, aux_key: int, model_key: int, p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS
+) -> gtsam.CustomFactor:
+    """The QR centre measurement of ``qr_point_factors`` with the shared camera-model correction: keys (q, k)."""
+    p = np.asarray(p_camera, dtype=float)
+    return gtsam.CustomFactor(noise, [aux_key, model_key], partial(_camera_model_point_error, p, camera_model_columns(p, names)))

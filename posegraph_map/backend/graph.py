@@ -40,7 +40,8 @@ from posegraph_map.backend.association import LandmarkGroup, associate
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend import variance as vce
 from posegraph_map.backend.factors import (
-    arm_model_prior_factor, arm_prior_factor, icp_noise, pose_sigmas, qr_point_factors, robust,
+    CAMERA_MODEL_PARAMETERS, arm_model_prior_factor, arm_prior_factor, camera_model_point_factor, icp_noise, pose_sigmas,
+    qr_point_factors, robust,
 )
 from posegraph_map.datatypes import IcpEdge, QRObservation, Station
 from posegraph_map.errors import InputError
@@ -104,6 +105,7 @@ class GraphResult:
     variance: dict = field(default_factory=dict)  # a-posteriori variance factor: chi2, redundancy, factor
     variance_components: dict = field(default_factory=dict)  # per factor group: scale applied, last omega / redundancy
     arm_model: dict = field(default_factory=dict)  # names, delta (total), covariance of the shared arm-model variable
+    camera_model: dict = field(default_factory=dict)  # names, values, covariance of the QR points' camera-model correction
     cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per capture, tangent of W (rotation first)
 
 
@@ -138,6 +140,18 @@ def _point_residual(camera_key: int, landmark_key: int, p_measured: np.ndarray):
     return residual
 
 
+def _point_residual_camera_model(camera_key: int, landmark_key: int, p_measured: np.ndarray):
+    from posegraph_map.backend.factors import camera_model_columns
+
+    Kp = camera_model_columns(p_measured)
+
+    def residual(values: gtsam.Values) -> np.ndarray:
+        predicted = values.atPose3(camera_key).transformTo(values.atPoint3(landmark_key))
+        return predicted + Kp @ values.atVector(K) - p_measured
+
+    return residual
+
+
 def C(capture_id: int) -> int:
     return gtsam.symbol("c", capture_id)
 
@@ -157,6 +171,7 @@ def Q(observation_index: int) -> int:
 
 H = gtsam.symbol("h", 0)
 A = gtsam.symbol("a", 0)  # the shared arm-model correction (a vector)
+K = gtsam.symbol("k", 0)  # the shared camera-model correction of QR points (a vector, factors.CAMERA_MODEL_PARAMETERS)
 
 
 # --------------------------------------------------------------------------- validation
@@ -244,6 +259,14 @@ def _build(
         add(_Record("arm", make(noise), base, 6, {"capture": cap.id, "station": st.id}, robust_k=config.arm_robust_k,
                     rebuild=make, components=arm_components))
 
+    # the camera model (depth scale, focal length, radial distortion) shared by every QR point
+    camera_model = config.camera_model and any(not (o.bearing_only or o.p_camera is None) for o in qr)
+    if camera_model:
+        sig = np.array([config.camera_model_sigma_depth_scale, config.camera_model_sigma_focal_scale, config.camera_model_sigma_k1])
+        values.insert(K, np.zeros(len(sig)))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        add(_Record("camera_model", gtsam.PriorFactorVector(K, np.zeros(len(sig)), noise), noise, len(sig), {}))
+
     # landmarks
     floor = config.qr_min_sigma_m**2 * np.eye(3)
     for j, group in enumerate(groups):
@@ -276,7 +299,12 @@ def _build(
                 )
                 graph.add(tie)
                 residual = _point_residual(C(obs.capture_id), L(j), p_measured)
-                add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k,
+                make = None
+                if camera_model:
+                    make = partial(camera_model_point_factor, aux_key=Q(index), model_key=K, p_camera=p_measured)
+                    factor = make(robust(base, config.robust_kernel, config.qr_robust_k))
+                    residual = _point_residual_camera_model(C(obs.capture_id), L(j), p_measured)
+                add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k, rebuild=make,
                             components=(("qr_point", (0, 1, 2), 3.0),)))
 
     # ICP edges
@@ -365,7 +393,7 @@ def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: Bac
 
 def _dim(values: gtsam.Values, key: int) -> int:
     c = gtsam.Symbol(key).chr()
-    if c == ord("a"):
+    if c in (ord("a"), ord("k")):
         return len(values.atVector(key))
     return 3 if c in (ord("l"), ord("q")) else 6
 
@@ -378,7 +406,7 @@ def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings
     except RuntimeError as err:
         regularised = gtsam.NonlinearFactorGraph(graph)
         for key in values.keys():
-            if gtsam.Symbol(key).chr() == ord("a"):
+            if gtsam.Symbol(key).chr() in (ord("a"), ord("k")):
                 n = len(values.atVector(key))
                 regularised.add(gtsam.PriorFactorVector(key, values.atVector(key), gtsam.noiseModel.Isotropic.Sigma(n, 1e3)))
             elif gtsam.Symbol(key).chr() in (ord("l"), ord("q")):
@@ -590,8 +618,9 @@ def _variance_components(graph, records, values, config: BackendConfig, progress
             if e.factor is None or e.redundancy < config.vce_min_redundancy:
                 continue
             f = float(np.clip(e.factor, 1.0 / config.vce_max_step, config.vce_max_step))
-            if abs(f - 1.0) > config.vce_tolerance:
-                scales[name] = scales.get(name, 1.0) * f
+            new = max(scales.get(name, 1.0) * f, config.vce_min_scale)
+            if abs(new / scales.get(name, 1.0) - 1.0) > config.vce_tolerance:
+                scales[name] = new
                 changed = True
         if not changed:
             break
@@ -714,6 +743,13 @@ def refine_graph(
     landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
     cov_world_base = _station_covariances(stations, marginals, config, warnings)
     cov_world_camera = {} if marginals is None else {cap.id: marginals.marginalCovariance(C(cap.id)) for cap in captures}
+    camera_result: dict = {}
+    if values.exists(K):
+        n = len(CAMERA_MODEL_PARAMETERS)
+        camera_result = {"names": list(CAMERA_MODEL_PARAMETERS), "values": np.asarray(values.atVector(K), float),
+                         "cov": marginals.marginalCovariance(K) if marginals is not None else np.full((n, n), np.nan),
+                         "prior_sigma": [config.camera_model_sigma_depth_scale, config.camera_model_sigma_focal_scale,
+                                         config.camera_model_sigma_k1]}
     arm_result: dict = {}
     if arm_model is not None:
         x = np.asarray(values.atVector(A), dtype=float)
@@ -751,6 +787,7 @@ def refine_graph(
         variance=variance,
         variance_components={"scales": scales, "rounds": vce_history},
         arm_model=arm_result,
+        camera_model=camera_result,
         cov_world_camera=cov_world_camera,
     )
 

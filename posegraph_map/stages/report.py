@@ -34,6 +34,7 @@ def build_report(result, truth: Truth | None) -> dict:
         "stations": len(s.stations),
         "hand_pose_source": result.arm_priors.source,
         "arm_calibration": result.arm_calibration,
+        "camera_model": _camera_model(g.camera_model),
         "codes_relocated_from_other_views": result.relocated_codes,
         "capture_flags": capture_flags,
         "codes": {
@@ -151,3 +152,12 @@ def _stats(values) -> dict:
     if v.size == 0:
         return {"count": 0}
     return {"count": int(v.size), "median": float(np.median(v)), "max": float(np.max(v))}
+
+
+def _camera_model(cm: dict) -> dict | None:
+    """The QR points' camera-model correction: value, posterior and prior sigma of each parameter."""
+    if not cm:
+        return None
+    sig = np.sqrt(np.clip(np.diag(cm["cov"]), 0, None))
+    return {n: {"value": float(v), "sigma": float(s_), "prior_sigma": float(p)}
+            for n, v, s_, p in zip(cm["names"], cm["values"], sig, cm["prior_sigma"])}
