@@ -50,7 +50,10 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
     g, he = extra.get("without_unobservable_base_z", {}), extra.get("hand_eye_identifiable", {})
     row.update(gauge_free_qr_rmse_mm=g.get("qr_rmse_mm", nan), gauge_free_camera_median_mm=g.get("camera_position_median_mm", nan),
                gauge_free_map_p95_mm=g.get("map_p95_mm", nan), identifiable_hand_eye_mm=he.get("translation_mm", nan),
-               identifiable_hand_eye_deg=he.get("rotation_deg", nan))
+               identifiable_hand_eye_deg=he.get("rotation_deg", nan),
+               gauge_free_wall_within_10mm=g.get("map_wall_within_10mm_fraction", nan),
+               gauge_rotation_deg=g.get("removed_rotation_about_base_z_deg", nan),
+               gauge_shift_mm=g.get("removed_shift_along_base_z_mm", nan))
     row["detail"] = outcome.detail
     return row
 

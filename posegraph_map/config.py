@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from posegraph_map.backend.config import BackendConfig, FusionConfig
+from posegraph_map.backend.stations import StationPairsConfig
 from posegraph_map.boards.config import BoardConfig
 from posegraph_map.clouds.config import CloudConfig
 from posegraph_map.errors import InputError
@@ -121,6 +122,7 @@ class PipelineConfig(BaseModel):
     qr: QRConfig = Field(default_factory=QRConfig)
     clouds: CloudConfig = Field(default_factory=CloudConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
+    stations: StationPairsConfig = Field(default_factory=StationPairsConfig)
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
     boards: BoardConfig = Field(default_factory=BoardConfig)

@@ -105,7 +105,28 @@ def map_accuracy(points_world: np.ndarray, wall_ply: Path, max_points: int = 200
         "median_mm": float(np.median(d)),
         "p95_mm": float(np.percentile(d, 95)),
         "max_mm": float(np.max(d)),
+        "wall_within_10mm_fraction": wall_coverage(points_world, mesh),
     }
+
+
+def wall_coverage(points_world: np.ndarray, mesh, within_m: float = 0.01, samples: int = 100_000, seed: int = 0) -> float:
+    """Fraction of the true wall's area that has a map point within ``within_m`` (metres).
+
+    The wall mesh (an open3d TriangleMesh or a path to it) is sampled uniformly by area; a
+    sample counts when the nearest map point is closer than ``within_m``. A map whose
+    stations fell apart covers little of the wall even where each piece is sharp.
+    """
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    if isinstance(mesh, (str, Path)):
+        mesh = o3d.io.read_triangle_mesh(str(mesh))
+    if len(points_world) == 0:
+        return 0.0
+    o3d.utility.random.seed(seed)
+    wall = np.asarray(mesh.sample_points_uniformly(samples).points)
+    d, _ = cKDTree(np.asarray(points_world, float)).query(wall, k=1, distance_upper_bound=within_m)
+    return float(np.mean(np.isfinite(d)))
 
 
 
@@ -144,7 +165,8 @@ def without_base_z_gauge(
     if map_points_world is not None and len(map_points_world) and wall_ply is not None and Path(wall_ply).is_file():
         M = transform_points(T_world_base_fixed, moved(x, transform_points(to_base, map_points_world)))
         m = map_accuracy(M, Path(wall_ply))
-        extra = {"map_median_mm": m["median_mm"], "map_p95_mm": m["p95_mm"]}
+        extra = {"map_median_mm": m["median_mm"], "map_p95_mm": m["p95_mm"],
+                 "map_wall_within_10mm_fraction": m["wall_within_10mm_fraction"]}
     return {
         **extra,
         "qr_rmse_mm": float(np.sqrt(np.mean(qr**2))),
@@ -269,3 +291,41 @@ def sigma_consistency(
             entry["hand_eye"] = {"rotation_xyz": [float(v) for v in z2[:3]], "translation_xyz": [float(v) for v in z2[3:]]}
         out[name] = entry
     return out
+
+
+def station_accuracy(
+    T_est: dict[int, np.ndarray], cov_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
+    T_world_base_fixed: np.ndarray, rotation_about_base_z_deg: float = 0.0, shift_along_base_z_mm: float = 0.0,
+) -> dict:
+    """Station pose errors after the unobservable base-z gauge, and their NEES against the reported covariance.
+
+    NEES = xi^T Sigma^-1 xi with xi = Log(T_true^-1 T_est) (rotation first, the tangent the
+    covariance is given in); its mean over stations is 6 when the covariances are honest.
+    Fixed stations (zero covariance) are left out.
+    """
+    from posegraph_map.geometry import make_T, se3_log
+
+    G = T_world_base_fixed @ make_T(Rz(np.radians(rotation_about_base_z_deg)), [0.0, 0.0, shift_along_base_z_mm * 1e-3]) \
+        @ invert(T_world_base_fixed)
+    rows = {}
+    nees = []
+    for sid in sorted(set(T_est) & set(T_true)):
+        cov = np.asarray(cov_est.get(sid, np.zeros((6, 6))), float)
+        if not np.all(np.isfinite(cov)) or not np.any(cov):
+            continue
+        # G T_est G^-1: the arm error that is the gauge at the fixed station sits in every station's
+        # estimate (T_est = T_true E, the same E = G in base coordinates), so it is removed on both sides
+        E = invert(T_world_base_fixed) @ G @ T_world_base_fixed
+        xi = se3_log(invert(T_true[sid]) @ G @ T_est[sid] @ invert(E))
+        try:
+            e = float(xi @ np.linalg.solve(cov, xi))
+        except np.linalg.LinAlgError:
+            continue
+        nees.append(e)
+        sig = np.sqrt(np.clip(np.diag(cov), 0, None))
+        rows[str(sid)] = {"translation_mm": float(np.linalg.norm(xi[3:]) * 1e3), "rotation_deg": float(np.degrees(np.linalg.norm(xi[:3]))),
+                          "error_mm_xyz": [float(v * 1e3) for v in xi[3:]], "sigma_mm_xyz": [float(v * 1e3) for v in sig[3:]],
+                          "nees": e}
+    if not nees:
+        return {}
+    return {"per_station": rows, "nees_mean": float(np.mean(nees)), "nees_expected": 6.0, "stations": len(nees)}

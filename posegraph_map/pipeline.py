@@ -54,6 +54,7 @@ class RunResult:
     timings: dict[str, float]
     warnings: list[str]
     report: dict = field(default_factory=dict)
+    station_links: object | None = None  # backend.stations.StationLinks: pair factors, determination, advice
 
 
 def refine(
@@ -94,7 +95,7 @@ def refine(
         session=session, config=cfg, graph=_with_landmarks(solved.graph, relocation.landmarks), front_end=front,
         edges=icp.edges, map_points=fused.points, map_colors=fused.colors, arm_priors=priors,
         arm_calibration=solved.arm_calibration, relocated_codes=relocation.relocated, capture_flags=flags.flags,
-        icp_pairs_tried=icp.pairs_tried, timings=timings, warnings=flags.warnings,
+        icp_pairs_tried=icp.pairs_tried, timings=timings, warnings=flags.warnings, station_links=solved.station_links,
     )
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import yaml
 
@@ -83,3 +84,40 @@ def test_planted_faults_are_flagged(tmp_path):
     for cid in planted.get("empty_depth", []):
         assert cid in flagged
     assert planted.get("corrupted_pose") and planted.get("empty_depth")
+
+
+@pytest.fixture(scope="module")
+def two_stations(tmp_path_factory):
+    """Two crawler stations of `large` around the flat/concave junction, one code shot from both."""
+    from posegraph_map.simulator import simulate
+    from posegraph_map.simulator.config import load_scenario
+
+    base = tmp_path_factory.mktemp("e2e-stations")
+    data = load_scenario("large").model_dump(mode="json")
+    data.update(name="two-stations", stations=[{"u_m": 2.5}, {"u_m": 4.1}])
+    data["wall"]["sections"] = data["wall"]["sections"][:3]
+    data["random_codes"].update(count=4, shared_per_pair=2, sizes_mm=[30, 50, 80, 100])
+    data["captures"].update(far_per_station=7, near_per_code=1)
+    data["imaging"]["resolution"] = "640x480"
+    path = base / "two.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    session = base / "session"
+    simulate(path, session, seed=0)
+    out = base / "out"
+    assert cli.main(["run", str(session), "--out", str(out), "--quiet"]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def test_two_stations_are_joined_by_one_pair_factor_and_beat_the_paper_method(two_stations):
+    report = two_stations
+    links = report["station_links"]
+    assert [f["stations"] for f in links["factors"]] == [[0, 1]]
+    assert 1 <= links["factors"][0]["rank"] <= 6
+    pair = next(p for p in links["pairs"] if p["stations"] == [0, 1])
+    assert pair["shared_codes"]  # a code decoded from both stations is one landmark
+    ours, seed = report["accuracy"]["posegraph_map"], report["accuracy"]["paper_method"]
+    assert ours["qr"]["rmse_mm"] < seed["qr"]["rmse_mm"]
+    st = ours["stations"]["per_station"]["1"]
+    assert np.isfinite(st["nees"]) and len(st["sigma_mm_xyz"]) == 3
+    assert isinstance(report["advice"], list)
+    assert 0.0 < ours["map"]["wall_within_10mm_fraction"] <= 1.0

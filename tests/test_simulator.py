@@ -439,3 +439,33 @@ def test_far_overlap_makes_adjacent_stations_sweep_a_common_band():
     boundary = 0.5 * (us[1] + us[2])  # between stations 1 and 2
     assert max(own[1]) < boundary + 0.1 and min(own[2]) > boundary - 0.1  # each sweeps its own share
     assert max(shared[1]) > boundary + 0.2 and min(shared[2]) < boundary - 0.2  # now they overlap
+
+
+@pytest.mark.slow
+def test_shared_band_codes_are_shot_near_from_both_stations():
+    """large as a careful operator scans: codes between adjacent stations, each shot from both of them."""
+    config = load_scenario("large").with_overrides(**{
+        "stations": [{"u_m": 0.9}, {"u_m": 2.5}, {"u_m": 4.1}], "random_codes.count": 4,
+        "captures.far_per_station": 4, "captures.near_per_code": 1,
+    })
+    plan = plan_scan(config, seed=0)
+    assert plan.shared_codes, "no shared-band code could be placed"
+    cam = plan.camera
+    for k, (a, b) in plan.shared_codes.items():
+        code = plan.codes[k]
+        mid = 0.5 * (config.stations[a].u_m + config.stations[b].u_m)
+        assert abs(code.u_center_m - mid) <= config.random_codes.shared_band_m + 1e-9
+        p = plan.wall.point([code.u_center_m], [code.v_center_m])[0]
+        shooters = set()
+        for c in plan.captures:
+            if c.kind == "near" and c.target_code == k:
+                q = transform_points(invert(c.T_world_camera), p)
+                assert q[2] > 0.05
+                u, v = cam.fx * q[0] / q[2] + cam.cx, cam.fy * q[1] / q[2] + cam.cy
+                assert 0 <= u < cam.width and 0 <= v < cam.height  # the code is in the picture
+                shooters.add(c.station)
+        assert shooters == {a, b}
+    # without shared codes asked for, none is placed and the random codes are the same
+    plain = plan_scan(config.with_overrides(**{"random_codes.shared_per_pair": 0}), seed=0)
+    assert plain.shared_codes == {}
+    assert [c.text for c in plain.codes] == [c.text for c in plan.codes[: len(plain.codes)]]

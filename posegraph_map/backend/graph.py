@@ -205,6 +205,7 @@ def _check_inputs(captures: list[CaptureInput], stations: list[Station]) -> dict
 def _build(
     captures, stations, T_hand_camera_nominal, qr, groups: list[LandmarkGroup], edges, config: BackendConfig, warnings,
     arm_model=None,
+    station_edges=(),
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[_Record], int]:
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -321,7 +322,37 @@ def _build(
         )
         add(_Record("icp", factor, base, int(edge.rank), {"edge": k, "i": edge.i, "j": edge.j}, robust_k=config.icp_robust_k,
                     components=(("icp", tuple(range(6)), float(edge.rank)),)))
+    for rec in station_pair_records(station_edges, stations, config):
+        add(rec)
     return graph, values, records, he_index
+
+
+def station_pair_records(station_edges, stations: dict[int, Station], config: BackendConfig) -> list[_Record]:
+    """One factor per registered station pair (``backend.stations.StationEdge``): T_a_b between s(a) and s(b).
+
+    Its information carries only the directions the shared wall constrains. When station a
+    is the fixed one, the factor is a prior on s(b) at T_world_base_a T_a_b (same tangent).
+    """
+    out = []
+    for e in station_edges:
+        sa, sb = stations.get(e.a), stations.get(e.b)
+        if sa is None or sb is None or (sa.fixed and sb.fixed) or e.rank <= 0:
+            continue
+        T_a_b, info, a, b = np.asarray(e.T_a_b, float), np.asarray(e.information, float), e.a, e.b
+        if sb.fixed:  # make b the moving one: T_b_a Exp(-Ad(T_a_b) xi) = (T_a_b Exp(xi))^-1
+            A = -gtsam.Pose3(T_a_b).AdjointMap()
+            A_inv = np.linalg.inv(A)
+            info = A_inv.T @ info @ A_inv
+            T_a_b, a, b, sa, sb = np.linalg.inv(T_a_b), b, a, sb, sa
+        base = icp_noise(0.5 * (info + info.T), config.icp_information_epsilon)
+        noise = robust(base, config.robust_kernel, config.icp_robust_k)
+        if sa.fixed:
+            factor = gtsam.PriorFactorPose3(S(b), gtsam.Pose3(sa.T_world_base @ T_a_b), noise)
+        else:
+            factor = gtsam.BetweenFactorPose3(S(a), S(b), gtsam.Pose3(T_a_b), noise)
+        out.append(_Record("station_pair", factor, base, int(e.rank), {"station_a": a, "station_b": b},
+                           robust_k=config.icp_robust_k))
+    return out
 
 
 def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig, progress, stage: str):
@@ -642,13 +673,15 @@ def refine_graph(
     progress: Progress | None = None,
     arm_model=None,
     variance_scales: dict[str, float] | None = None,
+    station_edges=(),
 ) -> GraphResult:
     """Jointly refine camera poses, stations, hand-eye and QR landmarks; see the module docstring.
 
     ``arm_model`` (``arm_model.ArmModelInput``): the arm priors share one arm-model correction
     variable instead of using each capture's ``T_base_hand``. ``variance_scales``: starting
     variance factors per group (from an earlier solve); re-estimated when
-    ``config.variance_components`` is on.
+    ``config.variance_components`` is on. ``station_edges`` (``backend.stations.StationEdge``): one
+    factor per registered station pair (outside the variance components: its sigmas are its own).
     """
     config = config or BackendConfig()
     timings: dict[str, float] = {}
@@ -667,7 +700,7 @@ def refine_graph(
 
     t0, c0 = time.perf_counter(), time.process_time()
     graph, initial, records, he_index = _build(
-        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings, arm_model
+        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings, arm_model, station_edges
     )
     timings["build"] = time.perf_counter() - t0
     timings["build_cpu"] = time.process_time() - c0

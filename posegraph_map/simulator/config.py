@@ -74,6 +74,12 @@ class RandomCodes(_Model):
     count: int = Field(0, ge=0, description="number of codes")
     sizes_mm: list[float] = Field([15, 30, 60, 100, 140], description="sizes to cycle through, millimetres")
     min_gap_m: float = Field(0.03, ge=0, description="minimum clear gap between quiet zones, metres")
+    shared_per_pair: int = Field(
+        0, ge=0, description="extra codes placed in the band each pair of adjacent stations shares (around the midpoint "
+        "between them), reachable and shot near from BOTH stations; 0 = none"
+    )
+    shared_sizes_mm: list[float] = Field([30, 50, 20], description="sizes of the shared-band codes to cycle through, millimetres")
+    shared_band_m: float = Field(0.25, gt=0, description="half width of the shared band around the midpoint between stations, metres")
 
 
 class StationSpec(_Model):

@@ -38,7 +38,8 @@ from posegraph_map.simulator.wall import WallModel, build_wall
 log = logging.getLogger(__name__)
 
 PARALLEL_PLAN_MIN_POSES = 200  # below this, starting worker processes costs more than it saves
-PURPOSE = {"arm": 1, "hand_eye": 2, "stations": 3, "codes": 4, "far": 5, "near": 6, "ik": 7, "encoder": 8, "faults": 9, "texture": 10, "sensor": 11}
+PURPOSE = {"arm": 1, "hand_eye": 2, "stations": 3, "codes": 4, "far": 5, "near": 6, "ik": 7, "encoder": 8, "faults": 9, "texture": 10, "sensor": 11,
+           "shared": 12}
 
 
 def rng_for(seed: int, purpose: str, *index: int) -> np.random.Generator:
@@ -80,6 +81,7 @@ class ScanPlan:
     faults: dict
     dropped_poses: int = 0
     sensor: TrueSensor | None = None  # how images really form (None: exactly as stated)
+    shared_codes: dict[int, tuple[int, int]] = field(default_factory=dict)  # code index -> the two stations that shoot it
 
 
 # --------------------------------------------------------------------------- helpers
@@ -123,9 +125,18 @@ def station_frame(wall: WallModel, u_m: float, distance_m: float) -> np.ndarray:
 # --------------------------------------------------------------------------- codes
 
 
-def place_codes(config: ScenarioConfig, wall: WallModel, stations_u: list[float], seed: int, reachable=None) -> list[PrintedCode]:
-    """Explicit codes, then random ones near a station (``reachable(station, code)`` vets each), then planted duplicates."""
+def place_codes(
+    config: ScenarioConfig, wall: WallModel, stations_u: list[float], seed: int, reachable=None, shared=None,
+    shared_out: dict | None = None,
+) -> list[PrintedCode]:
+    """Explicit codes, then random ones near a station (``reachable(station, code)`` vets each), then planted duplicates.
+
+    With ``shared(station, code)`` (a near shot from that station reaches the code), each pair of
+    adjacent stations also gets ``random_codes.shared_per_pair`` codes in the band around their
+    midpoint that both can shoot; ``shared_out`` receives {code index: (station a, station b)}.
+    """
     rng = rng_for(seed, "codes")
+    shared_out = {} if shared_out is None else shared_out
     specs = [(c.size_mm * 1e-3, c.u_m, c.v_m, c.text) for c in config.codes]
     placed: list[tuple[float, float, float]] = []  # u, v, half extent with quiet zone
     codes: list[PrintedCode] = []
@@ -164,6 +175,30 @@ def place_codes(config: ScenarioConfig, wall: WallModel, stations_u: list[float]
             continue
         codes.append(PrintedCode(text, size, float(u), float(v), mods))
         placed.append((float(u), float(v), h))
+    if shared is not None:
+        rng_sh = rng_for(seed, "shared")
+        for a in range(len(stations_u) - 1):
+            mid = 0.5 * (stations_u[a] + stations_u[a + 1])
+            for j in range(rc.shared_per_pair):
+                k = len(codes)
+                size = rc.shared_sizes_mm[(a * rc.shared_per_pair + j) % len(rc.shared_sizes_mm)] * 1e-3
+                text = text_for(k, size)
+                mods = qr_modules(text)
+                h = half(size, mods.shape[0])
+                for _attempt in range(200):
+                    u = mid + rng_sh.uniform(-rc.shared_band_m, rc.shared_band_m)
+                    v = rng_sh.uniform(max(reach_v[0], h + 0.02), min(reach_v[1], wall.height_m - h - 0.02))
+                    if not all(abs(u - pu) > h + ph + rc.min_gap_m or abs(v - pv) > h + ph + rc.min_gap_m for pu, pv, ph in placed):
+                        continue
+                    code = PrintedCode(text, size, float(u), float(v), mods)
+                    if shared(a, code) and shared(a + 1, code):
+                        break
+                else:
+                    log.warning("could not place shared code %d between stations %d and %d; skipped", j, a, a + 1)
+                    continue
+                shared_out[len(codes)] = (a, a + 1)
+                codes.append(code)
+                placed.append((float(u), float(v), h))
     # Planted duplicates: the last codes take the text of earlier ones (different places).
     for j in range(min(config.faults.duplicate_texts, len(codes) // 2)):
         src, dst = codes[j], codes[-1 - j]
@@ -259,6 +294,27 @@ def _camera_pose_near(plan: ScanPlan, code: PrintedCode, rng: np.random.Generato
     return look_at(p + standoff * d, p, roll)
 
 
+def _camera_pose_near_towards(plan: ScanPlan, code: PrintedCode, station: int, rng: np.random.Generator, attempt: int) -> np.ndarray:
+    """A near shot of a code in a shared band, the camera leaning towards ``station`` (so its arm reaches)."""
+    cc = plan.config.captures
+    wall = plan.wall
+    p = wall.point([code.u_center_m], [code.v_center_m])[0]
+    n = wall.normal([code.u_center_m])[0]
+    shoulder = (plan.stations_true[station].T_world_base @ np.array([0.0, 0.0, SHOULDER_HEIGHT_M, 1.0]))[:3]
+    d = shoulder - p
+    d /= np.linalg.norm(d)
+    tilt = math.radians(rng.uniform(*cc.tilt_deg)) + math.radians(5.0) * attempt
+    d = _rotate_towards(d, n, min(tilt, math.radians(cc.far_max_obliquity_deg)))
+    cos_tilt = float(np.clip(d @ n, 0.2, 1.0))
+    ppm = rng.uniform(*cc.near_px_per_module)
+    standoff = plan.camera.fx * code.module_m * cos_tilt / ppm
+    fit = plan.camera.fx * 2 * code.half_extent_m / (0.8 * min(plan.camera.width, plan.camera.height))
+    standoff = float(np.clip(max(standoff, fit), *cc.near_standoff_m)) * (0.9**attempt)
+    standoff = max(standoff, cc.near_standoff_m[0])
+    roll = rng.uniform(-1, 1) * math.radians(cc.roll_deg) / (1 + attempt)
+    return look_at(p + standoff * d, p, roll)
+
+
 def _fixed_orientation_pose(plan: ScanPlan, station: int, T_world_camera: np.ndarray) -> np.ndarray:
     """Same camera position, the station's one fixed orientation (looking along base +y, image up = +z)."""
     T_wb = plan.stations_true[station].T_world_base
@@ -311,7 +367,14 @@ def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0, workers
         standoff = float(np.clip(camera.fx * code.module_m / np.mean(config.captures.near_px_per_module), lo, hi))
         return any(solver.solve(look_at(p + standoff * n, p, r)) is not None for r in (0.0, 0.5, -0.5))
 
-    plan.codes = place_codes(config, wall, stations_u, seed, reachable)
+    def shared(station: int, code: PrintedCode) -> bool:
+        """A near shot of a shared-band code, leaning towards the station, is reachable from it."""
+        solver = solvers.setdefault(station, _Solver(plan, station, seed + 7919))
+        rng = rng_for(seed, "shared", station, int(code.u_center_m * 1e4))
+        return any(solver.solve(_camera_pose_near_towards(plan, code, station, rng, attempt)) is not None for attempt in range(3))
+
+    plan.codes = place_codes(config, wall, stations_u, seed, reachable, shared if config.random_codes.shared_per_pair else None,
+                             plan.shared_codes)
     _plan_captures(plan, stations_u, scale, workers)
     _plant_faults(plan)
     return plan
@@ -320,6 +383,10 @@ def plan_scan(config: ScenarioConfig, seed: int = 0, scale: float = 1.0, workers
 def _assign_codes(plan: ScanPlan, stations_u: list[float]) -> list[list[int]]:
     order = [[] for _ in stations_u]
     for k, code in enumerate(plan.codes):
+        if k in plan.shared_codes:  # shot from both stations of its band
+            for s in plan.shared_codes[k]:
+                order[s].append(k)
+            continue
         s = int(np.argmin([abs(code.u_center_m - su) for su in stations_u]))
         order[s].append(k)
     return order
@@ -347,10 +414,16 @@ def _plan_station(plan: ScanPlan, sid: int, code_ids: list[int], n_far: int, n_n
         else:
             dropped += 1
     for ci in code_ids:
-        rng_near = rng_for(plan.seed, "near", ci)
+        shared = ci in plan.shared_codes
+        # a shared code's shots replay the draws its placement checked (so the first one is reachable)
+        code = plan.codes[ci]
+        rng_near = rng_for(plan.seed, "shared", sid, int(code.u_center_m * 1e4)) if shared else rng_for(plan.seed, "near", ci)
         for _shot in range(n_near):
             for attempt in range(8):
-                C = _camera_pose_near(plan, plan.codes[ci], rng_near, attempt)
+                if shared:
+                    C = _camera_pose_near_towards(plan, plan.codes[ci], sid, rng_near, attempt)
+                else:
+                    C = _camera_pose_near(plan, plan.codes[ci], rng_near, attempt)
                 if cc.fixed_orientation:
                     C = _fixed_orientation_pose(plan, sid, C)
                 q = solver.solve(C)

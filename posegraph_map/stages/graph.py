@@ -1,7 +1,11 @@
 """Stage 4, the factor graph: arm, station and hand-eye priors, QR landmarks, ICP edges.
 
 With trusted joints and ``arm.self_calibrate`` not off, the arm priors share one arm-model
-variable (``arm_priors.self_calibrate_arm``, ``arm_model.py``).
+variable (``arm_priors.self_calibrate_arm``, ``arm_model.py``). With several stations and
+``stations.enabled``, the capture edges across stations are left out, and after the
+calibration each station's captures become a submap; overlapping submaps are registered and
+the graph is solved once more, with the same arm model, with one factor per station pair
+(``backend.stations``).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ class SolvedGraph:
     graph: object  # backend.GraphResult
     observations: list[QRObservation]
     arm_calibration: dict | None
+    station_links: object | None = None  # backend.stations.StationLinks (several stations only)
 
 
 def solve_graph(
@@ -36,15 +41,34 @@ def solve_graph(
     stations = list(session.stations.values())
     observations = [o for fe in front.values() for o in fe.observations] if config.use_qr_factors else []
 
+    multi = config.stations.enabled and len(stations) > 1
+    station_of = {c.id: c.station for c in session.captures}
+    if multi:  # one factor per station pair replaces the capture edges across stations
+        edges = [e for e in edges if station_of.get(e.i) == station_of.get(e.j)]
+    station_edges: list = []
+    last_call: dict = {}
+
     def solve(T_base_hand: dict[int, np.ndarray], arm_model=None, variance_scales=None):
+        last_call.update(T_base_hand=dict(T_base_hand), arm_model=arm_model, variance_scales=variance_scales)
         captures = [CaptureInput(c.id, c.station, T_base_hand[c.id], priors.cov_hand[c.id]) for c in session.captures]
         return refine_graph(captures, stations, session.T_hand_camera, observations, edges, config.backend,
-                            arm_model=arm_model, variance_scales=variance_scales)
+                            arm_model=arm_model, variance_scales=variance_scales, station_edges=station_edges)
 
+    links = None
     with progress.stage("factor graph", total=None):
         calibration = None
         if priors.fk_trusted and config.arm.self_calibrate != "off":
             graph, calibration = self_calibrate_arm(session, None, priors.cov_hand, config, solve)
         if calibration is None:
             graph = solve(priors.T_base_hand)
-    return SolvedGraph(graph, observations, calibration)
+        if multi:
+            # submaps from the self-calibrated within-station poses (an uncalibrated arm bends them by mm)
+            from posegraph_map.backend.stations import determine_pairs, link_stations
+
+            clouds = {cid: fe.cloud for cid, fe in front.items() if fe.cloud is not None}
+            links = link_stations(clouds, graph.T_world_camera, graph.T_world_base, station_of, config.stations)
+            station_edges.extend(links.edges)
+            if station_edges:
+                graph = solve(**last_call)
+            determine_pairs(links, graph.T_world_base, graph.landmarks, station_of, config.stations)
+    return SolvedGraph(graph, observations, calibration, links)

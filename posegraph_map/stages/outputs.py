@@ -92,11 +92,28 @@ def _edge_whitened(edge: IcpEdge, T: dict[int, np.ndarray]) -> float:
 
 def write_wall_map(result, path: Path) -> None:
     """wall_map.png: the map seen from the cameras' mean position, with the codes labelled."""
-    from posegraph_map.viz.wall_map import WallCode, render_wall_map
+    from posegraph_map.viz.wall_map import WallCode, WallMark, render_wall_map
 
     codes = [WallCode(l.text, l.p_world, l.size_m or 0.02) for l in result.graph.landmarks]
     viewpoint = np.mean([T[:3, 3] for T in result.graph.T_world_camera.values()], axis=0)
-    render_wall_map(result.map_points, result.map_colors, codes, path, viewpoint_world=viewpoint)
+    marks = []
+    links = getattr(result, "station_links", None)
+    if links is not None:  # scan-plan advice: where a shared code would fix what a station pair leaves free
+        marks = [WallMark(p.centre_world if p.centre_world is not None else _wall_point_between(result, p.a, p.b),
+                          f"stations {p.a}-{p.b}: add a shared code") for p in links.pairs if p.advice]
+    render_wall_map(result.map_points, result.map_colors, codes, path, viewpoint_world=viewpoint, marks=marks)
+
+
+def _wall_point_between(result, a: int, b: int) -> np.ndarray:
+    """The map point nearest (in plan) to the midpoint of two stations' bases, 0.3 m above it (advice marks)."""
+    T = result.graph.T_world_base
+    mid = 0.5 * (T[a][:3, 3] + T[b][:3, 3])
+    pts = result.map_points
+    if len(pts) == 0:
+        return mid
+    p = pts[int(np.argmin(np.linalg.norm(pts[:, :2] - mid[:2], axis=1)))].copy()
+    p[2] = mid[2] + 0.3
+    return p
 
 
 def check_out_dir(out: Path, overwrite: bool) -> None:

@@ -66,6 +66,8 @@ def build_report(result, truth: Truth | None) -> dict:
             k: _stats(fe.timings[k] for fe in front.values()) for k in ("read_s", "qr_s", "cloud_s")
         },
         "warnings": result.warnings,
+        "station_links": result.station_links.as_report() if result.station_links is not None else None,
+        "advice": result.station_links.advice if result.station_links is not None else [],
     }
     if truth is not None and result.config.output.evaluate_truth:
         report["accuracy"] = accuracy(result, truth)
@@ -97,7 +99,27 @@ def accuracy(result, truth: Truth) -> dict:
         s, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base, g.cov_world_base,
         g.T_hand_camera, g.cov_hand_eye,
     )
+    stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
+                  "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},
+                                   {sid: np.diag([st.sigma_rotation_rad**2] * 3 + [st.sigma_translation_m**2] * 3)
+                                    for sid, st in s.stations.items()})}
+    for key, (T_base, cov_base) in stations_T.items():
+        out[key].update(station_accuracy(s, truth, out[key], T_base, cov_base))
     return out
+
+
+def station_accuracy(session, truth: Truth, accuracy_of_method: dict, T_world_base: dict, cov_world_base: dict) -> dict:
+    """``{"stations": ...}``: station errors and NEES in the identifiable frame (several stations only), else {}."""
+    from posegraph_map import evaluation as ev
+
+    fixed = next((st for st in session.stations.values() if st.fixed), None)
+    if fixed is None or len(session.stations) < 2 or not truth.stations:
+        return {}
+    g = accuracy_of_method.get("without_unobservable_base_z") or {}
+    return {"stations": ev.station_accuracy(
+        T_world_base, cov_world_base, {sid: st.T_world_base for sid, st in truth.stations.items()}, fixed.T_world_base,
+        g.get("removed_rotation_about_base_z_deg", 0.0), g.get("removed_shift_along_base_z_mm", 0.0),
+    )}
 
 
 def truth_summary(accuracy: dict) -> dict:

@@ -115,6 +115,13 @@ def _run_rows(report: dict) -> list[tuple[str, str]]:
             f"{_fmt(he.get('change_translation_mm'), 2)} mm ± {_fmt(he.get('sigma_translation_mm'), 2)} mm, "
             f"{_fmt(he.get('change_rotation_deg'), 3)}° ± {_fmt(he.get('sigma_rotation_deg'), 3)}°",
         ))
+    links = report.get("station_links") or {}
+    if links.get("pairs"):
+        free = [p for p in links["pairs"] if p.get("undetermined")]
+        rows.append(("station pairs", f"{len(links.get('factors') or [])} registered, {len(links['pairs'])} checked, "
+                                      f"{len(free)} with undetermined directions (see advice)"))
+    for line in report.get("advice") or []:
+        rows.append(("advice", line))
     warnings = report.get("warnings") or []
     rows.append(("warnings", str(len(warnings))))
     return rows

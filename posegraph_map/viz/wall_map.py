@@ -54,6 +54,14 @@ class WallCode:
 
 
 @dataclass(frozen=True)
+class WallMark:
+    """A scan-plan advice marker: where on the wall (world metres) one more shot or code would help, and why."""
+
+    p_world: np.ndarray
+    label: str
+
+
+@dataclass(frozen=True)
 class WallCurve:
     """The wall's footprint: a smooth curve in the xy plane, sampled uniformly in arc length.
 
@@ -289,6 +297,7 @@ def render_wall_map(
     title: str = "posegraph-map wall map",
     max_offset_m: float = 0.25,
     fill_holes_m: float = 0.02,
+    marks: Sequence[WallMark] = (),
 ) -> WallMapInfo:
     """Render the unrolled wall to ``out_png`` (written atomically) and return its mapping.
 
@@ -359,6 +368,8 @@ def render_wall_map(
     origin_label(font_scale)
     for code in info.codes:  # squares stay on top of any label that had to overlap one
         _draw_square(image, code)
+    for mark in marks:
+        _draw_mark(image, info, mark, font_scale)
     _draw_title(image, info, title, len(codes), font_scale)
     _write_png_atomic(out_png, image)
     log.info("wall map %s: %dx%d px at %.3g mm/px, %d codes", out_png, width, height, mm_per_px, len(codes))
@@ -600,6 +611,20 @@ def _draw_origin(image: np.ndarray, info: WallMapInfo, origin: np.ndarray, origi
         _place_label(image, lines, (cx, cy), 14, scale, taken)
 
     return draw_label
+
+
+MARK_RGB = (220, 30, 30)
+
+
+def _draw_mark(image: np.ndarray, info: WallMapInfo, mark: WallMark, scale: float) -> None:
+    """A red ring with a cross at the advised place and its label (scan-plan advice)."""
+    uvw = info.curve.project(np.asarray(mark.p_world, float).reshape(1, 3))[0]
+    x, y = (int(round(c)) for c in info.uv_to_pixel(uvw[None, :2])[0])
+    r = max(12, int(round(0.12 * 1000.0 / info.mm_per_px)))
+    cv2.circle(image, (x, y), r, MARK_RGB, 3, cv2.LINE_AA)
+    cv2.line(image, (x - r, y), (x + r, y), MARK_RGB, 2, cv2.LINE_AA)
+    cv2.line(image, (x, y - r), (x, y + r), MARK_RGB, 2, cv2.LINE_AA)
+    _text(image, mark.label, (x - r, y - r - 6), scale, color=MARK_RGB, thickness=2)
 
 
 def _draw_title(image: np.ndarray, info: WallMapInfo, title: str, n_codes: int, scale: float) -> None:
