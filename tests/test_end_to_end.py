@@ -116,7 +116,8 @@ def test_two_stations_are_joined_by_one_pair_factor_and_beat_the_paper_method(tw
     pair = next(p for p in links["pairs"] if p["stations"] == [0, 1])
     assert pair["shared_codes"]  # a code decoded from both stations is one landmark
     ours, seed = report["accuracy"]["posegraph_map"], report["accuracy"]["paper_method"]
-    assert ours["qr"]["rmse_mm"] < seed["qr"]["rmse_mm"]
+    g_ours, g_seed = ours["without_unobservable_base_z"], seed["without_unobservable_base_z"]
+    assert g_ours["qr_rmse_mm"] < g_seed["qr_rmse_mm"], (g_ours, g_seed)  # identifiable frame
     st = ours["stations"]["per_station"]["1"]
     assert np.isfinite(st["nees"]) and len(st["sigma_mm_xyz"]) == 3
     assert isinstance(report["advice"], list)
