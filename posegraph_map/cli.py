@@ -44,6 +44,8 @@ def _register_commands() -> None:
 
 _register_commands()
 
+ABORTED = 130  # exit status after Ctrl-C (128 + SIGINT), as shells report it
+
 
 @app.callback()
 def _main(
@@ -55,7 +57,9 @@ def _main(
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point; returns the exit status."""
     try:
-        app(args=argv, standalone_mode=False)
+        status = app(args=argv, standalone_mode=False)
+    except KeyboardInterrupt:  # Ctrl-C outside a command's body (typer turns one inside it into exit 130)
+        status = ABORTED
     except (InputError, RotationError) as err:
         typer.echo(f"error: {err}", err=True)
         return 2
@@ -63,14 +67,17 @@ def main(argv: list[str] | None = None) -> int:
         return int(exit_.exit_code or 0)
     except typer.Abort:
         typer.echo("aborted", err=True)
-        return 130
+        return ABORTED
     except Exception as err:
         # Usage errors (typer bundles its own copy of click's exceptions) carry their exit code.
         if callable(getattr(err, "show", None)) and isinstance(getattr(err, "exit_code", None), int):
             err.show()
             return err.exit_code
         raise
-    return 0
+    # without standalone mode typer *returns* an exit code: a command's typer.Exit(n), or 130 for Ctrl-C
+    if status == ABORTED:
+        typer.echo("aborted", err=True)
+    return status if isinstance(status, int) and not isinstance(status, bool) else 0
 
 
 if __name__ == "__main__":

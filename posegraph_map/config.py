@@ -92,6 +92,20 @@ class OutputConfig(BaseModel):
     evaluate_truth: bool = Field(True, description="When SESSION/truth/ exists, report accuracy against it (never used to solve).")
 
 
+class CacheConfig(BaseModel):
+    """The front-end cache: per-capture QR and cloud results kept between runs (``posegraph_map.front_end_cache``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="Read and write the front-end cache (the command line's --no-cache turns it off).")
+    folder: Path | None = Field(
+        None, description="Cache root; None = $XDG_CACHE_HOME/posegraph-map, or ~/.cache/posegraph-map (entries go in front-end/)."
+    )
+    max_size_mb: float = Field(
+        2048.0, gt=0, description="Size cap of the front-end entries, megabytes; after a run the least recently used go first."
+    )
+
+
 class PipelineConfig(BaseModel):
     """Every setting of ``posegraph-map run``."""
 
@@ -100,9 +114,6 @@ class PipelineConfig(BaseModel):
     workers: int = Field(2, ge=1, description="Processes for the per-capture front-end and for ICP (the machine has 2 cores).")
     use_qr_factors: bool = Field(True, description="Add QR landmark factors (ablation switch).")
     use_icp_edges: bool = Field(True, description="Add ICP edges between overlapping captures (ablation switch).")
-    cache_dir: Path | None = Field(
-        None, description="Folder for the per-capture cloud cache (keyed by image content); None = no cache."
-    )
     expected_px_per_module: float = Field(
         4.0, gt=0, description="A refined code whose modules span this many pixels (or more) in a capture is expected "
         "to decode there; a capture that decodes none of its expected codes is flagged."
@@ -125,6 +136,7 @@ class PipelineConfig(BaseModel):
     stations: StationPairsConfig = Field(default_factory=StationPairsConfig)
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    cache: CacheConfig = Field(default_factory=CacheConfig)
     boards: BoardConfig = Field(default_factory=BoardConfig)
 
 

@@ -15,12 +15,11 @@ the local executor runs it in this process, as the stages always did.
 
 from __future__ import annotations
 
-import multiprocessing
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Protocol
 
 from posegraph_map.errors import InputError, PosegraphMapError, RotationError
+from posegraph_map.workers import process_pool
 
 OnDone = Callable[[int], None] | None
 
@@ -81,9 +80,9 @@ class LocalExecutor:
                     on_done(1)
             return out
         size = chunksize or default_chunksize(len(items), self.workers)
-        ctx = multiprocessing.get_context("fork")
         out = []
-        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_forked_init, initargs=(fn,)) as pool:
+        # workers ignore Ctrl-C (the parent alone handles it) and queued chunks are cancelled on any exception
+        with process_pool(self.workers, initializer=_forked_init, initargs=(fn,)) as pool:
             for chunk in pool.map(_forked_chunk, _chunks(items, size)):
                 out.extend(chunk)
                 if on_done is not None:

@@ -69,3 +69,57 @@ def test_tests_never_use_the_real_home_cache():
 
 def test_code_version_is_stable_and_short():
     assert code_version() == code_version() and len(code_version()) == 16
+
+
+# --------------------------------------------------------------------------- through `run`
+
+FAST = ["--quiet", "--set", "output.recording=false", "--set", "output.wall_map=false", "--set", "workers=1"]
+
+
+def _run(session: Path, out: Path, *extra: str) -> dict:
+    import json
+
+    from posegraph_map import cli
+
+    assert cli.main(["run", str(session), "--out", str(out), *FAST, *extra]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def test_a_new_back_end_setting_reuses_the_front_end_and_a_new_qr_setting_does_not(tiny_session, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    session = tiny_session(n_captures=5, width=64, height=48)
+    first = _run(session, tmp_path / "a")
+    assert first["cache"] == {"enabled": True, "hits": 0, "misses": 5}
+    assert len(list((tmp_path / "cache" / "posegraph-map" / "front-end").glob("*/*.pkl"))) == 5
+    assert _run(session, tmp_path / "b", "--set", "backend.robust_kernel=cauchy")["cache"] == {"enabled": True, "hits": 5, "misses": 0}
+    assert _run(session, tmp_path / "c", "--set", "qr.decode.try_rotate=false")["cache"] == {"enabled": True, "hits": 0, "misses": 5}
+    # the front-end read back from the cache gives the same answer as the one computed
+    assert _run(session, tmp_path / "d")["cache"]["hits"] == 5
+    assert (tmp_path / "a" / "cameras.csv").read_bytes() == (tmp_path / "d" / "cameras.csv").read_bytes()
+
+
+def test_no_cache_neither_reads_nor_writes(tiny_session, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    session = tiny_session(n_captures=4, width=64, height=48)
+    assert _run(session, tmp_path / "a", "--no-cache")["cache"] == {"enabled": False}
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_run_that_failed_half_way_resumes_from_the_cache(tiny_session, tmp_path, monkeypatch, capsys):
+    from posegraph_map import cli
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    session = tiny_session(n_captures=5, width=64, height=48)
+    good = (session / "color" / "0004.png").read_bytes()
+    (session / "color" / "0004.png").write_bytes(good[:100])  # the last capture cannot be read: the run stops there
+    assert cli.main(["run", str(session), "--out", str(tmp_path / "a"), *FAST]) == 2
+    assert "color/0004.png" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    (session / "color" / "0004.png").write_bytes(good)
+    assert _run(session, tmp_path / "b")["cache"] == {"enabled": True, "hits": 4, "misses": 1}
+
+
+def test_the_size_cap_holds_after_a_run(tiny_session, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    session = tiny_session(n_captures=5, width=64, height=48)
+    _run(session, tmp_path / "a", "--set", "cache.max_size_mb=0.001")  # about 1 kB: smaller than one entry
+    assert FrontEndCache(tmp_path / "cache" / "posegraph-map").size_bytes() <= 1024 * 1024 * 0.001

@@ -11,10 +11,9 @@ point-to-plane ICP is available as ``method='open3d'`` for comparison
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from functools import partial
 
@@ -315,18 +314,24 @@ def register_all(
             pool_cm = ThreadPoolExecutor(workers)
             run = partial(_run_batch, clouds=clouds, config=cfg)
         else:
-            # fork: the clouds reach the workers without pickling (copy-on-write)
-            ctx = multiprocessing.get_context("fork")
-            pool_cm = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(clouds, cfg))
+            # fork: the clouds reach the workers without pickling (copy-on-write); Ctrl-C reaches only this process
+            from posegraph_map.workers import process_pool
+
+            pool_cm = process_pool(workers, initializer=_worker_init, initargs=(clouds, cfg))
             run = _worker_run
         with pool_cm as pool:
             futures = {pool.submit(run, batch): b for b, batch in enumerate(batches)}
-            for fut in as_completed(futures):
-                b = futures[fut]
-                results[b] = fut.result()
-                done += len(batches[b])
-                if progress is not None:
-                    progress(done, total)
+            try:
+                for fut in as_completed(futures):
+                    b = futures[fut]
+                    results[b] = fut.result()
+                    done += len(batches[b])
+                    if progress is not None:
+                        progress(done, total)
+            except BaseException:  # Ctrl-C or a failed batch: nothing queued runs after it
+                for fut in futures:
+                    fut.cancel()
+                raise
     flat = [r for batch in results if batch is not None for r in batch]
     kept = sum(r.edge is not None for r in flat)
     log.info("ICP: %d of %d pairs kept", kept, total)

@@ -14,6 +14,11 @@ EXECUTOR_HELP = (
     "processes) or 'ray' (Ray tasks; needs pip install 'posegraph-map[ray]'). The outputs are the same."
 )
 RAY_ADDRESS_HELP = "With --executor ray: join this Ray cluster (e.g. 'auto', 'HEAD:6379', 'ray://HEAD:10001') instead of starting a local Ray."
+NO_CACHE_HELP = "Neither read nor write the front-end cache (~/.cache/posegraph-map, or $XDG_CACHE_HOME/posegraph-map)."
+
+
+def _with_no_cache(set_: list[str], no_cache: bool) -> list[str]:
+    return [*set_, "cache.enabled=false"] if no_cache else list(set_)
 
 
 def _sink(spawn: bool, connect: Optional[str], serve: bool) -> tuple[str, Optional[str]]:
@@ -37,6 +42,7 @@ def run_command(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars and no summary table."),
     executor: str = typer.Option("local", "--executor", help=EXECUTOR_HELP),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    no_cache: bool = typer.Option(False, "--no-cache", help=NO_CACHE_HELP),
 ) -> None:
     """Refine a scan session and write the map, QR map, cameras, hand-eye, report, recording and wall map.
 
@@ -47,13 +53,16 @@ def run_command(
       posegraph-map run SESSION --out OUT --set arm.sigma_translation_m=0.01 --set use_icp_edges=false
 
       posegraph-map run SESSION --out OUT --executor ray --ray-address auto
+
+    A rerun of the same session (after a crash, or with other back-end settings) reads each capture's
+    QR codes and cloud back from the front-end cache; --no-cache turns it off.
     """
     from posegraph_map.config import load_config
     from posegraph_map.executors import make_executor
     from posegraph_map.pipeline import run
     from posegraph_map.progress import make_progress
 
-    cfg = load_config(config, set_)
+    cfg = load_config(config, _with_no_cache(set_, no_cache))
     mode, url = _sink(spawn, connect, serve)
     pool = make_executor(executor, cfg.workers, ray_address)
     try:
@@ -85,6 +94,7 @@ def calibrate_command(
     easy_handeye: Optional[Path] = typer.Option(None, "--easy-handeye", help="Also write the hand-eye as easy_handeye's calibration YAML."),
     cameras_tum: Optional[Path] = typer.Option(None, "--cameras-tum", help="Also write the refined cameras as a TUM trajectory (for evo)."),
     report: Optional[Path] = typer.Option(None, "--report", help="Board workflow: also write a JSON report (per-view residuals, sigmas, observability)."),
+    no_cache: bool = typer.Option(False, "--no-cache", help=NO_CACHE_HELP),
 ) -> None:
     """Hand-eye calibration: run the graph, write only T_hand_camera with its covariance.
 
@@ -107,7 +117,7 @@ def calibrate_command(
     from posegraph_map.commands.board_calibrate import board_target_of, calibrate_on_board, refuse_existing, write_qr_exports
 
     refuse_existing(out, easy_handeye, cameras_tum, report)
-    cfg = load_config(config, set_)
+    cfg = load_config(config, _with_no_cache(set_, no_cache))
     board, loaded = board_target_of(session, target)
     if board is not None:
         calibrate_on_board(loaded, board, out, cfg, easy_handeye, cameras_tum, report, quiet)

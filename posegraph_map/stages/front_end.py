@@ -1,12 +1,24 @@
 """Stage 1, the front-end: per capture, decode and locate QR codes and prepare a small cloud.
 
-Runs on an executor (``config.workers`` local processes, or Ray tasks); the full-resolution images are not kept. The state a
-worker needs (session, config) lives in a ``FrontEndWorker`` object, handed to each process.
+Runs on an executor (``config.workers`` local processes, or Ray tasks); the full-resolution
+images are not kept. The state a worker needs (session, config, the cache context) lives in a
+``FrontEndWorker`` object, handed to each process. Each capture's result is kept in the
+front-end cache (``front_end_cache``) as soon as it is done, keyed by its image bytes, the
+camera, the front-end configuration and the code version, so a rerun reads it back instead.
+
+Errors: a worker's ``InputError`` reaches the caller as it was raised (it pickles); a local
+worker that dies (``BrokenProcessPool``) is not an answer, so the captures are finished in
+this process (those already done come back from the cache), which raises the real error if
+there is one. Ctrl-C reaches only this process (``workers.process_pool``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import logging
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,8 +27,11 @@ from posegraph_map.config import PipelineConfig
 from posegraph_map.datatypes import QRObservation
 from posegraph_map.errors import InputError
 from posegraph_map.executors import Executor, LocalExecutor
+from posegraph_map.front_end_cache import FrontEndCache, code_version
 from posegraph_map.progress import Progress
 from posegraph_map.session import Session
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -29,10 +44,26 @@ class CaptureFrontEnd:
     valid_depth_fraction: float
     timings: dict[str, float]
     qr_rejected: list[str] = field(default_factory=list)
+    from_cache: bool = False  # read back from the front-end cache (timings: reading and hashing only)
 
 
 FrontEnd = dict[int, CaptureFrontEnd]
 """The front-end of a session: capture id -> what was kept of it."""
+
+
+def cache_context(session: Session, config: PipelineConfig) -> str:
+    """Everything besides the images that decides a front-end result: camera, QR and cloud settings, code version."""
+    return json.dumps(
+        {"camera": dataclasses.asdict(session.camera), "qr": config.qr.model_dump(mode="json"),
+         "clouds": config.clouds.model_dump(mode="json"), "code": code_version(("stages/front_end.py",))},
+        sort_keys=True, default=str,
+    )
+
+
+def front_end_cache(config: PipelineConfig) -> FrontEndCache | None:
+    """The configured cache (None when ``cache.enabled`` is off)."""
+    c = config.cache
+    return FrontEndCache(c.folder, c.max_size_mb) if c.enabled else None
 
 
 @dataclass(frozen=True)
@@ -41,31 +72,39 @@ class FrontEndWorker:
 
     session: Session
     config: PipelineConfig
+    cache_context: str | None = None  # None: no cache
 
     def __call__(self, capture_index: int) -> CaptureFrontEnd:
-        from posegraph_map.clouds.prepare import CloudCache, prepare_cloud
+        session = self.session
+        capture = session.captures[capture_index]
+        t0 = time.perf_counter()
+        color_bytes, depth_bytes = session.read_image_bytes(capture)
+        cache = front_end_cache(self.config) if self.cache_context is not None else None
+        key = None
+        if cache is not None:
+            key = cache.key(capture.id, color_bytes, depth_bytes, self.cache_context)
+            cached = cache.load(key)
+            if cached is not None:
+                timings = {"read_s": time.perf_counter() - t0, "qr_s": 0.0, "cloud_s": 0.0}
+                return dataclasses.replace(cached, timings=timings, from_cache=True)
+        result = self._compute(capture, color_bytes, depth_bytes, t0)
+        if cache is not None:
+            cache.store(key, result)
+        return result
+
+    def _compute(self, capture, color_bytes: bytes, depth_bytes: bytes, t0: float) -> CaptureFrontEnd:
+        from posegraph_map.clouds.prepare import prepare_cloud
         from posegraph_map.qr.detect import detect_codes
 
         session, cfg = self.session, self.config
-        capture = session.captures[capture_index]
-        t0 = time.perf_counter()
-        color = session.read_color(capture)
-        depth = session.read_depth(capture)
+        color, depth = session.decode_images(capture, color_bytes, depth_bytes)
         t_read = time.perf_counter() - t0
         valid = float(np.count_nonzero(depth)) / depth.size
         detection = detect_codes(color, session.camera, depth if valid > 0 else None, capture.id, cfg.qr)
         t1 = time.perf_counter()
         cloud = None
         if valid > 0:
-            if cfg.cache_dir is not None:
-                cache = CloudCache(cfg.cache_dir)
-                cloud = cache.get_or_compute(
-                    [session.root / capture.color, session.root / capture.depth],
-                    lambda: prepare_cloud(depth, session.camera, color, cfg.clouds),
-                    extra=cfg.clouds.model_dump_json(),
-                )
-            else:
-                cloud = prepare_cloud(depth, session.camera, color, cfg.clouds)
+            cloud = prepare_cloud(depth, session.camera, color, cfg.clouds)
             if len(cloud) == 0:
                 cloud = None
         timings = {"read_s": t_read, "qr_s": detection.timings.get("total", 0.0), "cloud_s": time.perf_counter() - t1}
@@ -77,9 +116,27 @@ def run_front_end(session: Session, config: PipelineConfig, progress: Progress, 
     """Every capture through a ``FrontEndWorker``, on ``executor`` (default: ``config.workers`` forked processes)."""
     n = len(session.captures)
     executor = executor or LocalExecutor(config.workers)
+    cache = front_end_cache(config)
+    worker = FrontEndWorker(session, config, cache_context(session, config) if cache is not None else None)
     with progress.stage("front-end: QR codes and clouds", total=n) as advance:
-        results = executor.map(FrontEndWorker(session, config), range(n), on_done=advance)
+        try:
+            results = executor.map(worker, range(n), on_done=advance)
+        except BrokenProcessPool:
+            log.warning("a front-end worker process died; finishing the captures in this process")
+            results = [worker(k) for k in range(n)]
+    if cache is not None:
+        removed = cache.evict()
+        if removed:
+            log.info("front-end cache over %g MB: removed %d least recently used entries", config.cache.max_size_mb, removed)
     return {r.capture_id: r for r in results}
+
+
+def cache_summary(config: PipelineConfig, front: FrontEnd) -> dict:
+    """report.json's ``cache``: whether the front-end cache was used, and its hits and misses."""
+    if not config.cache.enabled:
+        return {"enabled": False}
+    hits = sum(fe.from_cache for fe in front.values())
+    return {"enabled": True, "hits": hits, "misses": len(front) - hits}
 
 
 def empty_depth_captures(session: Session, front: FrontEnd) -> list[int]:

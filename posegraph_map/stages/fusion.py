@@ -60,7 +60,11 @@ def fuse_captures(
 
     with progress.stage("fusion (TSDF)", total=len(session.captures)) as advance:
         fused = fuse(frames(advance), session.camera, config.fusion)
-    return FusedMap(np.asarray(fused.points, dtype=np.float64), _as_uint8(fused.colors))
+    points, colors = np.asarray(fused.points, dtype=np.float64), _as_uint8(fused.colors)
+    # The voxel hash map hands its surface points out in an order that changes from run to run;
+    # sorted, the map (and every sum over it downstream) is the same bytes for the same input.
+    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0])) if len(points) else np.zeros(0, int)
+    return FusedMap(points[order], colors[order] if len(colors) == len(points) else colors)
 
 
 def _as_uint8(colors) -> np.ndarray:

@@ -12,6 +12,7 @@ import numpy as np
 
 from posegraph_map.geometry import angle_between_rad, invert
 from posegraph_map.session import Truth
+from posegraph_map.stages.front_end import cache_summary
 
 PAPER_PREFIX = "paper_method_"
 """Prefix of the paper method's figures in ``report["truth"]`` (the summary table reads it)."""
@@ -65,6 +66,7 @@ def build_report(result, truth: Truth | None) -> dict:
         "front_end_per_capture_s": {
             k: _stats(fe.timings[k] for fe in front.values()) for k in ("read_s", "qr_s", "cloud_s")
         },
+        "cache": cache_summary(result.config, front),
         "warnings": result.warnings,
         "station_links": result.station_links.as_report() if result.station_links is not None else None,
         "advice": result.station_links.advice if result.station_links is not None else [],
