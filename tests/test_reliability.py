@@ -177,3 +177,29 @@ def test_outputs_are_identical_with_1_or_2_workers_across_reruns_and_from_the_ca
     assert cache["2 workers, cold cache"] == {"enabled": True, "hits": 0, "misses": n_captures}
     assert cache["2 workers, warm cache"] == {"enabled": True, "hits": n_captures, "misses": 0}
     assert cache["1 worker, no cache"] == {"enabled": False}
+
+
+def test_a_worker_that_dies_does_not_end_the_run(tiny_session, monkeypatch, caplog):
+    """BrokenProcessPool (a worker killed, out of memory, a crash in native code) is no answer: the parent finishes."""
+    from posegraph_map.config import PipelineConfig
+    from posegraph_map.progress import Progress
+    from posegraph_map.session import load_session
+    from posegraph_map.stages import front_end as fe
+
+    session = load_session(tiny_session(n_captures=8, width=64, height=48))
+    parent = os.getpid()
+    compute = fe.FrontEndWorker._compute
+
+    def dies_in_a_worker(self, capture, *args):
+        if os.getpid() != parent and capture.id == 5:
+            os._exit(9)  # like the OOM killer: no exception, no cleanup
+        return compute(self, capture, *args)
+
+    monkeypatch.setattr(fe.FrontEndWorker, "_compute", dies_in_a_worker)
+    cfg = PipelineConfig(workers=2, cache={"enabled": False})
+    with caplog.at_level("WARNING"):
+        front = fe.run_front_end(session, cfg, Progress())
+    assert list(front) == [c.id for c in session.captures]  # every capture, in capture order
+    assert "worker process died" in caplog.text
+    serial = fe.run_front_end(session, cfg.model_copy(update={"workers": 1}), Progress())
+    assert [fe_.valid_depth_fraction for fe_ in front.values()] == [fe_.valid_depth_fraction for fe_ in serial.values()]
