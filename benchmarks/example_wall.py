@@ -164,7 +164,7 @@ def code_quad_px(T_world_camera: np.ndarray, intrinsics, code: WallCode) -> np.n
 def write_example_recording(path, n_captures: int = 25, seed: int = 0) -> None:
     """A recording of a synthetic 25-capture scan of the concave wall, for the README screenshot."""
     from posegraph_map.geometry import invert, make_T, matrix_from_rotvec
-    from posegraph_map.viz.recorder import make_recorder
+    from posegraph_map.viz.sinks import make_recorder
     from posegraph_map.viz.summary import summary_markdown
 
     rng = np.random.default_rng(seed)

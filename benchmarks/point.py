@@ -14,6 +14,7 @@ pipeline over these images must spend; ``accuracy`` runs every method side by si
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import shutil
@@ -21,26 +22,24 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 from benchmarks.monitor import MemorySampler, StageProgress, cpu_s, maxrss_mb
 
-_FLOOR: dict = {}
+@dataclass(frozen=True)
+class _FloorWorker:
+    """Reads one capture's images and decodes its colour image (``session`` without its captures list)."""
 
+    session: object
 
-def _floor_init(session) -> None:
-    _FLOOR["session"] = session
+    def __call__(self, capture) -> int:
+        from posegraph_map.qr.detect import decode_image, to_gray
 
-
-def _floor_one(k: int) -> int:
-    from posegraph_map.qr.detect import decode_image, to_gray
-
-    session = _FLOOR["session"]
-    c = session.captures[k]
-    color = session.read_color(c)
-    session.read_depth(c)
-    codes, _ = decode_image(to_gray(color))
-    return len(codes)
+        color = self.session.read_color(capture)
+        self.session.read_depth(capture)
+        codes, _ = decode_image(to_gray(color))
+        return len(codes)
 
 
 def measure_floor(session_dir: Path, workers: int) -> dict:
@@ -52,13 +51,13 @@ def measure_floor(session_dir: Path, workers: int) -> dict:
     with MemorySampler() as mem:
         t = time.perf_counter()
         cpu0 = cpu_s()
+        worker = _FloorWorker(dataclasses.replace(session, captures=[]))
         if workers <= 1:
-            _floor_init(session)
-            decoded = sum(_floor_one(k) for k in range(n))
+            decoded = sum(map(worker, session.captures))
         else:
             ctx = multiprocessing.get_context("fork")
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_floor_init, initargs=(session,)) as pool:
-                decoded = sum(pool.map(_floor_one, range(n), chunksize=max(1, min(8, n // (4 * workers)))))
+            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+                decoded = sum(pool.map(worker, session.captures, chunksize=max(1, min(8, n // (4 * workers)))))
         floor_s = time.perf_counter() - t
         floor_cpu_s = cpu_s() - cpu0
     return {"captures": n, "floor_s": floor_s, "floor_cpu_s": floor_cpu_s, "load_s": t - t0, "codes_decoded": decoded, "workers": workers,

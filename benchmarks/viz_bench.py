@@ -49,7 +49,7 @@ def run_benchmark(out_dir: Path, n_captures: int = 25, n_points: int = 300_000) 
     t = time.perf_counter()
     import rerun  # noqa: F401  (timed on its own: paid once per process)
 
-    from posegraph_map.viz.recorder import make_recorder
+    from posegraph_map.viz.sinks import make_recorder
     from posegraph_map.viz.wall_map import WallCode, render_wall_map
 
     import_s = time.perf_counter() - t

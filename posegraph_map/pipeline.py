@@ -116,7 +116,7 @@ def run(
     executor=None,
 ) -> RunResult:
     """``posegraph-map run``: refine and write every output of the spec into OUT (``executor``: see ``refine``)."""
-    from posegraph_map.viz.recorder import make_recorder
+    from posegraph_map.viz.sinks import make_recorder
     from posegraph_map.viz.summary import summary_markdown
 
     cfg = config or PipelineConfig()

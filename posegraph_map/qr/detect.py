@@ -27,7 +27,8 @@ import cv2
 import numpy as np
 
 from posegraph_map.datatypes import CameraIntrinsics, QRObservation
-from posegraph_map.qr import opencv_decoder, zxing_decoder
+import posegraph_map.qr.opencv_decoder as opencv_decoder
+import posegraph_map.qr.zxing_decoder as zxing_decoder
 from posegraph_map.qr.config import QRConfig
 from posegraph_map.qr.corners import is_convex, quad_area_px, quad_center, quads_overlap, refine_corners_by_edges
 from posegraph_map.qr.locate import locate_code

@@ -8,6 +8,7 @@ own where zxing-cpp found nothing.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -25,14 +26,10 @@ class OpenCvResult:
     corners_px: np.ndarray  # 4x2 float64, pixel-centre convention
 
 
-_detector: cv2.QRCodeDetectorAruco | None = None
-
-
+@functools.cache
 def _get_detector() -> cv2.QRCodeDetectorAruco:
-    global _detector
-    if _detector is None:
-        _detector = cv2.QRCodeDetectorAruco()
-    return _detector
+    """One detector per process, built on first use (building it loads its models)."""
+    return cv2.QRCodeDetectorAruco()
 
 
 def _quads(points: np.ndarray | None) -> list[np.ndarray]:

@@ -3,7 +3,7 @@
 The algorithm never logs anything: the pipeline hands numpy arrays to a ``Recorder``
 after each stage. ``RerunRecorder`` (in ``rerun_recorder``, the one module that imports
 rerun) writes them to a rerun recording; ``NullRecorder`` drops them, for tests and for
-``--no-recording`` runs. ``make_recorder`` picks one from a mode string.
+``--no-recording`` runs. ``sinks.make_recorder`` picks one from a mode string.
 
 Conventions: poses are 4x4 float64 ``T_world_x`` (``p_world = T_world_x @ p_x``), points
 are Nx3 metres in the world frame (z up), pixels are on OpenCV's pixel-centre convention
@@ -12,7 +12,6 @@ at the *full* camera resolution (the recorder rescales them when it downsamples 
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Protocol, Sequence, runtime_checkable
 
 import numpy as np
@@ -110,31 +109,3 @@ class NullRecorder:
 
     def close(self) -> None:
         pass
-
-
-def make_recorder(
-    mode: RecorderMode = "save",
-    path: Path | str | None = None,
-    url: str | None = None,
-    application_id: str = "posegraph-map",
-    **options,
-) -> Recorder:
-    """The recorder for a mode.
-
-    ``save`` needs ``path`` (the .rrd file, e.g. ``OUT/recording.rrd``); ``connect`` uses
-    ``url`` (default: rerun's local viewer, ``rerun+http://127.0.0.1:9876/proxy``);
-    ``spawn`` starts a native viewer; ``serve`` hosts a gRPC server and a web viewer;
-    ``none`` returns a ``NullRecorder``. In the live modes a ``path`` also saves a copy.
-    Extra keyword ``options`` go to ``RerunRecorder`` (e.g. ``image_scale=0.5``).
-    """
-    if mode == "none":
-        return NullRecorder()
-    if mode not in ("save", "spawn", "connect", "serve"):
-        raise ValueError(f"unknown recorder mode {mode!r}: use save, spawn, connect, serve or none")
-    if mode == "save" and path is None:
-        raise ValueError("recorder mode 'save' needs a path for the .rrd file")
-    from posegraph_map.viz.rerun_recorder import RerunRecorder
-
-    return RerunRecorder(
-        mode=mode, path=None if path is None else Path(path), url=url, application_id=application_id, **options
-    )
