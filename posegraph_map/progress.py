@@ -73,3 +73,8 @@ def make_progress(quiet: bool = False) -> Progress:
     if sys.stderr.isatty():
         return RichProgress()
     return PlainProgress()
+
+
+def terminal_progress(show: bool) -> Progress:
+    """A rich bar when ``show`` (a terminal), otherwise silent: for commands whose stderr must stay one error line."""
+    return RichProgress() if show else Progress()

@@ -47,7 +47,7 @@ def import_images_command(
 
       posegraph-map import-images shots/ /tmp/s --poses matrix --intrinsics cam.yaml --target charuco:7x5:0.04:0.03:DICT_4X4_50
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from posegraph_map.progress import terminal_progress
 
     from posegraph_map.boards.targets import parse_target
     from posegraph_map.importers.images import import_images, list_images
@@ -55,12 +55,9 @@ def import_images_command(
     board = parse_target(target)
     kwargs = dict(poses=poses, intrinsics=intrinsics, target=board, pose_pattern=pose_pattern, mount=mount,
                   hand_eye_yaml=hand_eye, orientation=orientation)
-    if sys.stderr.isatty() and src_dir.is_dir():
-        with Progress(TextColumn("importing images"), BarColumn(), MofNCompleteColumn(), transient=True) as bar:
-            task = bar.add_task("images", total=len(list_images(src_dir)))
-            session = import_images(src_dir, session_dir, progress=lambda: bar.advance(task), **kwargs)
-    else:
-        session = import_images(src_dir, session_dir, **kwargs)
+    show_bar = sys.stderr.isatty() and src_dir.is_dir()
+    with terminal_progress(show_bar).stage("importing images", total=len(list_images(src_dir)) if show_bar else None) as advance:
+        session = import_images(src_dir, session_dir, progress=advance, **kwargs)
     cam = session.camera
     typer.echo(
         f"wrote {session.root}: {len(session.captures)} captures without depth, camera {cam.width}x{cam.height} "

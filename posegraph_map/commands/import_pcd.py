@@ -36,19 +36,14 @@ def import_pcd(
 
       posegraph-map import-pcd scans/ /tmp/wall && posegraph-map validate /tmp/wall
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from posegraph_map.progress import terminal_progress
 
     from posegraph_map.importers.pcd_folder import import_pcd_folder, list_clouds
 
     n_clouds = len(list_clouds(src_dir))
     kwargs = dict(angles=angles, station_yaml=station_yaml, hand_eye_yaml=hand_eye, depth_scale_m=depth_scale)
-    if sys.stderr.isatty():
-        columns = (TextColumn("importing clouds"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-        with Progress(*columns, transient=True) as bar:
-            task = bar.add_task("clouds", total=n_clouds)
-            session = import_pcd_folder(src_dir, session_dir, progress=lambda: bar.advance(task), **kwargs)
-    else:
-        session = import_pcd_folder(src_dir, session_dir, **kwargs)
+    with terminal_progress(sys.stderr.isatty()).stage("importing clouds", total=n_clouds) as advance:
+        session = import_pcd_folder(src_dir, session_dir, progress=advance, **kwargs)
     cam = session.camera
     typer.echo(
         f"wrote {session.root}: {len(session.captures)} captures, camera {cam.width}x{cam.height} "
