@@ -33,8 +33,12 @@ from benchmarks.monitor import MemorySampler, StageProgress, cpu_s
 from benchmarks.point import measure_floor
 
 
-def profile_run(session_dir: Path, workers: int, executor_name: str = "local", cprofile_top: int = 0) -> dict:
-    """The floor, then the run with its stage table (and the cProfile's top lines when asked)."""
+def profile_run(session_dir: Path, workers: int, executor_name: str = "local", cprofile_top: int = 0,
+                use_cache: bool = False) -> dict:
+    """The floor, then the run with its stage table (and the cProfile's top lines when asked).
+
+    The front-end cache is off unless ``use_cache``: a warm cache would skip the front-end.
+    """
     from posegraph_map.config import PipelineConfig
     from posegraph_map.executors import make_executor
     from posegraph_map.pipeline import run
@@ -42,6 +46,7 @@ def profile_run(session_dir: Path, workers: int, executor_name: str = "local", c
     load_before = os.getloadavg()[0]
     floor = measure_floor(session_dir, workers)
     cfg = PipelineConfig(workers=workers)
+    cfg.cache.enabled = use_cache
     executor = make_executor(executor_name, workers)
     stages = StageProgress()
     tmp = Path(tempfile.mkdtemp(prefix="pgm-profile-"))
@@ -75,6 +80,7 @@ def profile_run(session_dir: Path, workers: int, executor_name: str = "local", c
         "stages": stages.table(mem),
         "timings_s": {k: float(v) for k, v in result.timings.items()},
         "icp_edges": len(result.edges),
+        "cache": use_cache,
         "load_avg_1min": [load_before, os.getloadavg()[0]],
         "cprofile_top": top,
     }
@@ -120,8 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--executor", choices=("local", "ray"), default="local")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="print the N functions with the most cumulative time")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure as JSON")
+    ap.add_argument("--cache", action="store_true", help="use the front-end cache (default: off, every capture computed)")
     args = ap.parse_args(argv)
-    data = profile_run(args.session, args.workers, args.executor, args.cprofile)
+    data = profile_run(args.session, args.workers, args.executor, args.cprofile, args.cache)
     sys.stdout.write(format_table(data) + "\n")
     if data["cprofile_top"]:
         sys.stdout.write("\ncProfile of the driver process, by cumulative time:\n" + data["cprofile_top"] + "\n")

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from posegraph_map.clouds import CloudCache, CloudConfig, PrepareConfig, PreparedCloud, backproject, prepare_cloud
-from posegraph_map.clouds.prepare import block_downsample, voxel_downsample
+from posegraph_map.clouds.prepare import (
+    _backproject_with_pixels,
+    _valid_depth_median,
+    block_downsample,
+    block_downsample_image,
+    voxel_downsample,
+)
 from posegraph_map.testing import D435_640, look_at
 from posegraph_map.testing.clouds import PlaneWall, render_depth
 from posegraph_map.datatypes import CameraIntrinsics
@@ -59,6 +65,41 @@ def test_block_downsample_does_not_split_noisy_patch():
     assert np.std(blocks[:, 2] - 1.0) < 0.0005
     assert np.std(voxels[:, 2] - 1.0) > 0.001
 
+
+
+def _reference_blocks(depth, intrinsics, block_px, gate_m, stride, color):
+    """The per-pixel path: back-project every valid pixel, then ``block_downsample``."""
+    points, (v, u) = _backproject_with_pixels(depth, intrinsics, 0.2, 3.0, stride)
+    colors = None if color is None else color[v, u, :3]
+    return block_downsample(points, (v // stride, u // stride), block_px, gate_m, colors)
+
+
+@pytest.mark.parametrize("block_px,stride", [(5, 1), (7, 1), (4, 2), (1, 1)])
+def test_block_downsample_image_equals_the_per_pixel_path(block_px, stride):
+    # depth steps (gated pixels), holes, out-of-range pixels and partial blocks at the border
+    rng = np.random.default_rng(block_px * 10 + stride)
+    cam = CameraIntrinsics(67, 43, 60.0, 62.0, 33.1, 20.7)
+    depth = (900 + rng.normal(0, 4, (43, 67))).astype(np.uint16)
+    depth[:, 40:] += 80  # an 80 mm step: pixels across it are gated out of a block's centroid
+    depth[rng.random(depth.shape) < 0.2] = 0
+    depth[rng.random(depth.shape) < 0.02] = 150  # below min range
+    depth[rng.random(depth.shape) < 0.02] = 3500  # beyond max range
+    depth[:12, :20] = 0  # empty blocks
+    color = rng.integers(0, 256, (43, 67, 3), dtype=np.uint8)
+    ref_p, ref_c = _reference_blocks(depth, cam, block_px, 0.03, stride, color)
+    p, c = block_downsample_image(depth, cam, block_px, 0.03, 0.2, 3.0, stride, color)
+    assert len(ref_p) > 10
+    assert p.shape == ref_p.shape
+    np.testing.assert_allclose(p, ref_p, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(c, ref_c)
+    points, _ = _backproject_with_pixels(depth, cam, 0.2, 3.0, stride)
+    assert _valid_depth_median(depth[::stride, ::stride], cam.depth_scale, 0.2, 3.0) == float(np.median(points[:, 2]))
+
+
+def test_block_downsample_image_of_an_empty_depth_image():
+    p, c = block_downsample_image(np.zeros((6, 8), np.uint16), SMALL, 2, 0.03, color=np.zeros((6, 8, 3), np.uint8))
+    assert p.shape == (0, 3) and c.shape == (0, 3)
+    assert np.isnan(_valid_depth_median(np.zeros((6, 8), np.uint16), 0.001, 0.2, 3.0))
 
 def test_prepare_cloud_on_a_wall():
     T_world_camera = look_at(np.array([0.05, 0.0, 0.8]), np.array([0.0, 0.05, 0.0]))

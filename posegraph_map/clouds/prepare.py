@@ -148,6 +148,123 @@ def block_downsample(
     return centroids, mean_colors
 
 
+def _valid_depth_median(depth_u16: np.ndarray, depth_scale: float, min_range_m: float, max_range_m: float) -> float:
+    """np.median of the in-range depths in metres, from a histogram of the 16-bit values (no sort)."""
+    lo, hi = _depth_code_range(depth_scale, min_range_m, max_range_m)
+    if hi < lo:
+        return float("nan")
+    hist = np.bincount(depth_u16.ravel(), minlength=65536)[lo : hi + 1]
+    n = int(hist.sum())
+    if n == 0:
+        return float("nan")
+    cum = np.cumsum(hist)
+    a = lo + int(np.searchsorted(cum, (n - 1) // 2 + 1))  # the sorted values' (n-1)//2-th and n//2-th
+    b = lo + int(np.searchsorted(cum, n // 2 + 1))
+    return float(np.mean([a * depth_scale, b * depth_scale]))
+
+
+def block_downsample_image(
+    depth_u16: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    block_px: int,
+    depth_gate_m: float,
+    min_range_m: float = 0.2,
+    max_range_m: float = 3.0,
+    stride: int = 1,
+    color: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``block_downsample`` of the back-projected depth image, computed on the image grid.
+
+    The same blocks, gate and occupancy rule as back-projecting every valid pixel and calling
+    ``block_downsample`` (equal to floating-point rounding, tested), without building the
+    per-pixel cloud: in integer depth codes, exact per-block sums of d, u*d and v*d over the
+    kept pixels give the centroid ((sum u z - cx sum z) / fx / n, ...); the u and v weights
+    are applied after summing over a block's rows (columns), on arrays b times smaller.
+    ``color`` (HxWx3 or HxW uint8) gives the mean colour of the kept pixels.
+    """
+    import cv2
+
+    depth = np.asarray(depth_u16)
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise ValueError(
+            f"depth image is {depth.shape[1]}x{depth.shape[0]} but the camera is {intrinsics.width}x{intrinsics.height}"
+        )
+    b = max(1, int(block_px))
+    d = np.ascontiguousarray(depth[::stride, ::stride])
+    if d.dtype != np.uint16:
+        d = np.clip(d, 0, 65535).astype(np.uint16)
+    h, w = d.shape
+    bh, bw = -(-h // b), -(-w // b)
+    H, W = bh * b, bw * b
+    scale = intrinsics.depth_scale
+    lo, hi = _depth_code_range(scale, min_range_m, max_range_m)
+    empty = (np.zeros((0, 3)), None if color is None else np.zeros((0, 3), np.uint8))
+    if hi < lo:
+        return empty
+    dp = cv2.copyMakeBorder(d, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=0)
+    dv = cv2.bitwise_and(dp, dp, mask=cv2.inRange(dp, lo, hi))  # valid depth codes, 0 elsewhere
+
+    def block_sum(image: np.ndarray) -> np.ndarray:  # (H, W) -> (bh, bw), exact in int64
+        return image.reshape(bh, b, bw, b).sum(axis=(1, 3), dtype=np.int64)
+
+    count = block_sum(dv > 0).astype(np.float64)
+    mean_z = block_sum(dv) * scale / np.maximum(count, 1.0)
+    # the gate |d * scale - mean_z| <= gate as a per-block range of codes [glo, ghi] (glo >= 1)
+    glo = np.maximum(np.ceil((mean_z - depth_gate_m) / scale) - 1, 1)
+    ghi = np.floor((mean_z + depth_gate_m) / scale) + 1
+    for _ in range(2):
+        glo = np.where(np.abs(glo * scale - mean_z) <= depth_gate_m, glo, glo + 1)
+        ghi = np.where(np.abs(ghi * scale - mean_z) <= depth_gate_m, ghi, ghi - 1)
+    glo = np.clip(glo, 1, 65536).astype(np.int32)
+    ghi = np.clip(ghi, 0, 65535).astype(np.int32)
+    dv4 = dv.reshape(bh, b, bw, b)
+    keep = (dv4 >= glo[:, None, :, None]) & (dv4 <= ghi[:, None, :, None])
+    n = keep.sum(axis=(1, 3), dtype=np.int64).astype(np.float64)
+    occupied = n >= max(1.0, 0.25 * b * b)
+    if not occupied.any():
+        return empty
+    dk = (dv4 * keep).reshape(H, W)
+    col_sums = dk.reshape(bh, b, W).sum(axis=1, dtype=np.int64)  # (bh, W): each block row summed over its rows
+    row_sums = dk.reshape(H, bw, b).sum(axis=2, dtype=np.int64)  # (H, bw)
+    cols = np.arange(W, dtype=np.int64) * stride
+    rows = np.arange(H, dtype=np.int64)[:, None] * stride
+    sd = col_sums.reshape(bh, bw, b).sum(axis=2)
+    sud = (col_sums * cols).reshape(bh, bw, b).sum(axis=2)
+    svd = (row_sums * rows).reshape(bh, b, bw).sum(axis=1)
+    cnt = n[occupied]
+    sz = sd[occupied] * scale
+    centroids = np.stack(
+        [(sud[occupied] * scale - intrinsics.cx * sz) / intrinsics.fx / cnt,
+         (svd[occupied] * scale - intrinsics.cy * sz) / intrinsics.fy / cnt, sz / cnt], axis=1,
+    )
+    mean_colors = None
+    if color is not None:
+        c = np.asarray(color)
+        if c.shape[:2] != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"colour image shape {c.shape} does not match the camera {intrinsics.width}x{intrinsics.height}")
+        c = c[::stride, ::stride]
+        c = np.ascontiguousarray(c[..., :3] if c.ndim == 3 else np.repeat(c[..., None], 3, axis=2))
+        cp = cv2.copyMakeBorder(c, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=0)
+        ck = cp * keep.reshape(H, W)[..., None]
+        sums = ck.reshape(bh, b, W * 3).sum(axis=1, dtype=np.int64).reshape(bh, bw, b, 3).sum(axis=2)[occupied]
+        mean_colors = np.clip(np.round(sums / cnt[:, None]), 0, 255).astype(np.uint8)
+    return centroids, mean_colors
+
+
+def _depth_code_range(depth_scale: float, min_range_m: float, max_range_m: float) -> tuple[int, int]:
+    """The 16-bit depth values d >= 1 with min_range_m <= d * depth_scale <= max_range_m (as backprojection tests it)."""
+    lo = max(1, int(np.ceil(min_range_m / depth_scale - 1e-9)))
+    hi = min(65535, int(np.floor(max_range_m / depth_scale + 1e-9)))
+    while lo > 1 and (lo - 1) * depth_scale >= min_range_m:
+        lo -= 1
+    while lo <= hi and lo * depth_scale < min_range_m:
+        lo += 1
+    while hi < 65535 and (hi + 1) * depth_scale <= max_range_m:
+        hi += 1
+    while hi >= lo and hi * depth_scale > max_range_m:
+        hi -= 1
+    return lo, hi
+
 def estimate_normals(
     points: np.ndarray, neighbours: int, radius_m: float, viewpoint: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +288,7 @@ def estimate_normals(
     nb = points[idx]  # N x k x 3
     mean = (nb * w[..., None]).sum(axis=1) / np.maximum(cnt, 1)[:, None]
     d = (nb - mean[:, None, :]) * w[..., None]
-    cov = np.einsum("nki,nkj->nij", d, d)
+    cov = np.matmul(d.transpose(0, 2, 1), d)  # N x 3 x 3 (BLAS; einsum without optimize is 4x slower)
     _, vecs = np.linalg.eigh(cov)
     normals = vecs[:, :, 0]
     vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, float)
@@ -188,20 +305,16 @@ def prepare_cloud(
 ) -> PreparedCloud:
     """Back-project, voxel-downsample, fit normals (towards the camera), cap the size."""
     cfg = _prepare_section(config)
-    points, (v, u) = _backproject_with_pixels(depth_u16, intrinsics, cfg.min_range_m, cfg.max_range_m, cfg.stride_px)
-    median_depth = float(np.median(points[:, 2])) if len(points) else float("nan")
-    colors = None
-    if color is not None and cfg.keep_colors:
-        color = np.asarray(color)
-        if color.shape[:2] != (intrinsics.height, intrinsics.width):
-            raise ValueError(f"colour image shape {color.shape} does not match the camera {intrinsics.width}x{intrinsics.height}")
-        colors = color[v, u, :3] if color.ndim == 3 else np.repeat(color[v, u][:, None], 3, axis=1)
-    if cfg.downsample == "image-blocks" and len(points):
-        f = 0.5 * (intrinsics.fx + intrinsics.fy)
-        block_px = max(1, int(round(cfg.voxel_size_m * f / median_depth / cfg.stride_px)))
-        points, colors = block_downsample(points, (v // cfg.stride_px, u // cfg.stride_px), block_px,
-                                          cfg.block_depth_gate_m, colors)
+    color = None if color is None or not cfg.keep_colors else np.asarray(color)
+    if cfg.downsample == "image-blocks":
+        points, colors, median_depth = _image_blocks(depth_u16, intrinsics, color, cfg)
     else:
+        points, (v, u) = _backproject_with_pixels(depth_u16, intrinsics, cfg.min_range_m, cfg.max_range_m, cfg.stride_px)
+        median_depth = float(np.median(points[:, 2])) if len(points) else float("nan")
+        colors = None
+        if color is not None:
+            _check_color(color, intrinsics)
+            colors = color[v, u, :3] if color.ndim == 3 else np.repeat(color[v, u][:, None], 3, axis=1)
         points, colors = voxel_downsample(points, cfg.voxel_size_m, colors)
     if len(points) > cfg.max_points:
         rng = np.random.default_rng(cfg.seed)
@@ -218,6 +331,37 @@ def prepare_cloud(
         colors=None if colors is None else colors[ok],
         median_depth_m=median_depth,
     )
+
+
+def _check_color(color: np.ndarray, intrinsics: CameraIntrinsics) -> None:
+    if color.shape[:2] != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"colour image shape {color.shape} does not match the camera {intrinsics.width}x{intrinsics.height}")
+
+
+def _image_blocks(
+    depth_u16: np.ndarray, intrinsics: CameraIntrinsics, color: np.ndarray | None, cfg: PrepareConfig
+) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """Block centroids (and mean colours) at a block size of about voxel_size_m at the median depth; the median depth."""
+    depth = np.asarray(depth_u16)
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise ValueError(
+            f"depth image is {depth.shape[1]}x{depth.shape[0]} but the camera is {intrinsics.width}x{intrinsics.height}"
+        )
+    if intrinsics.has_distortion:
+        log.warning("back-projection ignores lens distortion %s", intrinsics.distortion)
+    if color is not None:
+        _check_color(color, intrinsics)
+    strided = depth[:: cfg.stride_px, :: cfg.stride_px]
+    if strided.dtype != np.uint16:
+        strided = np.clip(strided, 0, 65535).astype(np.uint16)
+    median_depth = _valid_depth_median(strided, intrinsics.depth_scale, cfg.min_range_m, cfg.max_range_m)
+    if not np.isfinite(median_depth):
+        return np.zeros((0, 3)), None if color is None else np.zeros((0, 3), np.uint8), median_depth
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    block_px = max(1, int(round(cfg.voxel_size_m * f / median_depth / cfg.stride_px)))
+    points, colors = block_downsample_image(depth, intrinsics, block_px, cfg.block_depth_gate_m, cfg.min_range_m,
+                                            cfg.max_range_m, cfg.stride_px, color)
+    return points, colors, median_depth
 
 
 def _prepare_section(config: CloudConfig | PrepareConfig | None) -> PrepareConfig:
