@@ -8,7 +8,6 @@ import pytest
 from posegraph_map.clouds import CloudCache, CloudConfig, PrepareConfig, PreparedCloud, backproject, prepare_cloud
 from posegraph_map.clouds.prepare import (
     _backproject_with_pixels,
-    _valid_depth_median,
     block_downsample,
     block_downsample_image,
     voxel_downsample,
@@ -16,6 +15,7 @@ from posegraph_map.clouds.prepare import (
 from posegraph_map.testing import D435_640, look_at
 from posegraph_map.testing.clouds import PlaneWall, render_depth
 from posegraph_map.datatypes import CameraIntrinsics
+from posegraph_map.depth_codes import valid_depth_median
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import transform_points
 
@@ -93,13 +93,13 @@ def test_block_downsample_image_equals_the_per_pixel_path(block_px, stride):
     np.testing.assert_allclose(p, ref_p, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(c, ref_c)
     points, _ = _backproject_with_pixels(depth, cam, 0.2, 3.0, stride)
-    assert _valid_depth_median(depth[::stride, ::stride], cam.depth_scale, 0.2, 3.0) == float(np.median(points[:, 2]))
+    assert valid_depth_median(depth[::stride, ::stride], cam.depth_scale, 0.2, 3.0) == float(np.median(points[:, 2]))
 
 
 def test_block_downsample_image_of_an_empty_depth_image():
     p, c = block_downsample_image(np.zeros((6, 8), np.uint16), SMALL, 2, 0.03, color=np.zeros((6, 8, 3), np.uint8))
     assert p.shape == (0, 3) and c.shape == (0, 3)
-    assert np.isnan(_valid_depth_median(np.zeros((6, 8), np.uint16), 0.001, 0.2, 3.0))
+    assert np.isnan(valid_depth_median(np.zeros((6, 8), np.uint16), 0.001, 0.2, 3.0))
 
 def test_prepare_cloud_on_a_wall():
     T_world_camera = look_at(np.array([0.05, 0.0, 0.8]), np.array([0.0, 0.05, 0.0]))

@@ -27,6 +27,7 @@ import open3d.core as o3c
 
 from posegraph_map.backend.config import FusionConfig
 from posegraph_map.datatypes import CameraIntrinsics
+from posegraph_map.depth_codes import as_depth_codes, in_range_mask, valid_depth_median
 from posegraph_map.geometry import invert, transform_points
 
 log = logging.getLogger(__name__)
@@ -55,12 +56,10 @@ def _to_uint8(colors: np.ndarray) -> np.ndarray:
 
 def _masked_depth(depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig) -> tuple[np.ndarray, float]:
     """Depth with out-of-range pixels set to 0, and the median valid depth in metres (nan if none)."""
-    z = depth.astype(np.float64) * intrinsics.depth_scale
-    bad = (depth == 0) | (z < config.depth_min_m) | (z > config.depth_max_m)
-    out = depth.copy()
-    out[bad] = 0
-    valid = z[~bad]
-    return out, float(np.median(valid)) if valid.size else float("nan")
+    codes = as_depth_codes(depth)
+    ok = in_range_mask(codes, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m)
+    out = np.where(ok, codes, np.uint16(0))
+    return out, valid_depth_median(out, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m)
 
 
 def repeats_for_depth(median_depth_m: float, config: FusionConfig) -> int:
@@ -129,12 +128,15 @@ def fuse(
                 )
             if coords.shape[0] == 0:
                 continue
-        for _ in range(repeats_for_depth(median_z, config)):
+        def integrate_once() -> None:
             if with_color and color_img is not None:
                 vbg.integrate(coords, depth_img, color_img, K, K, extrinsic, depth_scale, config.depth_max_m, trunc)
             else:
                 vbg.integrate(coords, depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc)
-            n_integrations += 1
+
+        repeats = repeats_for_depth(median_z, config)
+        _integrate_with_weight(vbg, coords, repeats, integrate_once)
+        n_integrations += repeats
         if progress is not None:
             progress(n_frames)
 
@@ -167,6 +169,29 @@ def fuse(
     }
     log.info("TSDF: %d frames, %d blocks, %d points", n_frames, blocks, len(points))
     return result
+
+
+def _integrate_with_weight(vbg, coords, weight: int, integrate_once: Callable[[], None]) -> None:
+    """One integration that counts ``weight`` times: the same TSDF, colour and weight as ``weight`` repeats.
+
+    Open3D's update is a running mean, (w t + d) / (w + 1) with weight w + 1; integrating the
+    same frame k times gives (w t + k d) / (w + k) with weight w + k. So the touched blocks'
+    weights are divided by k before one integration and multiplied by k after it:
+    (w/k t + d) / (w/k + 1) = (w t + k d) / (w + k), and (w/k + 1) k = w + k (equal to float32
+    rounding). One integration instead of k: the TSDF's cost no longer grows with the weight.
+    """
+    if weight <= 1:
+        integrate_once()
+        return
+    hashmap = vbg.hashmap()
+    hashmap.activate(coords)  # integrate would activate them too; now their buffer indices are fixed
+    buf, found = hashmap.find(coords)
+    idx = buf[found].to(o3c.int64).numpy()
+    w = vbg.attribute("weight").numpy()  # a view of the voxel weights, (capacity, r, r, r, 1)
+    w[idx] /= weight
+    integrate_once()
+    w = vbg.attribute("weight").numpy()
+    w[idx] *= weight
 
 
 def vbg_probe_blocks(depth_img, K, extrinsic, depth_scale: float, config: FusionConfig, trunc: float) -> int:

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from posegraph_map.clouds.config import CloudConfig, PrepareConfig
 from posegraph_map.datatypes import CameraIntrinsics
+from posegraph_map.depth_codes import as_depth_codes, depth_code_range, valid_depth_median
 from posegraph_map.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -148,21 +149,6 @@ def block_downsample(
     return centroids, mean_colors
 
 
-def _valid_depth_median(depth_u16: np.ndarray, depth_scale: float, min_range_m: float, max_range_m: float) -> float:
-    """np.median of the in-range depths in metres, from a histogram of the 16-bit values (no sort)."""
-    lo, hi = _depth_code_range(depth_scale, min_range_m, max_range_m)
-    if hi < lo:
-        return float("nan")
-    hist = np.bincount(depth_u16.ravel(), minlength=65536)[lo : hi + 1]
-    n = int(hist.sum())
-    if n == 0:
-        return float("nan")
-    cum = np.cumsum(hist)
-    a = lo + int(np.searchsorted(cum, (n - 1) // 2 + 1))  # the sorted values' (n-1)//2-th and n//2-th
-    b = lo + int(np.searchsorted(cum, n // 2 + 1))
-    return float(np.mean([a * depth_scale, b * depth_scale]))
-
-
 def block_downsample_image(
     depth_u16: np.ndarray,
     intrinsics: CameraIntrinsics,
@@ -190,14 +176,12 @@ def block_downsample_image(
             f"depth image is {depth.shape[1]}x{depth.shape[0]} but the camera is {intrinsics.width}x{intrinsics.height}"
         )
     b = max(1, int(block_px))
-    d = np.ascontiguousarray(depth[::stride, ::stride])
-    if d.dtype != np.uint16:
-        d = np.clip(d, 0, 65535).astype(np.uint16)
+    d = as_depth_codes(depth[::stride, ::stride])
     h, w = d.shape
     bh, bw = -(-h // b), -(-w // b)
     H, W = bh * b, bw * b
     scale = intrinsics.depth_scale
-    lo, hi = _depth_code_range(scale, min_range_m, max_range_m)
+    lo, hi = depth_code_range(scale, min_range_m, max_range_m)
     empty = (np.zeros((0, 3)), None if color is None else np.zeros((0, 3), np.uint8))
     if hi < lo:
         return empty
@@ -250,20 +234,6 @@ def block_downsample_image(
         mean_colors = np.clip(np.round(sums / cnt[:, None]), 0, 255).astype(np.uint8)
     return centroids, mean_colors
 
-
-def _depth_code_range(depth_scale: float, min_range_m: float, max_range_m: float) -> tuple[int, int]:
-    """The 16-bit depth values d >= 1 with min_range_m <= d * depth_scale <= max_range_m (as backprojection tests it)."""
-    lo = max(1, int(np.ceil(min_range_m / depth_scale - 1e-9)))
-    hi = min(65535, int(np.floor(max_range_m / depth_scale + 1e-9)))
-    while lo > 1 and (lo - 1) * depth_scale >= min_range_m:
-        lo -= 1
-    while lo <= hi and lo * depth_scale < min_range_m:
-        lo += 1
-    while hi < 65535 and (hi + 1) * depth_scale <= max_range_m:
-        hi += 1
-    while hi >= lo and hi * depth_scale > max_range_m:
-        hi -= 1
-    return lo, hi
 
 def estimate_normals(
     points: np.ndarray, neighbours: int, radius_m: float, viewpoint: np.ndarray | None = None
@@ -352,9 +322,7 @@ def _image_blocks(
     if color is not None:
         _check_color(color, intrinsics)
     strided = depth[:: cfg.stride_px, :: cfg.stride_px]
-    if strided.dtype != np.uint16:
-        strided = np.clip(strided, 0, 65535).astype(np.uint16)
-    median_depth = _valid_depth_median(strided, intrinsics.depth_scale, cfg.min_range_m, cfg.max_range_m)
+    median_depth = valid_depth_median(strided, intrinsics.depth_scale, cfg.min_range_m, cfg.max_range_m)
     if not np.isfinite(median_depth):
         return np.zeros((0, 3)), None if color is None else np.zeros((0, 3), np.uint8), median_depth
     f = 0.5 * (intrinsics.fx + intrinsics.fy)
