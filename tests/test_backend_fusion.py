@@ -86,3 +86,40 @@ def test_depth_range_and_block_cap():
 def test_empty_input():
     result = fuse([], K)
     assert result.points.shape == (0, 3) and result.stats["frames"] == 0
+
+
+def test_one_weighted_integration_equals_repeats():
+    """_integrate_with_weight(k) leaves the voxels as k repeated integrations would (to float32 rounding)."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from posegraph_map.backend.fusion import _integrate_with_weight
+    from posegraph_map.geometry import invert
+
+    frames = _frames([0.45, 0.5, 0.55, 0.6], seed=4)
+    Kt = o3c.Tensor(K.K, o3c.float64)
+
+    def volume(weighted: bool):
+        vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32,) * 3, ((1), (1), (3)), 0.005, 8,
+                                            4000, o3c.Device("CPU:0"))
+        for i, (color, depth, T) in enumerate(frames):
+            d, c = o3d.t.geometry.Image(depth), o3d.t.geometry.Image(color)
+            ext = o3c.Tensor(invert(T), o3c.float64)
+            coords = vbg.compute_unique_block_coordinates(d, Kt, ext, 1000.0, 1.5, 4.0)
+            k = (1, 3, 2, 4)[i]
+            once = lambda: vbg.integrate(coords, d, c, Kt, Kt, ext, 1000.0, 1.5, 4.0)  # noqa: E731
+            if weighted:
+                _integrate_with_weight(vbg, coords, k, once)
+            else:
+                for _ in range(k):
+                    once()
+        hm = vbg.hashmap()
+        buf = hm.active_buf_indices().to(o3c.int64)
+        order = np.lexsort(hm.key_tensor()[buf].numpy().T)
+        return {name: vbg.attribute(name)[buf].numpy()[order] for name in ("tsdf", "weight", "color")}
+
+    repeated, weighted = volume(False), volume(True)
+    assert repeated["weight"].max() == 10.0  # 1 + 3 + 2 + 4 where all four frames see the wall
+    for name in ("tsdf", "weight", "color"):
+        assert repeated[name].shape == weighted[name].shape
+        np.testing.assert_allclose(weighted[name], repeated[name], rtol=1e-5, atol=1e-5, err_msg=name)
