@@ -29,7 +29,10 @@ class IcpEdges:
 def icp_edges(
     session: Session, front: FrontEnd, priors: ArmPriors, config: PipelineConfig, progress: Progress, executor=None,
 ) -> IcpEdges:
-    """Register the candidate pairs (on ``executor``, default local processes); none when ``config.use_icp_edges`` is off."""
+    """Register the candidate pairs (on ``executor``, default local processes); none when ``config.use_icp_edges`` is off.
+
+    With several stations and ``stations.enabled`` only pairs within a station are registered.
+    """
     from posegraph_map.clouds.pairs import candidate_pairs
     from posegraph_map.clouds.registration import register_pairs
 
@@ -42,6 +45,11 @@ def icp_edges(
     }
     depths = {cid: clouds[cid].median_depth_m for cid in clouds}
     pairs = candidate_pairs(poses, session.camera, config.clouds, median_depth_m=depths)
+    if config.stations.enabled and len(session.stations) > 1:
+        # the graph joins stations by one factor per station pair (stages/graph.py drops the
+        # capture edges across stations): registering those pairs would be work thrown away
+        station_of = {c.id: c.station for c in session.captures}
+        pairs = [p for p in pairs if station_of[p[0]] == station_of[p[1]]]
     with progress.stage("ICP edges", total=len(pairs)) as advance:
         done_before = [0]
 
