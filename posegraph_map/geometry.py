@@ -19,6 +19,8 @@ Tangent-space order everywhere is GTSAM's Pose3 order: rotation first, then tran
 
 from __future__ import annotations
 
+import math
+
 from typing import Literal
 
 import numpy as np
@@ -31,6 +33,7 @@ EULER_CONVENTIONS: tuple[str, ...] = ("kinova-euler-xyz", "rpy-zyx")
 ROTATION_TOLERANCE = 1e-6
 _GIMBAL_COS = 1e-12  # |cos(middle angle)| below this is treated as exact gimbal lock
 _SMALL_ANGLE_RAD = 1e-2  # below this the SE(3) series are evaluated by Taylor expansion
+_EYE3 = np.eye(3)
 
 
 # --------------------------------------------------------------------------- rotations
@@ -91,13 +94,79 @@ def matrix_from_quat_xyzw(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def rotvec_from_matrix(R: np.ndarray) -> np.ndarray:
-    """SO(3) log: rotation vector (axis * angle in radians)."""
-    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+    """SO(3) log: rotation vector (axis * angle in radians).
+
+    scipy's ``Rotation.from_matrix(R).as_rotvec()`` (the same steps: a matrix that is not
+    orthogonal to 1e-12 is first replaced by its nearest rotation, U V^T of its SVD; the
+    quaternion from the largest of the diagonal and the trace; the canonical sign) written out
+    for one 3x3 matrix: scipy's array-API path costs ~100 us a call, and the arm model's
+    Jacobian calls this tens of thousands of times. Stacks of matrices go to scipy.
+    """
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3):
+        return Rotation.from_matrix(R).as_rotvec()
+    (a, b, c), (d, e, f), (g, h, k) = R.tolist()  # Python floats: no numpy scalar overhead
+    det = a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g)
+    if not det > 0:
+        raise ValueError(f"Non-positive determinant (left-handed or null coordinate frame) in rotation matrix: {R}.")
+    gram = R @ R.T
+    if not np.all(np.abs(gram - _EYE3) <= 1e-12 + 1e-5 * _EYE3):
+        U, _, Vt = np.linalg.svd(R)
+        (a, b, c), (d, e, f), (g, h, k) = (U @ Vt).tolist()
+    m = ((a, b, c), (d, e, f), (g, h, k))
+    trace = a + e + k
+    diag = (a, e, k, trace)
+    choice = max(range(4), key=diag.__getitem__)  # the first maximum, as np.argmax
+    if choice == 3:
+        q = [h - f, c - g, d - b, 1.0 + trace]
+    else:
+        i = choice
+        j, l = (i + 1) % 3, (i + 2) % 3
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[i] = 1.0 - trace + 2.0 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[l] = m[l][i] + m[i][l]
+        q[3] = m[l][j] - m[j][l]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    q = [x / norm for x in q]
+    for i in (3, 0, 1, 2):  # canonical: the first non-zero of (w, x, y, z) positive
+        if q[i] != 0.0:
+            if q[i] < 0.0:
+                q = [-x for x in q]
+            break
+    angle = 2.0 * math.atan2(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), q[3])
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
+    else:
+        scale = angle / math.sin(angle / 2.0)
+    return np.array([scale * q[0], scale * q[1], scale * q[2]])
 
 
 def matrix_from_rotvec(rotvec_rad: np.ndarray) -> np.ndarray:
-    """SO(3) exp of a rotation vector (axis * angle in radians)."""
-    return Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=float)).as_matrix()
+    """SO(3) exp of a rotation vector (axis * angle in radians).
+
+    scipy's ``Rotation.from_rotvec(r).as_matrix()`` (the same quaternion and matrix formulas)
+    written out for one vector, in Python floats; stacks of vectors go to scipy.
+    """
+    r = np.asarray(rotvec_rad, dtype=float)
+    if r.shape != (3,):
+        return Rotation.from_rotvec(r).as_matrix()
+    rx, ry, rz = r.tolist()
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 0.5 - a2 / 48 + a2 * a2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    x, y, z, w = rx * scale, ry * scale, rz * scale, math.cos(angle / 2)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array([
+        [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+        [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+        [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
+    ])
 
 
 def matrix_from_euler(angles_rad: np.ndarray, convention: EulerConvention) -> np.ndarray:

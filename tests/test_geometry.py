@@ -297,3 +297,24 @@ def test_perturb_has_the_requested_sigmas():
     xis = np.array([g.se3_log(g.invert(T) @ g.perturb(T, 0.002, 0.01, rng)) for _ in range(4000)])
     np.testing.assert_allclose(xis[:, :3].std(axis=0), 0.01, rtol=0.06)
     np.testing.assert_allclose(xis[:, 3:].std(axis=0), 0.002, rtol=0.06)
+
+
+def test_rotvec_and_its_inverse_are_scipy_bit_for_bit():
+    """The hand-written single-matrix paths give scipy's results exactly (small, large, near-pi, non-orthogonal)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    for k in range(600):
+        rv = rng.normal(size=3)
+        rv *= [0.0, 1e-9, 1e-4, 1e-3, 1e-2, 1.0, np.pi - 1e-6, np.pi, 3.0, 7.0][k % 10] / np.linalg.norm(rv)
+        R = Rotation.from_rotvec(rv).as_matrix()
+        np.testing.assert_array_equal(g.matrix_from_rotvec(rv), R)
+        noisy = R + rng.normal(size=(3, 3)) * (1e-9 if k % 2 else 1e-13)  # SVD-projected / accepted as is
+        for M in (R, noisy):
+            np.testing.assert_array_equal(g.rotvec_from_matrix(M), Rotation.from_matrix(M).as_rotvec())
+    for M in (np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])):
+        np.testing.assert_array_equal(g.rotvec_from_matrix(M), Rotation.from_matrix(M).as_rotvec())
+    with pytest.raises(ValueError, match="determinant"):
+        g.rotvec_from_matrix(-np.eye(3))
+    stack = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0])])  # stacks still go to scipy
+    np.testing.assert_array_equal(g.rotvec_from_matrix(stack), Rotation.from_matrix(stack).as_rotvec())
