@@ -89,7 +89,7 @@ def test_empty_input():
 
 
 def test_one_weighted_integration_equals_repeats():
-    """_integrate_with_weight(k) leaves the voxels as k repeated integrations would (to float32 rounding)."""
+    """_integrate_with_weight(k) leaves the voxels as k repeated integrations would (weights exactly, TSDF to rounding)."""
     import open3d as o3d
     import open3d.core as o3c
 
@@ -101,7 +101,7 @@ def test_one_weighted_integration_equals_repeats():
 
     def volume(weighted: bool):
         vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32,) * 3, ((1), (1), (3)), 0.005, 8,
-                                            4000, o3c.Device("CPU:0"))
+                                            64, o3c.Device("CPU:0"))  # small: the map rehashes as it grows
         for i, (color, depth, T) in enumerate(frames):
             d, c = o3d.t.geometry.Image(depth), o3d.t.geometry.Image(color)
             ext = o3c.Tensor(invert(T), o3c.float64)
@@ -120,6 +120,7 @@ def test_one_weighted_integration_equals_repeats():
 
     repeated, weighted = volume(False), volume(True)
     assert repeated["weight"].max() == 10.0  # 1 + 3 + 2 + 4 where all four frames see the wall
+    np.testing.assert_array_equal(weighted["weight"], repeated["weight"])
     for name in ("tsdf", "weight", "color"):
         assert repeated[name].shape == weighted[name].shape
         np.testing.assert_allclose(weighted[name], repeated[name], rtol=1e-5, atol=1e-5, err_msg=name)

@@ -178,20 +178,26 @@ def _integrate_with_weight(vbg, coords, weight: int, integrate_once: Callable[[]
     same frame k times gives (w t + k d) / (w + k) with weight w + k. So the touched blocks'
     weights are divided by k before one integration and multiplied by k after it:
     (w/k t + d) / (w/k + 1) = (w t + k d) / (w + k), and (w/k + 1) k = w + k (equal to float32
-    rounding). One integration instead of k: the TSDF's cost no longer grows with the weight.
+    rounding; the weights, whole counts, exactly). One integration instead of k: the TSDF's cost no longer
+    grows with the weight.
     """
     if weight <= 1:
         integrate_once()
         return
-    hashmap = vbg.hashmap()
-    hashmap.activate(coords)  # integrate would activate them too; now their buffer indices are fixed
-    buf, found = hashmap.find(coords)
-    idx = buf[found].to(o3c.int64).numpy()
+    # Blocks not allocated yet have weight 0 (nothing to divide); integrate allocates them and
+    # may rehash the map, moving every block's buffer index: look the blocks up again after it.
+    # (Activating through vbg.hashmap() here would not do: it returns a copy of the map.)
+    def touched() -> np.ndarray:
+        buf, found = vbg.hashmap().find(coords)
+        return buf[found].to(o3c.int64).numpy()
+
     w = vbg.attribute("weight").numpy()  # a view of the voxel weights, (capacity, r, r, r, 1)
+    idx = touched()
     w[idx] /= weight
     integrate_once()
     w = vbg.attribute("weight").numpy()
-    w[idx] *= weight
+    idx = touched()
+    w[idx] = np.rint(w[idx] * weight)  # weights are whole counts (each integration adds 1): exact again
 
 
 def vbg_probe_blocks(depth_img, K, extrinsic, depth_scale: float, config: FusionConfig, trunc: float) -> int:
