@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol
 
 from posegraph_map.errors import InputError, PosegraphMapError, RotationError
-from posegraph_map.workers import process_pool
+from posegraph_map.workers import WorkerPool
 
 OnDone = Callable[[int], None] | None
 
@@ -48,18 +48,6 @@ def default_chunksize(n: int, workers: int) -> int:
 
 # --------------------------------------------------------------------------- local
 
-_FORKED_FN: dict[str, Callable] = {}
-
-
-def _forked_init(fn: Callable) -> None:
-    _FORKED_FN["fn"] = fn
-
-
-def _forked_chunk(chunk: list) -> list:
-    fn = _FORKED_FN["fn"]
-    return [fn(item) for item in chunk]
-
-
 class LocalExecutor:
     """A forked process pool of ``workers`` processes; in this process when ``workers`` is 1
     or there are fewer than ``min_parallel`` items (starting processes would cost more)."""
@@ -80,14 +68,9 @@ class LocalExecutor:
                     on_done(1)
             return out
         size = chunksize or default_chunksize(len(items), self.workers)
-        out = []
-        # workers ignore Ctrl-C (the parent alone handles it) and queued chunks are cancelled on any exception
-        with process_pool(self.workers, initializer=_forked_init, initargs=(fn,)) as pool:
-            for chunk in pool.map(_forked_chunk, _chunks(items, size)):
-                out.extend(chunk)
-                if on_done is not None:
-                    on_done(len(chunk))
-        return out
+        # fn is forked into each worker process, which keeps it (workers.WorkerPool); Ctrl-C reaches only this process
+        with WorkerPool(self.workers, args=(fn,)) as pool:
+            return pool.map(items, size, on_done)
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int = 1, window: int = 4) -> Iterator:
         return map(fn, items)

@@ -31,6 +31,7 @@ from posegraph_map.clouds.information import (
 )
 from posegraph_map.clouds.prepare import PreparedCloud
 from posegraph_map.datatypes import IcpEdge
+from posegraph_map.executors import LocalExecutor
 from posegraph_map.geometry import invert, se3_exp, se3_log
 
 log = logging.getLogger(__name__)
@@ -241,14 +242,6 @@ def register_pair(
 
 # --------------------------------------------------------------------------- many pairs
 
-_WORKER_STATE: dict = {}
-
-
-def _worker_init(clouds: Mapping[int, PreparedCloud], config: CloudConfig) -> None:
-    _WORKER_STATE["clouds"] = clouds
-    _WORKER_STATE["config"] = config
-
-
 def _run_batch(
     batch: list[tuple[int, int, np.ndarray, float]], clouds: Mapping[int, PreparedCloud], config: CloudConfig
 ) -> list[PairResult]:
@@ -258,10 +251,6 @@ def _run_batch(
         res.predicted_overlap = predicted
         out.append(res)
     return out
-
-
-def _worker_run(batch: list[tuple[int, int, np.ndarray, float]]) -> list[PairResult]:
-    return _run_batch(batch, _WORKER_STATE["clouds"], _WORKER_STATE["config"])
 
 
 def _pose_lookup(T_world_camera: Mapping[int, np.ndarray] | Sequence[np.ndarray]) -> Callable[[int], np.ndarray]:
@@ -294,6 +283,10 @@ def register_all(
     batches = [jobs[k : k + batch_size] for k in range(0, total, batch_size)]
     results: list[list[PairResult] | None] = [None] * len(batches)
     done = 0
+    run = partial(_run_batch, clouds=clouds, config=cfg)
+    if executor is None and workers > 1 and len(batches) > 1 and cfg.registration.parallel != "thread":
+        # forked workers: the clouds reach them without pickling (copy-on-write) and stay there; Ctrl-C reaches only this process
+        executor = LocalExecutor(workers, min_parallel=2)
     if executor is not None and not (executor.name == "local" and cfg.registration.parallel == "thread"):
         finished = [0]
 
@@ -302,24 +295,15 @@ def register_all(
             if progress is not None:
                 progress(min(total, finished[0] * batch_size), total)
 
-        results = executor.map(partial(_run_batch, clouds=clouds, config=cfg), batches, chunksize=1, on_done=on_done)
+        results = executor.map(run, batches, chunksize=1, on_done=on_done)
     elif workers <= 1 or len(batches) <= 1:
         for b, batch in enumerate(batches):
-            results[b] = _run_batch(batch, clouds, cfg)
+            results[b] = run(batch)
             done += len(batch)
             if progress is not None:
                 progress(done, total)
     else:
-        if cfg.registration.parallel == "thread":
-            pool_cm = ThreadPoolExecutor(workers)
-            run = partial(_run_batch, clouds=clouds, config=cfg)
-        else:
-            # fork: the clouds reach the workers without pickling (copy-on-write); Ctrl-C reaches only this process
-            from posegraph_map.workers import process_pool
-
-            pool_cm = process_pool(workers, initializer=_worker_init, initargs=(clouds, cfg))
-            run = _worker_run
-        with pool_cm as pool:
+        with ThreadPoolExecutor(workers) as pool:
             futures = {pool.submit(run, batch): b for b, batch in enumerate(batches)}
             try:
                 for fut in as_completed(futures):

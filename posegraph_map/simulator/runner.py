@@ -84,44 +84,40 @@ class SimulationSummary:
 
 # --------------------------------------------------------------------------- workers
 
-_RENDERER: Renderer | None = None
-_WORKER_CTX: dict = {}
+class RenderWorker:
+    """Renders a capture and writes its files; built once per worker process (the renderer and where to write)."""
 
+    def __init__(self, payload: dict):
+        self.renderer = Renderer(payload["wall"], payload["texture"], payload["sensor"], payload["imaging"])
+        self.root = Path(payload["root"])
+        self.layout = payload["layout"]
 
-def _init_worker(payload: dict) -> None:
-    global _RENDERER, _WORKER_CTX
-    _RENDERER = Renderer(payload["wall"], payload["texture"], payload["sensor"], payload["imaging"])
-    _WORKER_CTX = payload
+    def __call__(self, task: tuple[RenderJob, dict]) -> dict:
+        import cv2
 
+        job, files = task
+        root = self.root
+        rgb, depth, _ = self.renderer.render(job)
+        if self.layout == "pcd":
+            from posegraph_map.importers.pcd import write_organized_pcd
 
-def _render_and_write(task: tuple[RenderJob, dict]) -> dict:
-    import cv2
-
-    job, files = task
-    if _RENDERER is None:
-        raise RuntimeError("render worker used before _init_worker")
-    root = Path(_WORKER_CTX["root"])
-    rgb, depth, _ = _RENDERER.render(job)
-    if _WORKER_CTX["layout"] == "pcd":
-        from posegraph_map.importers.pcd import write_organized_pcd
-
-        pts = depth_to_points(depth, _RENDERER.camera).astype(np.float32)
-        write_organized_pcd(root / files["pcd"], pts, rgb, binary=True)
-        (root / files["pose"]).write_text(files["pose_text"])
-    else:
-        bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-        if files["color"].endswith(".jpg"):
-            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(files["jpeg_quality"])])
+            pts = depth_to_points(depth, self.renderer.camera).astype(np.float32)
+            write_organized_pcd(root / files["pcd"], pts, rgb, binary=True)
+            (root / files["pose"]).write_text(files["pose_text"])
         else:
-            ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-        if not ok:
-            raise OSError(f"could not encode {files['color']}")
-        (root / files["color"]).write_bytes(buf.tobytes())
-        ok, buf = cv2.imencode(".png", depth, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-        if not ok:
-            raise OSError(f"could not encode {files['depth']}")
-        (root / files["depth"]).write_bytes(buf.tobytes())
-    return {"id": job.capture_id, "valid_depth": float(np.count_nonzero(depth)) / depth.size}
+            bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+            if files["color"].endswith(".jpg"):
+                ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(files["jpeg_quality"])])
+            else:
+                ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+            if not ok:
+                raise OSError(f"could not encode {files['color']}")
+            (root / files["color"]).write_bytes(buf.tobytes())
+            ok, buf = cv2.imencode(".png", depth, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+            if not ok:
+                raise OSError(f"could not encode {files['depth']}")
+            (root / files["depth"]).write_bytes(buf.tobytes())
+        return {"id": job.capture_id, "valid_depth": float(np.count_nonzero(depth)) / depth.size}
 
 
 # --------------------------------------------------------------------------- public API
@@ -212,18 +208,18 @@ def _render_all(plan: ScanPlan, root: Path, layout: str, workers: int | None, pr
         workers = 1  # starting processes costs more than rendering a handful of images
     done = 0
     if workers <= 1:
-        _init_worker(payload)
+        render = RenderWorker(payload)
         for task in _tasks(plan, layout):
-            _render_and_write(task)
+            render(task)
             done += 1
             if progress:
                 progress(done, n)
         return
-    import multiprocessing as mp
+    from posegraph_map.workers import WorkerPool
 
-    ctx = mp.get_context("spawn")  # fresh processes: no forked open3d state
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(payload,)) as pool:
-        for _ in pool.imap(_render_and_write, _tasks(plan, layout), chunksize=1):
+    # spawned (fresh processes: no forked open3d state), each building its own RenderWorker from the payload
+    with WorkerPool(workers, RenderWorker, (payload,), start_method="spawn") as pool:
+        for _ in pool.imap(_tasks(plan, layout), chunksize=1):
             done += 1
             if progress:
                 progress(done, n)
