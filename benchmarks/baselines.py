@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from posegraph_map.baselines import opencv_handeye as cvhe
+from benchmarks import opencv_handeye as cvhe
 from posegraph_map.config import PipelineConfig
 from posegraph_map.evaluation import MappedCode
 from posegraph_map.geometry import compose_T_world_camera
@@ -125,7 +125,7 @@ def opencv_outcomes(
 
 
 def multiway_outcome(result, front_end_s: float) -> MethodOutcome:
-    from posegraph_map.baselines.multiway import multiway_registration
+    from benchmarks.multiway import multiway_registration
     from posegraph_map.clouds.pairs import candidate_pairs
 
     session: Session = result.session

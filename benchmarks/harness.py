@@ -70,7 +70,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     """Every method on one session, side by side; rows of ``metrics.evaluate``."""
     from benchmarks import baselines as bl
     from benchmarks.metrics import evaluate
-    from posegraph_map.baselines.opencv_handeye import ALL_METHODS
+    from benchmarks.opencv_handeye import ALL_METHODS
     from posegraph_map.config import PipelineConfig
     from posegraph_map.pipeline import refine
     from posegraph_map.session import load_session, load_truth

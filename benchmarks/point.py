@@ -92,7 +92,7 @@ def measure_run(session_dir: Path, workers: int) -> dict:
         **maxrss_mb(),
         "output_mb": out_mb,
         "icp_edges": len(result.edges),
-        "qr_observations": report.get("qr", {}).get("observations"),
+        "qr_observations": report["codes"]["observations"],
         "accuracy": report.get("accuracy", {}),
         "warnings": len(result.warnings),
     }

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from posegraph_map.baselines import opencv_handeye as he
+from benchmarks import opencv_handeye as he
 from posegraph_map.boards.calibrate import calibrate_board_session
 from posegraph_map.boards.graph import BoardView, rotation_mean, refine_board_graph
 from posegraph_map.boards.targets import parse_target

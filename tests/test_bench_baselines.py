@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posegraph_map.baselines import opencv_handeye as he
+from benchmarks import opencv_handeye as he
 from posegraph_map.datatypes import CameraIntrinsics, QRObservation
 from posegraph_map.geometry import angle_between_rad, invert, make_T, matrix_from_rotvec, se3_exp
 from posegraph_map.testing import look_at
@@ -173,7 +173,7 @@ def _corner_scene(rng: np.random.Generator, n: int = 60000) -> tuple[np.ndarray,
 
 
 def test_multiway_registration_pulls_perturbed_cameras_back_together():
-    from posegraph_map.baselines.multiway import multiway_registration
+    from benchmarks.multiway import multiway_registration
 
     rng = np.random.default_rng(2)
     P, N = _corner_scene(rng)

@@ -49,7 +49,7 @@ def test_every_method_runs_and_is_scored(tiny_session, tmp_path):
     from benchmarks.harness import run_accuracy
     from benchmarks.point import measure_floor
     from benchmarks.report import write_report
-    from posegraph_map.baselines.opencv_handeye import ALL_METHODS
+    from benchmarks.opencv_handeye import ALL_METHODS
 
     acc = run_accuracy(tiny_session, workers=1)
     names = [r["method"] for r in acc["rows"]]

@@ -21,8 +21,8 @@ EXAMPLES = {
     "posegraph_map.errors.PosegraphMapError": lambda: PosegraphMapError("something went wrong"),
     "posegraph_map.errors.InputError": lambda: InputError(Path("/s/captures.csv"), "'abc' is not a number", "line 4, column 'y'"),
     "posegraph_map.errors.RotationError": lambda: RotationError("determinant -1"),
-    "posegraph_map.baselines.opencv_handeye.HandEyeError": lambda: _cls("posegraph_map.baselines.opencv_handeye", "HandEyeError")(
-        "too few poses"
+    "posegraph_map.workers.WorkerFailed": lambda: _cls("posegraph_map.workers", "WorkerFailed")(
+        "ValueError: a worker's exception that did not pickle"
     ),
     "posegraph_map.boards.graph.BoardCalibrationError": lambda: _cls("posegraph_map.boards.graph", "BoardCalibrationError")(
         "too few views"

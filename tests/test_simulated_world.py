@@ -30,7 +30,7 @@ SIMULATOR_DIR = Path(__file__).resolve().parents[1] / "posegraph_map" / "simulat
 # The estimator's models, defaults and calibration: the simulated world must not use them.
 FORBIDDEN_MODULES = ("posegraph_map.kinematics", "posegraph_map.qr", "posegraph_map.backend", "posegraph_map.arm_calibration",
                      "posegraph_map.clouds", "posegraph_map.config", "posegraph_map.pipeline", "posegraph_map.evaluation",
-                     "posegraph_map.baselines")
+                     "benchmarks")
 CALIB_FILE_NAMES = ("CALIB_DIR", "calib/", "d435_color", "jaco2_j2n6s300", "hand_eye_nominal")
 
 TINY = {
