@@ -48,6 +48,9 @@ JOINT_COLUMNS = ("q1", "q2", "q3", "q4", "q5", "q6")
 TOP_KEYS = ("format", "name", "camera", "arm", "hand_eye", "stations")
 # optional keys this project adds (kept in Session.extra_yaml): a board session's target and camera mount
 OPTIONAL_TOP_KEYS = ("calibration_target", "mount")
+# The depth of a capture recorded without depth (import-images, import-rosbag with no depth topic):
+# one all-zero PNG every such row names (the spec's "0 = no depth").
+NO_DEPTH = "depth/none.png"
 CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_scale")
 CAMERA_REQUIRED = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
 ARM_KEYS = ("model", "orientation")
@@ -572,18 +575,31 @@ def _session_arm(session: Session):
     return arm
 
 
+def without_depth_by_design(session: Session, capture: Capture) -> bool:
+    """The capture was recorded without depth: a board session's (``calibration_target`` in
+    session.yaml: hand-eye calibration from images) or one whose depth is ``depth/none.png``."""
+    return "calibration_target" in session.extra_yaml or capture.depth == NO_DEPTH
+
+
 def validate_session(session: Session, progress=None) -> dict:
-    """Open every image of the session; return a summary. Raises InputError on the first bad one."""
+    """Open every image of the session; return a summary. Raises InputError on the first bad one.
+
+    ``empty_depth_captures`` lists the captures whose depth image has no valid pixel although
+    they should have depth; those recorded without depth by design are counted apart.
+    """
     if session.has_joints:
         _session_arm(session)  # the joint columns need a readable arm model
     empty_depth = []
     valid_fraction = []
+    no_depth = 0
     for capture in session.captures:
         session.read_color(capture)
         depth = session.read_depth(capture)
         frac = float(np.count_nonzero(depth)) / depth.size
         valid_fraction.append(frac)
-        if frac == 0.0:
+        if without_depth_by_design(session, capture):
+            no_depth += 1
+        elif frac == 0.0:
             empty_depth.append(capture.id)
         if progress is not None:
             progress()
@@ -595,6 +611,7 @@ def validate_session(session: Session, progress=None) -> dict:
         "joint_columns": session.has_joints,
         "orientation": session.orientation,
         "empty_depth_captures": empty_depth,
+        "captures_without_depth_by_design": no_depth,
         "median_valid_depth_fraction": float(np.median(valid_fraction)) if valid_fraction else 0.0,
     }
 

@@ -49,6 +49,52 @@ def test_validate_warns_about_empty_depth(tiny_session, capsys):
     assert "joint columns q1..q6: no" in captured.out
 
 
+def _as_board_session(root):
+    """A session import-images would write: session.yaml names the board and the mount, no capture has depth."""
+    import yaml
+
+    from posegraph_map.boards.targets import parse_target
+
+    meta = yaml.safe_load((root / "session.yaml").read_text())
+    meta.update(calibration_target=parse_target("chessboard:9x6:0.025").to_yaml(), mount="eye-in-hand")
+    (root / "session.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return root
+
+
+def test_validate_does_not_warn_about_the_depth_a_board_session_never_had(tiny_session, capsys):
+    root = _as_board_session(tiny_session(n_captures=3, empty_depth_ids=(0, 1, 2)))
+    assert cli.main(["validate", str(root)]) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err
+    assert "(3 captures recorded without depth)" in captured.out
+    assert cli.main(["validate", str(root), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["empty_depth_captures"] == [] and summary["captures_without_depth_by_design"] == 3
+
+
+def test_validate_does_not_warn_about_captures_recorded_without_depth(tiny_session, capsys):
+    """A scan imported without a depth topic: its rows name depth/none.png; an empty depth elsewhere still warns."""
+    import csv
+
+    import cv2
+    import numpy as np
+
+    from posegraph_map.session import NO_DEPTH
+
+    root = tiny_session(n_captures=3, empty_depth_ids=(0, 2))
+    rows = list(csv.DictReader((root / "captures.csv").open()))
+    rows[0]["depth"] = NO_DEPTH
+    cv2.imwrite(str(root / NO_DEPTH), np.zeros((24, 32), np.uint16))
+    with (root / "captures.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    assert cli.main(["validate", str(root)]) == 0
+    captured = capsys.readouterr()
+    assert "warning: 1 capture(s) have an empty depth image (no valid pixel): ids 2" in captured.err
+    assert "(1 captures recorded without depth)" in captured.out
+
+
 def test_validate_json(tiny_session, capsys):
     root = tiny_session(n_captures=2, empty_depth_ids=(1,))
     assert cli.main(["validate", str(root), "--json"]) == 0

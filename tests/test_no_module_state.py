@@ -1,5 +1,5 @@
 """No module-level mutable state in the package: no ``global`` statement, no module-level
-container or object that a function changes.
+container or object that a function changes, no module-level memo cache beyond the two listed.
 
 Worker state lives in worker objects (``workers.WorkerPool`` keeps the object its initializer
 built in each process; ``FrontEndWorker``, ``RenderWorker``), not in module globals. The scan
@@ -17,7 +17,12 @@ PACKAGE = Path(__file__).resolve().parents[1] / "posegraph_map"
 
 MUTATING_METHODS = {"append", "extend", "insert", "update", "setdefault", "pop", "popitem", "clear", "add", "remove",
                     "discard", "appendleft", "extendleft", "__setitem__", "__delitem__"}
-CONTAINER_CALLS = {"dict", "list", "set", "defaultdict", "OrderedDict", "Counter", "deque", "bytearray"}
+CACHE_DECORATORS = {"cache", "lru_cache", "functools.cache", "functools.lru_cache"}
+# Module-level memo caches kept on purpose (each is a pure function of what never changes in a run):
+CACHES_ALLOWED = {
+    "qr/opencv_decoder.py:_get_detector": "one OpenCV QR detector per process, built on first use (loading its models is slow)",
+    "front_end_cache.py:code_version": "a hash of the installed source files and library versions, memoised",
+}
 
 
 def _module_names(tree: ast.Module) -> set[str]:
@@ -57,6 +62,11 @@ def state_violations(source: str, filename: str = "<planted>") -> list[str]:
     for node in ast.walk(tree):
         if isinstance(node, ast.Global):
             found.append(f"{filename}:{node.lineno}: global {', '.join(node.names)}")
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            for d in node.decorator_list:
+                if ast.unparse(d.func if isinstance(d, ast.Call) else d) in CACHE_DECORATORS and f"{filename}:{node.name}" not in CACHES_ALLOWED:
+                    found.append(f"{filename}:{node.lineno}: {node.name} caches its results in the module")
     module = _module_names(tree)
     functions = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda)]
     for fn in functions:
@@ -116,6 +126,14 @@ class Worker:
         return item
 '''
 
+PLANTED_CACHE = '''
+import functools
+
+@functools.lru_cache(maxsize=None)
+def load_model(name):
+    return [name]
+'''
+
 PLANTED_ATTRIBUTE = '''
 class Options:
     verbose = False
@@ -147,6 +165,7 @@ def shadow(UNITS):
     (PLANTED_DICT, "'_WORKER_STATE'"),
     (PLANTED_METHOD, "'_SEEN'"),
     (PLANTED_ATTRIBUTE, "'_OPTIONS'"),
+    (PLANTED_CACHE, "load_model caches"),
 ])
 def test_the_scan_fails_on_planted_module_state(source, what):
     found = state_violations(source)

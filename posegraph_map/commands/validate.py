@@ -22,7 +22,9 @@ def _summary_lines(summary: dict, session) -> list[str]:
         f"camera    {summary['camera']}  fx {cam.fx:g} fy {cam.fy:g} cx {cam.cx:g} cy {cam.cy:g}  depth scale {cam.depth_scale:g} m",
         f"arm       {session.arm_model}, orientation {summary['orientation']}, joint columns q1..q6: "
         f"{'yes' if summary['joint_columns'] else 'no'}",
-        f"depth     median valid fraction {summary['median_valid_depth_fraction']:.3f}",
+        f"depth     median valid fraction {summary['median_valid_depth_fraction']:.3f}"
+        + (f" ({summary['captures_without_depth_by_design']} captures recorded without depth)"
+           if summary["captures_without_depth_by_design"] else ""),
     ]
 
 

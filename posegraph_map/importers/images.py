@@ -34,14 +34,13 @@ from posegraph_map.geometry import EULER_CONVENTIONS, euler_from_matrix
 from posegraph_map.importers.intrinsics import read_intrinsics
 from posegraph_map.importers.poses import POSE_FORMATS, read_matrix_pose, read_tum, read_visp_pose
 from posegraph_map.importers.writing import new_session_folder
-from posegraph_map.session import Capture, Session, Station, load_session, read_hand_eye_yaml, write_session
+from posegraph_map.session import NO_DEPTH, Capture, Session, Station, load_session, read_hand_eye_yaml, write_session
 
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 MOUNTS = ("eye-in-hand", "eye-to-hand")
 Mount = Literal["eye-in-hand", "eye-to-hand"]
-NO_DEPTH = "depth/none.png"
 DEFAULT_POSE_PATTERNS = {"visp": "*rPe_{n}.yaml", "matrix": "{stem}.txt", "tum": "*.tum"}
 TUM_MATCH_S = 0.02  # an image named by its timestamp matches a TUM line this close
 

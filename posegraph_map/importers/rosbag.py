@@ -30,7 +30,7 @@ from posegraph_map.datatypes import CameraIntrinsics
 from posegraph_map.errors import InputError
 from posegraph_map.geometry import T_from_xyz_quat, euler_from_matrix
 from posegraph_map.importers.writing import new_session_folder
-from posegraph_map.session import Capture, Session, Station, load_session, read_hand_eye_yaml, write_session
+from posegraph_map.session import NO_DEPTH, Capture, Session, Station, load_session, read_hand_eye_yaml, write_session
 
 log = logging.getLogger(__name__)
 
@@ -372,11 +372,11 @@ def import_rosbag(
     cam = data.camera
     with new_session_folder(session_dir) as tmp:
         if opt.depth_topic is None:
-            cv2.imwrite(str(tmp / "depth/none.png"), np.zeros((cam.height, cam.width), np.uint16))
+            cv2.imwrite(str(tmp / NO_DEPTH), np.zeros((cam.height, cam.width), np.uint16))
         captures = []
         for k, c in enumerate(data.captures):
             color_rel = f"color/{k:06d}.png"
-            depth_rel = f"depth/{k:06d}.png" if c["depth"] is not None else "depth/none.png"
+            depth_rel = f"depth/{k:06d}.png" if c["depth"] is not None else NO_DEPTH
             if not cv2.imwrite(str(tmp / color_rel), cv2.cvtColor(c["color"], cv2.COLOR_RGB2BGR)):
                 raise OSError(f"cannot write {tmp / color_rel}")
             if c["depth"] is not None and not cv2.imwrite(str(tmp / depth_rel), c["depth"]):
