@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 
 from posegraph_map.clouds.config import CloudConfig
 from posegraph_map.clouds.information import edge_information, truncate_information
+from posegraph_map.backend.texture import TextureConfig
 from posegraph_map.clouds.prepare import PreparedCloud
 from posegraph_map.geometry import invert, se3_log, transform_points
 
@@ -101,6 +102,8 @@ class StationPairsConfig(BaseModel):
         0.004, gt=0, description="A direction counts as determined by a pair when its sigma (metres; rotations times 1 m) is below this."
     )
     code_sigma_m: float = Field(0.002, gt=0, description="Sigma (metres) of a shared code's centre, for the determination check.")
+    texture: TextureConfig = Field(default_factory=TextureConfig, description="Photometric alignment of flat overlaps "
+                                   "(``backend.texture``), information only in the directions the geometry leaves free.")
 
 
 @dataclass
@@ -495,6 +498,7 @@ class StationLinks:
     overlaps: list[tuple[int, int, float]] = field(default_factory=list)  # (a, b, shared m^2) found by footprint overlap
     pairs: list[PairDetermination] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    texture: list[dict] = field(default_factory=list)  # backend.texture.pair_report per pair tried (texture enabled)
 
     @property
     def advice(self) -> list[str]:
@@ -514,6 +518,7 @@ class StationLinks:
                 for e in self.edges
             ],
             "timings_s": self.timings,
+            "texture": self.texture,
         }
 
 
@@ -534,7 +539,41 @@ def link_stations(
     submaps = station_submaps(clouds, T_world_camera, T_world_base, station_of, cfg)
     t_sub = time.perf_counter() - t
     edges, pairs = register_stations(submaps, T_world_base, cfg)
-    return StationLinks(edges, pairs, [], {"submaps_s": t_sub, "registration_s": time.perf_counter() - t - t_sub})
+    timings = {"submaps_s": t_sub, "registration_s": time.perf_counter() - t - t_sub}
+    texture: list[dict] = []
+    if cfg.texture.enabled:
+        t = time.perf_counter()
+        edges, texture = add_texture(edges, clouds, T_world_camera, T_world_base, station_of, cfg.texture)
+        timings["texture_s"] = time.perf_counter() - t
+    return StationLinks(edges, pairs, [], timings, texture)
+
+
+def add_texture(
+    edges: list[StationEdge], clouds: dict[int, PreparedCloud], T_world_camera: dict[int, np.ndarray],
+    T_world_base: dict[int, np.ndarray], station_of: dict[int, int], config: TextureConfig,
+) -> tuple[list[StationEdge], list[dict]]:
+    """The texture hook: every pair factor the geometry left with free directions gets the paint's information there."""
+    from posegraph_map.backend.texture import combine_with_edge, pair_report, station_shading, texture_pair
+
+    shading: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def shade(sid: int):
+        if sid not in shading:
+            T_base_world = invert(T_world_base[sid])
+            shading[sid] = station_shading(clouds, {c: T_base_world @ T_world_camera[c] for c in clouds
+                                                    if station_of.get(c) == sid and c in T_world_camera})
+        return shading[sid]
+
+    out, reports = [], []
+    for e in edges:
+        if e.rank >= 6 or e.null_basis.size == 0:
+            out.append(e)
+            continue
+        pair = texture_pair(shade(e.a), shade(e.b), e.T_a_b, e.null_basis, config)
+        reports.append(pair_report(e.a, e.b, pair))
+        log.info("station pair %d-%d texture: %s", e.a, e.b, pair.alignment.reason)
+        out.append(combine_with_edge(e, pair))
+    return out, reports
 
 
 def determine_pairs(
