@@ -39,10 +39,15 @@ BEGIN, END = "<!-- texture:begin -->", "<!-- texture:end -->"
 DEFAULT_SESSIONS = "/tmp/sim3/large_flat,/tmp/sim3/large"
 
 
-def _clouds(session, workers: int = 1) -> dict:
+def _clouds(session, cache: Path | None = None) -> dict:
+    """Every capture's cloud as ``run`` prepares it; ``cache``: a pickle of them kept between benchmark runs."""
+    import pickle
+
     from posegraph_map.clouds.prepare import prepare_cloud
     from posegraph_map.config import PipelineConfig
 
+    if cache is not None and cache.is_file():
+        return pickle.loads(cache.read_bytes())
     cfg = PipelineConfig().clouds
     out = {}
     for c in session.captures:
@@ -52,6 +57,9 @@ def _clouds(session, workers: int = 1) -> dict:
         cloud = prepare_cloud(depth, session.camera, color, cfg)
         if len(cloud):
             out[c.id] = cloud
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_bytes(pickle.dumps(out))
     return out
 
 
@@ -69,14 +77,17 @@ def planar_error(plane, T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     return planar_from_transform(plane, T_est @ invert(T_true))
 
 
-def measure_session(folder: Path, seed: int, noise_mm: float, noise_deg: float) -> list[dict]:
+def measure_session(folder: Path, seed: int, noise_mm: float, noise_deg: float, cache_dir: Path | None = None) -> list[dict]:
     from posegraph_map.backend.stations import StationPairsConfig, add_texture, register_stations, station_submaps
     from posegraph_map.backend.texture import TextureConfig, WallPlane
     from posegraph_map.geometry import invert, transform_points
     from posegraph_map.session import load_session, load_truth
 
     session, truth = load_session(folder), load_truth(folder)
-    clouds = _clouds(session)
+    import hashlib
+
+    key = hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:10]
+    clouds = _clouds(session, None if cache_dir is None else cache_dir / f"{folder.name}-{key}.pkl")
     rng = np.random.default_rng(seed)
     station_of = {c.id: c.station for c in session.captures}
     T_nominal = {sid: st.T_world_base for sid, st in session.stations.items()}
@@ -177,7 +188,11 @@ def shared_plane(points_i: np.ndarray, points_j_in_i: np.ndarray, seed: int = 0,
     return keep_i, keep_j, n
 
 
-def measure_real(planted=(0.02, -0.012, np.radians(1.0))) -> list[dict]:
+PLANTED = ((0.02, -0.012, float(np.radians(1.0))), (-0.01, 0.01, float(np.radians(-0.6))), (0.0, 0.0, 0.0))
+
+
+def measure_real(planted=PLANTED) -> list[dict]:
+    """Per consecutive frame pair and planted start: the texture step's residual against the reference pose."""
     from posegraph_map.backend.texture import (TextureConfig, WallPlane, capture_grey, planar_from_transform,
                                                planar_to_transform, tangent_from_planar, texture_pair)
     from posegraph_map.geometry import invert, se3_exp, transform_points
@@ -194,7 +209,8 @@ def measure_real(planted=(0.02, -0.012, np.radians(1.0))) -> list[dict]:
         pi, pj = ci.points.astype(np.float64), cj.points.astype(np.float64)
         sel = shared_plane(pi, transform_points(T_i_j, pj))
         if sel is None or len(sel[0]) < 300 or len(sel[1]) < 300:
-            rows.append({"pair": f"{i}-{j}", "texture": "refused: no shared plane", "plane_points": 0})
+            n = 0 if sel is None else min(len(sel[0]), len(sel[1]))
+            rows.append({"pair": f"{i}-{j}", "texture": f"no shared plane of 300 points ({n})", "plane_points": n})
             continue
         ki, kj, _ = sel
         # the shading in each camera frame (one capture each: its own gain taken out)
@@ -202,18 +218,25 @@ def measure_real(planted=(0.02, -0.012, np.radians(1.0))) -> list[dict]:
         sh_j = (pj[kj], capture_grey(cj.colors[kj]))
         plane = WallPlane.fit(np.concatenate([pi[ki], transform_points(T_i_j, pj[kj])]), up=np.array([0.0, -1.0, 0.0]))
         free = np.column_stack([tangent_from_planar(plane, T_i_j, e) for e in np.eye(3)])
-        T_start = planar_to_transform(plane, np.array(planted)) @ T_i_j
-        pair = texture_pair(sh_i, sh_j, T_start, free, TextureConfig(enabled=True), max_plane_rms_m=0.01)
-        T_after = T_start @ se3_exp(pair.xi)
-        r = pair.alignment
-        rows.append({
-            "pair": f"{i}-{j}", "plane_points": [int(len(ki)), int(len(kj))],
-            "before": (planar_from_transform(plane, T_start @ invert(T_i_j)) * 1e3).tolist(),
-            "after": (planar_from_transform(plane, T_after @ invert(T_i_j)) * 1e3).tolist(),
-            "texture": "accepted" if r.accepted else f"refused: {r.reason}",
-            "sigma": [None if not np.isfinite(s) else round(float(s) * 1e3, 2) for s in r.sigmas],
-            "correlation": round(r.correlation, 3),
-        })
+        for start in planted:
+            T_start = planar_to_transform(plane, np.array(start)) @ T_i_j
+            pair = texture_pair(sh_i, sh_j, T_start, free, TextureConfig(enabled=True), max_plane_rms_m=0.01)
+            T_after = T_start @ se3_exp(pair.xi)
+            r = pair.alignment
+            # the same alignment with every check off: where the paint alone would have put it
+            lenient = TextureConfig(enabled=True, min_correlation=0.05, max_patch_disagreement_m=1.0,
+                                    max_forward_backward_m=1.0, max_sigma_m=1.0)
+            loose = texture_pair(sh_i, sh_j, T_start, free, lenient, max_plane_rms_m=0.01)
+            rows.append({
+                "unchecked": (planar_from_transform(plane, T_start @ se3_exp(loose.xi) @ invert(T_i_j)) * 1e3).tolist(),
+                "unchecked_patch_mm": round(loose.alignment.patch_disagreement_m * 1e3, 1),
+                "pair": f"{i}-{j}", "plane_points": int(min(len(ki), len(kj))),
+                "before": (planar_from_transform(plane, T_start @ invert(T_i_j)) * 1e3).tolist(),
+                "after": (planar_from_transform(plane, T_after @ invert(T_i_j)) * 1e3).tolist(),
+                "texture": "accepted" if r.accepted else f"refused: {r.reason}",
+                "sigma": [None if not np.isfinite(s) else round(float(s) * 1e3, 2) for s in r.sigmas],
+                "correlation": round(r.correlation, 3),
+            })
     return rows
 
 
@@ -242,13 +265,15 @@ def section(sim_rows: list[dict], real_rows: list[dict], args) -> str:
                      f"{'-' if r.get('correlation') is None else r['correlation']} | {r['texture']} |")
     if real_rows:
         lines += ["", "Real frames (`../shared/data/slambook2_rgbd_5frames`, 640x480, reference poses of undocumented "
-                  "accuracy): the largest shared plane of each consecutive pair, the reference T_i_j moved in that plane "
-                  "by a planted 20 mm / -12 mm / 17.5 mrad; residual against the reference (du / dv mm / roll mrad).", "",
-                  "| frames | plane points | planted | after texture | claimed sigma | ECC correlation | texture |",
-                  "|---|---|---|---|---|---|---|"]
+                  "accuracy): the largest shared plane of each consecutive pair (RANSAC, 1 cm), the reference T_i_j moved in "
+                  "that plane by a planted error; residual against the reference after the texture step (du / dv mm / "
+                  "roll mrad). Clouds: the pipeline's 1 cm blocks without its 6000-point cap.", "",
+                  "| frames | plane points | planted | after texture | claimed sigma | ECC correlation | texture | checks off: after | checks off: patch disagreement mm |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for r in real_rows:
             lines.append(f"| {r['pair']} | {r.get('plane_points')} | {_fmt3(r.get('before'))} | {_fmt3(r.get('after'))} | "
-                         f"{_fmt3(r.get('sigma'))} | {r.get('correlation', '-')} | {r['texture']} |")
+                         f"{_fmt3(r.get('sigma'))} | {r.get('correlation', '-')} | {r['texture']} | {_fmt3(r.get('unchecked'))} | "
+                         f"{r.get('unchecked_patch_mm', '-')} |")
     lines += ["", END]
     return "\n".join(lines)
 
@@ -270,6 +295,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--within-noise-mm", type=float, default=1.0)
     p.add_argument("--within-noise-deg", type=float, default=0.05)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cloud-cache", type=Path, default=None, help="keep the prepared clouds here between runs")
     p.add_argument("--update", type=Path, default=None, help="replace the texture section of this markdown file")
     args = p.parse_args(argv)
     sim_rows = []
@@ -278,7 +304,7 @@ def main(argv: list[str] | None = None) -> None:
         if not (folder / "session.yaml").is_file():
             print(f"{folder}: no session, skipped")
             continue
-        sim_rows += measure_session(folder, args.seed, args.within_noise_mm, args.within_noise_deg)
+        sim_rows += measure_session(folder, args.seed, args.within_noise_mm, args.within_noise_deg, args.cloud_cache)
     real_rows = [] if args.no_real else measure_real()
     text = section(sim_rows, real_rows, args)
     print(text)

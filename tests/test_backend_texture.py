@@ -197,13 +197,13 @@ def test_textureless_pair_leaves_the_factor_alone():
     assert combine_with_edge(edge, pair) is edge
 
 
-def test_curved_overlap_is_refused():
+def test_curved_overlap_without_a_flat_part_is_refused():
     rng = np.random.default_rng(0)
-    uv = np.column_stack([rng.uniform(0, 0.3, 4000), rng.uniform(0, 1.2, 4000)])
-    p = np.column_stack([uv[:, 0], 0.6 + 0.1 * (uv[:, 0] - 0.15) ** 2 / 0.0225, uv[:, 1]])  # 10 cm sag
+    phi, z = rng.uniform(0, np.pi, 400), rng.uniform(0, 0.3, 400)  # a half cylinder of 5 cm radius
+    p = np.column_stack([0.05 * np.cos(phi), 0.6 + 0.05 * np.sin(phi), z])
     g = 0.5 + rng.normal(0, 0.01, len(p))
     pair = texture_pair((p, g), (p, g), np.eye(4), None, TextureConfig(enabled=True))
-    assert not pair.alignment.accepted and "not flat" in pair.alignment.reason
+    assert not pair.alignment.accepted and not np.any(pair.information)
 
 
 def test_capture_grey_removes_the_gain():
@@ -218,3 +218,35 @@ def test_capture_grey_removes_the_gain():
 def test_config_rejects_a_non_positive_pixel(bad):
     with pytest.raises(ValueError):
         TextureConfig(pixel_m=bad)
+
+
+def test_station_hook_adds_texture_to_a_flat_pair_factor():
+    """backend.stations.add_texture: capture clouds with their own gains, two stations, one flat pair factor."""
+    from posegraph_map.backend.stations import StationEdge, add_texture
+    from posegraph_map.clouds.prepare import PreparedCloud
+
+    albedo = _field(4, "paint")
+    T_world_base = {0: np.eye(4), 1: T_A_B}
+    clouds, T_world_camera, station_of = {}, {}, {}
+    for cid, (sid, gain) in enumerate([(0, 1.0), (0, 0.8), (1, 1.1), (1, 0.9)]):
+        uv, g = _samples(albedo, 10 + cid, gain, n=3000)
+        p_a = PLANE.origin + uv[:, :1] * PLANE.e_u + uv[:, 1:] * PLANE.e_v  # wall points in base 0 = world
+        T_wc = make_T(matrix_from_rotvec(np.array([1.5, 0.1 * cid, 0.0])), np.array([0.1 * cid, -0.2, 0.4]))
+        p_cam = transform_points(invert(T_wc), p_a)
+        rgb = np.clip(np.column_stack([g, g, g]) * 200, 0, 255).astype(np.uint8)
+        clouds[cid] = PreparedCloud(p_cam.astype(np.float32), np.tile([0, 0, -1.0], (len(p_cam), 1)).astype(np.float32), rgb)
+        T_world_camera[cid] = T_wc
+        station_of[cid] = sid
+    T_est = planar_to_transform(PLANE, np.array([-0.02, 0.012, 0.004])) @ T_A_B
+    free = _flat_null_basis(T_est)
+    Q, _ = np.linalg.qr(free)
+    edge = StationEdge(0, 1, T_est, (np.eye(6) - Q @ Q.T) * 1e6, 3, 0.3, 0.9, 0.002, False, free, PLANE.origin, 0.3)
+    edges, reports = add_texture([edge], clouds, T_world_camera, T_world_base, station_of, TextureConfig(enabled=True))
+    assert reports and reports[0]["accepted"], reports
+    assert edges[0].rank == 6
+    err = planar_from_transform(PLANE, edges[0].T_a_b @ invert(T_A_B))
+    assert np.hypot(err[0], err[1]) < 2e-3 and abs(err[2]) < 3e-3
+    # a pair the geometry already fixes in full is left alone
+    full = dataclasses.replace(edge, rank=6, null_basis=np.zeros((6, 0)))
+    same, rep = add_texture([full], clouds, T_world_camera, T_world_base, station_of, TextureConfig(enabled=True))
+    assert same[0] is full and rep == []

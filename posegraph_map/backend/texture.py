@@ -256,6 +256,27 @@ def _ecc(template: np.ndarray, image: np.ndarray, mask: np.ndarray, warp0: np.nd
     return warp.astype(np.float64), float(rho)
 
 
+def _search_translation(template: np.ndarray, image: np.ndarray, mask: np.ndarray, max_px: int) -> np.ndarray | None:
+    """(dx, dy) pixels with image(x + d) ~ template(x): the peak of the normalised cross-correlation, or None."""
+    import cv2
+
+    rows, cols = np.nonzero(mask)
+    if len(rows) == 0:
+        return None
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    if r1 - r0 <= 2 * max_px + 4 or c1 - c0 <= 2 * max_px + 4:
+        max_px = max(1, min((r1 - r0 - 5) // 2, (c1 - c0 - 5) // 2, max_px))
+        if r1 - r0 <= 2 * max_px + 4 or c1 - c0 <= 2 * max_px + 4:
+            return None
+    tpl = (template * mask)[r0 + max_px : r1 - max_px, c0 + max_px : c1 - max_px].astype(np.float32)
+    img = image[r0:r1, c0:c1].astype(np.float32)
+    if not np.any(tpl) or not np.any(img):
+        return None
+    score = cv2.matchTemplate(img, tpl, cv2.TM_CCORR_NORMED)
+    _, _, _, (x, y) = cv2.minMaxLoc(score)
+    return np.array([x - max_px, y - max_px], float)
+
+
 def _warp_planar(grid: ImageGrid, warp: np.ndarray) -> np.ndarray:
     """Pixel warp (a pixel -> b pixel) as the planar correction of b: x_true = W^-1(x_b) in plane metres."""
     A = warp[:, :2]
@@ -349,8 +370,15 @@ def align_planar(
     rows, cols = np.nonzero(shared)
     u_s, v_s = grid.u0 + cols * cfg.pixel_m, grid.v0 + rows * cfg.pixel_m
     half = 0.5 * float(max(np.ptp(u_s), np.ptp(v_s)))
-    ident = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    fwd = _ecc(I_a, I_b, shared, ident, cv2.MOTION_EUCLIDEAN, cfg.ecc_iterations)
+    # start: the best normalised cross-correlation over translations up to max_correction_m (ECC's basin is only
+    # about the texture's correlation length); ECC from identity too, the better correlation is kept
+    fwd = _ecc(I_a, I_b, shared, np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), cv2.MOTION_EUCLIDEAN, cfg.ecc_iterations)
+    shift = _search_translation(I_a, I_b, shared, int(round(cfg.max_correction_m / cfg.pixel_m)))
+    if shift is not None and np.any(shift):
+        alt = _ecc(I_a, I_b, shared, np.array([[1.0, 0.0, shift[0]], [0.0, 1.0, shift[1]]]), cv2.MOTION_EUCLIDEAN,
+                   cfg.ecc_iterations)
+        if alt is not None and (fwd is None or alt[1] > fwd[1]):
+            fwd = alt
     if fwd is None:
         return refused("ECC did not converge", shared_pixels=n_shared, half_length_m=half)
     warp, rho = fwd
@@ -473,6 +501,24 @@ def _overlap(points_a: np.ndarray, points_b_in_a: np.ndarray, radius_m: float):
     return np.isfinite(da), np.isfinite(db)
 
 
+def largest_plane(points: np.ndarray, tol_m: float, trials: int = 200, seed: int = 0) -> np.ndarray | None:
+    """Mask of the inliers (within ``tol_m``) of the largest plane through ``points`` (seeded RANSAC)."""
+    P = np.asarray(points, float)
+    if len(P) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(trials):
+        s = P[rng.choice(len(P), 3, replace=False)]
+        n = np.cross(s[1] - s[0], s[2] - s[0])
+        if np.linalg.norm(n) < 1e-9:
+            continue
+        inl = np.abs((P - s[0]) @ (n / np.linalg.norm(n))) < tol_m
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    return best
+
+
 def texture_pair(
     shading_a: tuple[np.ndarray, np.ndarray], shading_b: tuple[np.ndarray, np.ndarray], T_a_b: np.ndarray,
     free_basis: np.ndarray | None, config: TextureConfig | None = None, overlap_radius_m: float = 0.03,
@@ -489,11 +535,21 @@ def texture_pair(
     ka, kb = _overlap(pa, pb, overlap_radius_m)
     if ka.sum() < 50 or kb.sum() < 50:
         return PairTexture(refused("no shared coloured points"), None, *zero)
+    ka, kb = np.flatnonzero(ka), np.flatnonzero(kb)
     plane = WallPlane.fit(np.concatenate([pa[ka], pb[kb]]))
     qa, qb = plane.to_plane(pa[ka]), plane.to_plane(pb[kb])
     rms = float(np.sqrt(np.mean(np.concatenate([qa[:, 2], qb[:, 2]]) ** 2)))
-    if rms > max_plane_rms_m:
-        return PairTexture(refused(f"overlap not flat (plane RMS {rms * 1e3:.1f} mm)"), plane, *zero)
+    if rms > max_plane_rms_m:  # a junction in the overlap: its largest flat part (the geometry fixes the rest)
+        keep = largest_plane(pa[ka], 2.0 * max_plane_rms_m)
+        if keep is None or keep.sum() < max(200, 0.2 * len(ka)):
+            return PairTexture(refused(f"overlap not flat (plane RMS {rms * 1e3:.1f} mm)"), plane, *zero)
+        plane = WallPlane.fit(pa[ka[keep]])
+        on_a = np.abs(plane.to_plane(pa[ka])[:, 2]) < 2.0 * max_plane_rms_m
+        on_b = np.abs(plane.to_plane(pb[kb])[:, 2]) < 2.0 * max_plane_rms_m
+        ka, kb = ka[on_a], kb[on_b]
+        if len(ka) < 50 or len(kb) < 50:
+            return PairTexture(refused("no shared flat part"), plane, *zero)
+        qa, qb = plane.to_plane(pa[ka]), plane.to_plane(pb[kb])
     res = align_planar((qa[:, :2], ga[ka]), (qb[:, :2], gb[kb]), cfg)
     if not res.accepted:
         return PairTexture(res, plane, *zero)
