@@ -55,7 +55,8 @@ class TextureConfig(BaseModel):
     highpass_sigma_m: float = Field(0.06, gt=0, description="Gaussian (metres) whose blur is subtracted: removes light fall-off and vignetting.")
     min_overlap_px: int = Field(600, ge=10, description="Fewer shared pixels than this: refused.")
     min_correlation: float = Field(0.5, gt=0, le=1, description="ECC correlation of the aligned images below this: refused.")
-    patches: int = Field(3, ge=2, description="Independent patches along the overlap, each aligned alone (consistency check).")
+    patches: int = Field(4, ge=2, description="Independent patches along the overlap, each aligned alone (consistency "
+                         "check): at least two must be textured (own correlation >= min_correlation) and agree.")
     max_patch_disagreement_m: float = Field(0.004, gt=0, description="A patch farther than this (metres) from the whole: refused.")
     max_forward_backward_m: float = Field(0.002, gt=0, description="Forward and backward alignments disagree more (metres): refused.")
     max_correction_m: float = Field(0.1, gt=0, description="A correction larger than this (metres) is refused.")
@@ -111,6 +112,7 @@ class PlanarAlignment:
     forward_backward_m: float = float("nan")
     shared_pixels: int = 0
     half_length_m: float = 0.0
+    textured_patches: int = 0
     details: dict = field(default_factory=dict)
 
     @property
@@ -425,21 +427,24 @@ def align_planar(
         pm = np.zeros_like(shared)
         pm[rows[sel], cols[sel]] = True
         res = _ecc(I_a, I_b, pm, warp, cv2.MOTION_TRANSLATION, cfg.ecc_iterations)
-        if res is None:
-            return refused(f"patch {k} did not converge", **common)
+        if res is None or res[1] < cfg.min_correlation:
+            continue  # a patch of plain paint has nothing to say (its ECC drifts); it neither agrees nor disagrees
         T_patch = planar_to_transform(_PLANE_XY, _warp_planar(grid, res[0]))
         c = np.array([u_s[sel].mean(), v_s[sel].mean(), 0.0])
         d = transform_points(T_patch, c) - transform_points(T_whole, c)  # where each puts the patch centre
         devs.append(d[:2])
         centres.append(c[:2])
-    devs = np.array(devs)  # K x 2: (du, dv) of each patch against the whole, metres
+    common["textured_patches"] = len(devs)
+    if len(devs) < 2:
+        return refused(f"texture in {len(devs)} of {cfg.patches} patches: no independent check", **common)
+    devs = np.array(devs)  # K x 2: (du, dv) of each textured patch against the whole, metres
     worst = float(np.max([np.linalg.norm(kept(np.array([d[0], d[1], 0.0]))) for d in devs]))
     common["patch_disagreement_m"] = worst
     if worst > cfg.max_patch_disagreement_m:
         return refused(f"patches disagree by {worst * 1e3:.1f} mm", **common)
     # claimed sigma per kept direction: the larger of the Hessian's and the patches' scatter (a patch's own
     # error, not divided by sqrt(K)), floored; the roll's scatter from the patches' sideways deviations
-    K = cfg.patches
+    K = len(devs)
     s_uv = np.sqrt(np.sum(devs**2, axis=0) / max(K - 1, 1))
     span = float(np.linalg.norm(centres[-1] - centres[0]))
     sideways = s_uv[0] if long_axis is v_s else s_uv[1]
@@ -591,6 +596,6 @@ def pair_report(a: int, b: int, pair: PairTexture) -> dict:
         "stations": [a, b], "accepted": r.accepted, "reason": r.reason, "rank": r.rank,
         "correction_mm_mm_mrad": [round(float(x) * 1e3, 3) for x in r.correction],
         "sigma_mm_mm_mrad": [None if not np.isfinite(s) else round(float(s) * 1e3, 3) for s in r.sigmas],
-        "correlation": round(r.correlation, 3), "shared_pixels": r.shared_pixels,
+        "correlation": round(r.correlation, 3), "shared_pixels": r.shared_pixels, "textured_patches": r.textured_patches,
         "patch_disagreement_mm": None if not np.isfinite(r.patch_disagreement_m) else round(r.patch_disagreement_m * 1e3, 2),
     }
