@@ -1,6 +1,6 @@
 """Texture on flat overlaps: does the paint fix what the geometry leaves free? ``python -m benchmarks.texture``.
 
-    python -m benchmarks.texture                                   # /tmp/sim3/large_flat, /tmp/sim3/large + real frames
+    python -m benchmarks.texture                                   # /tmp/sim3/large_flat, large, large_s1 + real frames
     python -m benchmarks.texture --sessions /tmp/sim3/large_flat --no-real
     python -m benchmarks.texture --update BENCHMARKS.md            # also replace the texture section
 
@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("POSEGRAPH_MAP_SHARED_DATA", REPO.parent / "shared" / "data"))
 SLAMBOOK = DATA / "slambook2_rgbd_5frames"
 BEGIN, END = "<!-- texture:begin -->", "<!-- texture:end -->"
-DEFAULT_SESSIONS = "/tmp/sim3/large_flat,/tmp/sim3/large"
+DEFAULT_SESSIONS = "/tmp/sim3/large_flat,/tmp/sim3/large,/tmp/sim3/large_s1"
 
 
 def _clouds(session, cache: Path | None = None) -> dict:
