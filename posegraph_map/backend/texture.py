@@ -62,8 +62,9 @@ class TextureConfig(BaseModel):
     max_correction_m: float = Field(0.1, gt=0, description="A correction larger than this (metres) is refused.")
     max_correction_rad: float = Field(0.06, gt=0, description="A roll correction larger than this (radians) is refused.")
     min_sigma_m: float = Field(0.0015, gt=0, description="Floor (metres; roll times the overlap's half length) on a claimed sigma.")
-    max_sigma_m: float = Field(0.01, gt=0, description="Directions with a sigma above this (metres, roll times the half length) "
-                               "carry no information (the free directions have only the codes and the 5 cm prior otherwise).")
+    max_sigma_m: float = Field(0.005, gt=0, description="Directions with a sigma above this (metres, roll times the half "
+                               "length) carry no information: at 10 mm a direction the paint does not constrain at all (the "
+                               "height under vertical streaks) was claimed from the patches' scatter.")
     ecc_iterations: int = Field(100, ge=5, description="ECC iterations.")
 
 
