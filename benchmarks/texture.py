@@ -3,6 +3,7 @@
     python -m benchmarks.texture                                   # /tmp/sim3/large_flat, large, large_s1 + real frames
     python -m benchmarks.texture --sessions /tmp/sim3/large_flat --no-real
     python -m benchmarks.texture --update BENCHMARKS.md            # also replace the texture section
+    python -m benchmarks.texture --sessions /tmp/sim3/large --no-real --save-rows a.json   # then --add-rows a.json
 
 Simulated sessions: every capture's cloud is prepared as ``run`` prepares it (the pipeline's
 CloudConfig: 1 cm blocks with mean colour). The within-station camera poses are the TRUE ones
@@ -26,6 +27,7 @@ reference is printed.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from pathlib import Path
@@ -360,6 +362,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--within-noise-deg", type=float, default=0.05)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cloud-cache", type=Path, default=None, help="keep the prepared clouds here between runs")
+    p.add_argument("--save-rows", type=Path, default=None, help="also write the measured rows as JSON")
+    p.add_argument("--add-rows", default="", help="comma-separated JSON files of --save-rows to put in the table too")
     p.add_argument("--update", type=Path, default=None, help="replace the texture section of this markdown file")
     args = p.parse_args(argv)
     sim_rows = []
@@ -370,6 +374,12 @@ def main(argv: list[str] | None = None) -> None:
             continue
         sim_rows += measure_session(folder, args.seed, args.within_noise_mm, args.within_noise_deg, args.cloud_cache)
     real_rows = [] if args.no_real else measure_real()
+    if args.save_rows is not None:
+        args.save_rows.write_text(json.dumps({"sim": sim_rows, "real": real_rows}))
+    for f in [x for x in args.add_rows.split(",") if x]:
+        saved = json.loads(Path(f).read_text())
+        sim_rows += saved["sim"]
+        real_rows += saved["real"]
     text = section(sim_rows, real_rows, args)
     print(text)
     if args.update is not None:
