@@ -6,8 +6,8 @@ the correction ``delta`` of the arm parameters the data determine, shared by eve
 
     T_base_hand(q_i; delta0 + x) ~= F_i Exp(J_i x)       (F_i = FK(q_i; delta0), hand tangent)
 
-``J_i`` is the identification Jacobian of capture ``i`` (6 x parameters, central differences of
-the forward kinematics), precomputed at the linearisation point ``delta0``; the pipeline
+``J_i`` is the identification Jacobian of capture ``i`` (6 x parameters, analytic: each DH
+parameter's unit twist carried to the hand frame by the adjoint), precomputed at the linearisation point ``delta0``; the pipeline
 re-linearises once at the estimate (the second-order error of a few-mm / few-mrad correction is
 micrometres).
 
@@ -121,8 +121,65 @@ def forward(arm: DHArm, params: list[Parameter], delta: np.ndarray, q_rad: np.nd
     return corrected_arm(arm, params, delta).forward(link_angles(arm, params, delta, q_rad, tau))
 
 
+# unit twists (rotation first) of each DH parameter, at its place in T_i = Rz(theta) Tz(d) Tx(a) Rx(alpha)
+_TWIST = {
+    "theta": np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]),
+    "d": np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+    "a": np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]),
+    "alpha": np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+}
+
+
+def _elementary(theta: float, d: float, a: float, alpha: float) -> dict[str, np.ndarray]:
+    """Transform from just after each DH factor of one joint to that joint's output frame (``M2`` below)."""
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    Rx = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, ca, -sa, 0.0], [0.0, sa, ca, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    Tx = np.eye(4)
+    Tx[0, 3] = a
+    Tz = np.eye(4)
+    Tz[2, 3] = d
+    after_a = Rx
+    after_d = Tx @ Rx
+    return {"alpha": np.eye(4), "a": after_a, "d": after_d, "theta": Tz @ after_d}
+
+
 def identification_jacobian(arm: DHArm, params: list[Parameter], delta0: np.ndarray, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(FK at delta0, 6 x len(params) Jacobian in the hand tangent: FK(delta0 + dx) ~= FK(delta0) Exp(J dx))."""
+    """(FK at delta0, 6 x len(params) Jacobian in the hand tangent: FK(delta0 + dx) ~= FK(delta0) Exp(J dx)).
+
+    Analytic: joint ``i`` is ``T_i = Rz(theta) Tz(d) Tx(a) Rx(alpha)`` with ``theta = sign q +
+    offset (+ compliance tau)``; writing the chain as ``P Exp(t xi) M`` at a parameter (``xi`` its
+    unit twist, ``M`` the rest of the chain to the hand), its column is ``Ad(M^-1) xi``. An
+    offset and a compliance move the same ``theta`` (the compliance times the gravity torque).
+    """
+    tau = sag_torques(arm, params, q_rad)
+    corrected = corrected_arm(arm, params, delta0)
+    q_link = link_angles(arm, params, delta0, q_rad, tau)
+    Ts = corrected.joint_transforms(q_link)
+    # suffix[i] = T_{i+1} ... T_n: from joint i's output frame to the hand
+    suffix = [np.eye(4)] * (len(Ts) + 1)
+    for i in range(len(Ts) - 1, -1, -1):
+        suffix[i] = Ts[i] @ suffix[i + 1]
+    F = suffix[0]
+    cache: dict[int, dict[str, np.ndarray]] = {}
+    J = np.zeros((6, len(params)))
+    k_tau = 0
+    for k, p in enumerate(params):
+        i = p.joint
+        if i not in cache:
+            jt = corrected.joints[i]
+            theta = jt.theta_sign * q_link[i] + jt.theta_offset_rad
+            cache[i] = _elementary(theta, jt.d_m, jt.a_m, jt.alpha_rad)
+        slot = "theta" if p.kind in ("offset", "compliance") else p.kind
+        M = cache[i][slot] @ suffix[i + 1]
+        J[:, k] = adjoint(invert(M)) @ _TWIST[slot]
+        if p.kind == "compliance":
+            J[:, k] *= tau[k_tau]
+            k_tau += 1
+    return F, J
+
+
+def identification_jacobian_numeric(arm: DHArm, params: list[Parameter], delta0: np.ndarray, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``identification_jacobian`` by central differences of the forward kinematics (the check of the analytic one)."""
     tau = sag_torques(arm, params, q_rad)
     F = forward(arm, params, delta0, q_rad, tau)
     F_inv = invert(F)

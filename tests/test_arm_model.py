@@ -81,6 +81,21 @@ def test_identification_jacobian_predicts_the_corrected_forward_kinematics():
         assert np.linalg.norm(se3_log(invert(F) @ exact)) > 1e-3
 
 
+def test_analytic_identification_jacobian_equals_central_differences():
+    """Every column (offsets, a, d, twists, compliances) at a non-zero linearisation point and random poses."""
+    rng = np.random.default_rng(12)
+    arm = load_arm("kinova-j2n6s300")
+    params = am.candidate_parameters(arm)
+    assert any(p.kind == "compliance" for p in params) and any(p.kind == "alpha" for p in params)
+    delta0 = rng.normal(0, 1, len(params)) * am.prior_sigmas(params, 0.003, 0.002, 5e-4)
+    for q in _poses(rng, 4, spread=2.0).values():
+        F, J = am.identification_jacobian(arm, params, delta0, q)
+        F_num, J_num = am.identification_jacobian_numeric(arm, params, delta0, q)
+        np.testing.assert_allclose(F, F_num, atol=1e-12)
+        np.testing.assert_allclose(J, J_num, atol=1e-7 * max(1.0, np.abs(J_num).max()))
+        assert np.abs(J).max() > 0.1  # not a vacuous comparison
+
+
 def _selection(arm, q, station_of=None):
     params = am.candidate_parameters(arm)
     prior = am.prior_sigmas(params, 0.01, 0.005, 0.002)
