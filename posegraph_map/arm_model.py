@@ -143,15 +143,18 @@ def _elementary(theta: float, d: float, a: float, alpha: float) -> dict[str, np.
     return {"alpha": np.eye(4), "a": after_a, "d": after_d, "theta": Tz @ after_d}
 
 
-def identification_jacobian(arm: DHArm, params: list[Parameter], delta0: np.ndarray, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def identification_jacobian(
+    arm: DHArm, params: list[Parameter], delta0: np.ndarray, q_rad: np.ndarray, tau_nm: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(FK at delta0, 6 x len(params) Jacobian in the hand tangent: FK(delta0 + dx) ~= FK(delta0) Exp(J dx)).
 
     Analytic: joint ``i`` is ``T_i = Rz(theta) Tz(d) Tx(a) Rx(alpha)`` with ``theta = sign q +
     offset (+ compliance tau)``; writing the chain as ``P Exp(t xi) M`` at a parameter (``xi`` its
     unit twist, ``M`` the rest of the chain to the hand), its column is ``Ad(M^-1) xi``. An
     offset and a compliance move the same ``theta`` (the compliance times the gravity torque).
+    ``tau_nm``: ``sag_torques(arm, params, q_rad)`` when already known (it depends on the pose only).
     """
-    tau = sag_torques(arm, params, q_rad)
+    tau = sag_torques(arm, params, q_rad) if tau_nm is None else tau_nm
     corrected = corrected_arm(arm, params, delta0)
     q_link = link_angles(arm, params, delta0, q_rad, tau)
     Ts = corrected.joint_transforms(q_link)
@@ -367,8 +370,10 @@ def calibrate_in_graph(
     ids = sorted(joints_rad)
     delta = np.zeros(len(params))
 
+    tau = {i: sag_torques(arm, params, joints_rad[i]) for i in ids}  # the nominal arm's: fixed per pose
+
     def linearise(d):
-        FJ = {i: identification_jacobian(arm, params, d, joints_rad[i]) for i in ids}
+        FJ = {i: identification_jacobian(arm, params, d, joints_rad[i], tau[i]) for i in ids}
         return {i: FJ[i][0] for i in ids}, {i: FJ[i][1] for i in ids}
 
     F, J = linearise(delta)

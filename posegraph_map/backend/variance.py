@@ -26,6 +26,7 @@ import scipy.sparse.linalg as spla
 
 EXACT_ROWS = 4000  # rows of the whitened system up to which every redundancy number is computed
 PROBES = 48  # Hutchinson probes per group beyond it
+DENSE_VARIABLES = 3000  # variables up to which N is inverted densely for the exact redundancy numbers
 
 
 @dataclass
@@ -63,12 +64,20 @@ def estimate(A: sp.csr_matrix, b: np.ndarray, components: dict[str, Component], 
     """Omega, redundancy and variance factor of every component at the solution of ``A x = b``."""
     n = A.shape[1]
     N = (A.T @ A).tocsc() + 1e-12 * sp.identity(n, format="csc")
+    out = {}
+    if A.shape[0] <= EXACT_ROWS and n <= DENSE_VARIABLES:
+        # diagonal of A N^-1 A^T (1 - redundancy numbers) through the dense inverse of the small N:
+        # one n x n inversion instead of a sparse solve with every row as a right-hand side
+        N_inv = np.linalg.inv(N.toarray())
+        hat = np.asarray((A @ N_inv) * A.toarray()).sum(axis=1) if n else np.zeros(A.shape[0])
+        for name, c in components.items():
+            out[name] = _component(b, c, float(np.sum(hat[c.rows])))
+        return out
     # N is symmetric positive definite: a symmetric ordering without pivoting keeps the fill small
     lu = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    out = {}
     if A.shape[0] <= EXACT_ROWS:
         At = A.T.toarray()
-        hat = np.einsum("ij,ji->i", A.toarray(), lu.solve(At))  # diagonal of A N^-1 A^T: 1 - redundancy numbers
+        hat = np.einsum("ij,ji->i", A.toarray(), lu.solve(At))
         for name, c in components.items():
             out[name] = _component(b, c, float(np.sum(hat[c.rows])))
         return out
