@@ -68,6 +68,29 @@ class BackendConfig(_Section):
     camera_model_sigma_depth_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the depth-scale error (fraction).")
     camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction).")
     camera_model_sigma_k1: float = Field(0.02, gt=0, description="Prior 1-sigma of the radial distortion k1 (unitless, r in normalised coordinates).")
+    # --- sensor errors not estimated, carried into the covariances (backend/consider.py)
+    consider_sensor_errors: bool = Field(
+        True, description="Add to the reported covariances of QR centres, cameras and the hand-eye what the camera's "
+        "unestimated common-mode errors (depth scale, focal lengths, principal point, k1, colour-depth registration) "
+        "would move them by, at the prior sigmas below (they leave no residual, so nothing else can show them)."
+    )
+    consider_sigma_depth_scale: float = Field(
+        0.004, gt=0, description="1-sigma of the depth-scale error (fraction). The consider sigmas are a priori: the RMS "
+        "of what issue 15 states a real D435 does (0.2-0.5 % depth scale, 0.3-0.5 % focal, 1-3 px principal point, "
+        "k1 0.005-0.015, 0.5-1 mm / 0.1 deg colour-depth registration), rounded up; not fitted on any session."
+    )
+    consider_sigma_focal_scale: float = Field(0.004, gt=0, description="1-sigma of each colour focal-length error (fraction).")
+    consider_sigma_principal_point_rad: float = Field(
+        0.0025, gt=0, description="1-sigma of each principal-point error as an angle (pixels / focal length): 2.3 px at "
+        "1280x720's 918 px."
+    )
+    consider_sigma_k1: float = Field(0.01, gt=0, description="1-sigma of the unstated radial distortion k1 (unitless).")
+    consider_sigma_registration_rad: float = Field(
+        0.001, gt=0, description="1-sigma per axis of the colour-depth registration rotation (radians)."
+    )
+    consider_sigma_registration_m: float = Field(
+        0.0005, gt=0, description="1-sigma per axis of the colour-depth registration offset (metres)."
+    )
     # --- data association
     association_split_distance_m: float = Field(
         0.10, gt=0, description="Observations of one QR text whose world positions (nominal poses) are farther apart "

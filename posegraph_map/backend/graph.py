@@ -107,6 +107,7 @@ class GraphResult:
     arm_model: dict = field(default_factory=dict)  # names, delta (total), covariance of the shared arm-model variable
     camera_model: dict = field(default_factory=dict)  # names, values, covariance of the QR points' camera-model correction
     cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per capture, tangent of W (rotation first)
+    sensor_consider: dict = field(default_factory=dict)  # unestimated sensor errors carried into the covariances (consider.py)
 
 
 @dataclass
@@ -790,6 +791,11 @@ def refine_graph(
         arm_result = {"names": list(arm_model.names), "delta": np.asarray(arm_model.delta0, float) + x,
                       "cov": marginals.marginalCovariance(A) if marginals is not None else np.full((k, k), np.nan),
                       "prior_sigma": np.asarray(arm_model.prior_sigma, float)}
+    consider_report: dict = {}
+    if config.consider_sensor_errors and marginals is not None:
+        consider_report = _consider_sensor_errors(graph, values, records, qr, edges, config, landmarks, cov_world_camera)
+        if consider_report:
+            cov_hand_eye = cov_hand_eye + consider_report.pop("hand_eye_added")
     residuals, outliers, variance = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
@@ -822,7 +828,47 @@ def refine_graph(
         arm_model=arm_result,
         camera_model=camera_result,
         cov_world_camera=cov_world_camera,
+        sensor_consider=consider_report,
     )
+
+
+def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendConfig, landmarks, cov_world_camera) -> dict:
+    """Add the unestimated sensor errors' share to landmark, camera and hand-eye covariances (``consider.py``), in place."""
+    from posegraph_map.backend import consider
+
+    names = tuple(n for n in consider.PARAMETERS
+                  if not (values.exists(K) and n in consider.ESTIMATED_BY_CAMERA_MODEL))
+    rows_qr, rows_icp = [], []
+    offsets = vce.factor_row_offsets(graph)
+    for rec in records:
+        if rec.type == "qr_point":
+            k = rec.ids["observation"]
+            rows_qr.append((int(offsets[rec.index]), Q(k), np.asarray(qr[k].p_camera, float)))
+        elif rec.type == "icp":
+            e = edges[rec.ids["edge"]]
+            rows_icp.append((int(offsets[rec.index]), C(e.j), np.asarray(e.T_i_j, float)))
+    if not rows_qr and not rows_icp:
+        return {}
+    sig = consider.ConsiderSigmas(config.consider_sigma_depth_scale, config.consider_sigma_focal_scale,
+                                  config.consider_sigma_principal_point_rad, config.consider_sigma_k1,
+                                  config.consider_sigma_registration_rad, config.consider_sigma_registration_m)
+    sigmas = np.array([sig.of(n) for n in names])
+    A_, _ = vce.whitened_system(graph, values)
+    columns = consider.key_columns(values)
+    S = consider.sensitivities(A_, columns, rows_qr, rows_icp, names)
+    added_rms = []
+    for j, lm in enumerate(landmarks):
+        if values.exists(L(j)) and np.all(np.isfinite(lm.cov_world)):
+            add = consider.added_covariance(S, columns, L(j), sigmas)
+            lm.cov_world = lm.cov_world + add
+            added_rms.append(np.sqrt(np.trace(add)))
+    for cid in list(cov_world_camera):
+        cov_world_camera[cid] = cov_world_camera[cid] + consider.added_covariance(S, columns, C(cid), sigmas)
+    return {
+        "parameters": {n: float(s) for n, s in zip(names, sigmas)},
+        "landmark_added_sigma_median_m": float(np.median(added_rms)) if added_rms else None,
+        "hand_eye_added": consider.added_covariance(S, columns, H, sigmas),
+    }
 
 
 def _station_covariances(stations, marginals, config: BackendConfig, warnings: list[str]) -> dict[int, np.ndarray]:

@@ -1,0 +1,158 @@
+"""Sensor errors the graph does not estimate, carried into the reported covariances ("consider" parameters).
+
+A D435 as built differs from what its driver states in ways that are the same in every
+capture: the depth scale, the colour focal lengths and principal point, the radial
+distortion, and the pose of the frame the registered depth is really seen from. Such a
+common-mode error moves every QR point (and, for the depth scale and the registration,
+every ICP edge) coherently, so it leaves almost no residual: neither the solver's marginals
+nor the variance components can see it, and the sigmas come out too small by the size of the
+shared error (the QR centres of ``paper`` were off by about 2 mm along the wall normal with
+0.6 mm sigmas).
+
+Each such parameter ``c_k`` (prior 1-sigma ``sigma_k``, mean 0: the stated camera) is a
+*consider* parameter (Schmidt; Bierman, "Factorization Methods for Discrete Sequential
+Estimation", 1977, ch. VIII): the estimate is left as it is, and its covariance gets
+
+    Sigma_x += sum_k sigma_k^2 s_k s_k^T,   s_k = N^-1 A^T W (dz / dc_k)
+
+with ``A`` the whitened Jacobian of the linearised graph at the solution, ``N = A^T A`` and
+``W dz/dc_k`` the whitened change of every measurement per unit of ``c_k`` (the GN step that
+error would cause). The measurement models, to first order, for a camera-frame point
+``p = (x, y, z)``:
+
+* depth scale ``s`` (the depth image reads ``(1 - s)`` times the truth): QR point ``-p``; an
+  ICP edge's translation shrinks by the same factor (``T = (R, t)``: right tangent ``(0, -R^T t)``);
+* focal lengths ``f_x``, ``f_y`` (true = (1 + f) stated): QR point ``(x, 0, 0)``, ``(0, y, 0)``;
+* principal point ``c_x``, ``c_y`` (as an angle, pixels / focal length): QR point ``(z, 0, 0)``, ``(0, z, 0)``;
+* radial ``k1``: QR point ``r^2 (x, y, 0)``;
+* colour-depth registration ``xi = (omega, t)`` (depth seen from ``T_camera_depth = Exp(xi)``):
+  the clouds are in the depth frame, so an ICP edge measures ``Exp(-xi) T Exp(xi)`` (right
+  tangent ``(I - Ad(T^-1)) xi``); a QR point is the colour ray cut with the depth surface,
+  which moves along the ray by ``-(t_z + omega_x y - omega_y x) p / z`` (surface facing the camera).
+
+The parameters the camera model estimates (``config.camera_model``) are not considered again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from posegraph_map.geometry import adjoint
+
+PARAMETERS = (
+    "depth_scale_error", "focal_x_scale_error", "focal_y_scale_error", "principal_point_x_rad", "principal_point_y_rad",
+    "radial_k1", "registration_rotation_x_rad", "registration_rotation_y_rad", "registration_rotation_z_rad",
+    "registration_translation_x_m", "registration_translation_y_m", "registration_translation_z_m",
+)
+ESTIMATED_BY_CAMERA_MODEL = {"depth_scale_error", "focal_x_scale_error", "focal_y_scale_error", "radial_k1"}
+
+
+@dataclass(frozen=True)
+class ConsiderSigmas:
+    """Prior 1-sigma of each sensor error (fraction, radians, metres, unitless)."""
+
+    depth_scale: float
+    focal_scale: float
+    principal_point_rad: float
+    k1: float
+    registration_rotation_rad: float
+    registration_translation_m: float
+
+    def of(self, name: str) -> float:
+        if name == "depth_scale_error":
+            return self.depth_scale
+        if name.startswith("focal"):
+            return self.focal_scale
+        if name.startswith("principal_point"):
+            return self.principal_point_rad
+        if name == "radial_k1":
+            return self.k1
+        if name.startswith("registration_rotation"):
+            return self.registration_rotation_rad
+        return self.registration_translation_m
+
+
+def qr_point_columns(p_camera: np.ndarray) -> np.ndarray:
+    """3 x len(PARAMETERS): how a measured camera-frame QR point moves per unit of each sensor error."""
+    x, y, z = (float(v) for v in p_camera)
+    p = np.array([x, y, z])
+    r2 = (x * x + y * y) / (z * z)
+    cols = np.zeros((3, len(PARAMETERS)))
+    cols[:, 0] = -p
+    cols[0, 1] = x
+    cols[1, 2] = y
+    cols[0, 3] = z
+    cols[1, 4] = z
+    cols[:, 5] = (r2 * x, r2 * y, 0.0)
+    cols[:, 6] = -(y / z) * p
+    cols[:, 7] = (x / z) * p
+    cols[:, 11] = -p / z
+    return cols
+
+
+def icp_columns(T_i_j: np.ndarray) -> np.ndarray:
+    """6 x len(PARAMETERS): right-tangent change of an ICP edge's measured T_i_j per unit of each sensor error."""
+    R, t = T_i_j[:3, :3], T_i_j[:3, 3]
+    cols = np.zeros((6, len(PARAMETERS)))
+    cols[3:, 0] = -R.T @ t
+    Ad_inv = adjoint(np.linalg.inv(T_i_j))
+    cols[:, 6:12] = np.eye(6) - Ad_inv
+    return cols
+
+
+def _dim(values: gtsam.Values, key: int) -> int:
+    c = gtsam.Symbol(key).chr()
+    if c in (ord("a"), ord("k")):
+        return len(values.atVector(key))
+    return 3 if c in (ord("l"), ord("q")) else 6
+
+
+def key_columns(values: gtsam.Values) -> dict[int, slice]:
+    """Columns of each variable in ``variance.whitened_system`` (GTSAM's sparse Jacobian: keys in sorted order)."""
+    out, start = {}, 0
+    for key in sorted(values.keys()):
+        d = _dim(values, key)
+        out[key] = slice(start, start + d)
+        start += d
+    return out
+
+
+def sensitivities(
+    A: sp.csr_matrix, columns: dict[int, slice], rows_qr: list[tuple[int, int, np.ndarray]],
+    rows_icp: list[tuple[int, int, np.ndarray]], names: tuple[str, ...],
+) -> np.ndarray:
+    """n x k: change of the estimate (tangent of every variable) per unit of each considered parameter.
+
+    ``rows_qr``: (first whitened row, auxiliary point key, measured p_camera) of each QR point
+    factor; ``rows_icp``: (first row, key of camera j, T_i_j) of each ICP edge. The whitened
+    change of a measurement is read off the factor's own Jacobian block (robust weights
+    included): ``e = q - z`` and ``e = Log(T_meas^-1 C_i^-1 C_j)`` both move by minus the
+    measurement change through the block of ``q`` / ``C_j``.
+    """
+    idx = [PARAMETERS.index(n) for n in names]
+    D = np.zeros((A.shape[0], len(idx)))
+    A = A.tocsr()
+    for r0, key, p in rows_qr:
+        B = A[r0:r0 + 3, columns[key]].toarray()
+        D[r0:r0 + 3] = -B @ qr_point_columns(p)[:, idx]
+    for r0, key, T in rows_icp:
+        B = A[r0:r0 + 6, columns[key]].toarray()
+        D[r0:r0 + 6] = -B @ icp_columns(T)[:, idx]
+    n = A.shape[1]
+    N = (A.T @ A).tocsc() + 1e-12 * sp.identity(n, format="csc")
+    rhs = np.asarray(A.T @ D)
+    if n <= 3000:
+        return np.linalg.solve(N.toarray(), rhs)
+    lu = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    return lu.solve(rhs)
+
+
+def added_covariance(S: np.ndarray, columns: dict[int, slice], key: int, sigmas: np.ndarray) -> np.ndarray:
+    """sum_k sigma_k^2 s_k s_k^T restricted to one variable."""
+    block = S[columns[key]] * sigmas
+    return block @ block.T

@@ -1,0 +1,95 @@
+"""Unestimated sensor errors carried into the covariances (backend/consider.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+
+from posegraph_map.backend import consider
+from posegraph_map.backend import variance as vce
+from posegraph_map.backend.config import BackendConfig
+from posegraph_map.backend.graph import refine_graph
+from posegraph_map.geometry import make_T
+from posegraph_map.testing.graph_scene import make_scene
+
+FAST = dict(variance_components=False, outlier_refit_rounds=0)
+
+
+def _scene():
+    return make_scene(seed=3, n_stations=1, captures_per_station=12, n_landmarks=6, icp_neighbours=2)
+
+
+def _solve(scene, qr, edges, **kw):
+    return refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, edges, BackendConfig(**{**FAST, **kw}))
+
+
+def test_columns_of_the_sparse_system_are_the_sorted_keys():
+    """The layout ``key_columns`` assumes: (A^T A)^-1 has GTSAM's marginal covariances on its diagonal blocks."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    rng = np.random.default_rng(1)
+    keys = [gtsam.symbol("l", 0), gtsam.symbol("c", 2), gtsam.symbol("c", 1), gtsam.symbol("h", 0)]
+    for k in keys:
+        if gtsam.Symbol(k).chr() == ord("l"):
+            values.insert(k, rng.normal(size=3))
+            graph.add(gtsam.PriorFactorPoint3(k, rng.normal(size=3), gtsam.noiseModel.Isotropic.Sigma(3, 0.3)))
+        else:
+            values.insert(k, gtsam.Pose3.Expmap(rng.normal(size=6)))
+            graph.add(gtsam.PriorFactorPose3(k, gtsam.Pose3.Expmap(rng.normal(size=6)), gtsam.noiseModel.Diagonal.Sigmas(rng.uniform(0.1, 1, 6))))
+    graph.add(gtsam.BetweenFactorPose3(keys[1], keys[2], gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.05)))
+    A, _ = vce.whitened_system(graph, values)
+    cov = np.linalg.inv((A.T @ A).toarray())
+    marginals = gtsam.Marginals(graph, values)
+    for key, cols in consider.key_columns(values).items():
+        np.testing.assert_allclose(cov[cols, cols], marginals.marginalCovariance(key), rtol=1e-6, atol=1e-12)
+
+
+def test_measurement_columns_are_the_first_order_sensor_models():
+    p = np.array([0.05, -0.03, 0.6])
+    cols = consider.qr_point_columns(p)
+    s = 1e-4  # the depth image reads (1 - s) of the truth: the point shrinks towards the camera
+    np.testing.assert_allclose(p + cols[:, 0] * s, (1 - s) * p, atol=1e-15)
+    # principal point: the ray through the pixel turns by dc / f; at depth z the point moves by z dc / f
+    np.testing.assert_allclose(cols[:, 3], [0.6, 0, 0])
+    T = make_T(gtsam.Rot3.RzRyRx(0.1, -0.2, 0.3).matrix(), [0.1, 0.02, -0.05])
+    icp = consider.icp_columns(T)
+    shrunk = T.copy()
+    shrunk[:3, 3] *= 1 - s
+    xi = gtsam.Pose3.Logmap(gtsam.Pose3(T).between(gtsam.Pose3(shrunk)))
+    np.testing.assert_allclose(xi, icp[:, 0] * s, atol=1e-12)
+    # registration: clouds seen from Exp(xi) make an edge measure Exp(-xi) T Exp(xi)
+    x = np.array([1e-5, -2e-5, 3e-5, 1e-5, 2e-5, -1e-5])
+    conj = gtsam.Pose3.Expmap(-x).compose(gtsam.Pose3(T)).compose(gtsam.Pose3.Expmap(x))
+    np.testing.assert_allclose(gtsam.Pose3.Logmap(gtsam.Pose3(T).between(conj)), icp[:, 6:] @ x, atol=1e-9)
+
+
+def test_a_planted_depth_scale_error_moves_the_landmarks_as_the_sensitivity_predicts_and_the_sigma_covers_it():
+    scene = _scene()
+    s = 0.004  # one prior sigma
+    qr_bad = [dataclasses.replace(o, p_camera=(1 - s) * np.asarray(o.p_camera)) for o in scene.qr]
+    edges_bad = []
+    for e in scene.edges:
+        T = np.array(e.T_i_j, float)
+        T[:3, 3] *= 1 - s
+        edges_bad.append(dataclasses.replace(e, T_i_j=T))
+    clean = _solve(scene, scene.qr, scene.edges)
+    bad = _solve(scene, qr_bad, edges_bad)
+    plain = _solve(scene, scene.qr, scene.edges, consider_sensor_errors=False)
+    only_depth = _solve(scene, scene.qr, scene.edges, consider_sigma_focal_scale=1e-12, consider_sigma_principal_point_rad=1e-12,
+                        consider_sigma_k1=1e-12, consider_sigma_registration_rad=1e-12, consider_sigma_registration_m=1e-12)
+    shifts, z2 = [], []
+    for lc, lb, lp, ld in zip(clean.landmarks, bad.landmarks, plain.landmarks, only_depth.landmarks):
+        d = lb.p_world - lc.p_world
+        added = ld.cov_world - lp.cov_world  # sigma^2 s s^T: rank one along the predicted shift
+        lam, V = np.linalg.eigh(added)
+        predicted = V[:, -1] * np.sqrt(lam[-1])
+        shifts.append(np.linalg.norm(d))
+        # the planted error is exactly one prior sigma: the shift is +-the predicted one
+        assert min(np.linalg.norm(d - predicted), np.linalg.norm(d + predicted)) < 0.1 * np.linalg.norm(d) + 2e-5
+        z2.append(d @ np.linalg.solve(lc.cov_world, d))
+    assert np.median(shifts) > 5e-4  # the error matters (mm) ...
+    assert np.all(np.diag(clean.landmarks[0].cov_world) > np.diag(plain.landmarks[0].cov_world))
+    assert np.max(z2) < 3.0  # ... and the reported covariance covers it
+    assert clean.sensor_consider["parameters"]["depth_scale_error"] == 0.004
