@@ -10,8 +10,11 @@ from benchmarks.harness import DEFAULT_CACHE, REPO, BenchOptions, run_benchmark
 
 
 def options_from(quick: bool, out: Path | None, cache: Path | None, plots: Path | None, seed: int, workers: int,
-                 scaling: str | None, extra_scaling: str | None = None) -> BenchOptions:
-    kw: dict = {"seed": seed, "workers": workers, "cache": cache or DEFAULT_CACHE}
+                 scaling: str | None, extra_scaling: str | None = None, accuracy_only: bool = False,
+                 seeds: str | None = None) -> BenchOptions:
+    kw: dict = {"seed": seed, "workers": workers, "cache": cache or DEFAULT_CACHE, "accuracy_only": accuracy_only}
+    if seeds:
+        kw["extra_seeds"] = tuple(int(x) for x in seeds.split(",") if x)
     if extra_scaling:
         kw["extra_scaling"] = tuple((int(n), res) for n, res in (item.split("@") for item in extra_scaling.split(",") if item))
     if out is not None:
@@ -37,17 +40,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scaling", default=None, help="comma-separated capture counts of the scaling points, e.g. 25,100")
     ap.add_argument("--extra-scaling", default=None,
                     help="extra scaling points at another colour resolution, e.g. 1000@640x480 (cheaper to simulate)")
+    ap.add_argument("--accuracy-only", action="store_true",
+                    help="only the accuracy scenarios: rewrite their sections (and the per-seed section) of the existing "
+                    "file, keep every other section")
+    ap.add_argument("--seeds", default=None,
+                    help="comma-separated further simulator seeds of each accuracy scenario (posegraph-map and the paper's "
+                    "method only), e.g. 1,2,3: the per-seed section")
     ap.add_argument("--from-results", type=Path, default=None,
                     help="only rewrite the report from an earlier run's results.json (in CACHE/results/)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    opts = options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling, args.extra_scaling)
+    opts = options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling, args.extra_scaling,
+                        args.accuracy_only, args.seeds)
     if args.from_results is not None:
         import json
 
         from benchmarks.report import write_report
 
-        write_report(json.loads(args.from_results.read_text()), opts.out, opts.plots_dir)
+        results = json.loads(args.from_results.read_text())
+        if opts.accuracy_only:
+            from benchmarks.report import write_accuracy_sections
+
+            write_accuracy_sections(results, opts.out, opts.plots_dir)
+        else:
+            write_report(results, opts.out, opts.plots_dir)
         return 0
     run_benchmark(opts)
     return 0

@@ -16,6 +16,7 @@ import platform
 import subprocess
 import sys
 import time
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -55,6 +56,10 @@ class BenchOptions:
     # difficulty gets the ablation that it tests
     scenario_ablations: dict = field(default_factory=lambda: {"faults": ("no-robust",), "degenerate": ("fixed-hand-eye",)})
     in_process: bool = False  # run accuracy in this process (tests); scaling always in subprocesses
+    # only the accuracy sections (and the per-seed section) of BENCHMARKS.md are rewritten; the rest is kept
+    accuracy_only: bool = False
+    # further simulator seeds of each accuracy scenario, posegraph-map and the paper's method only (per-seed section)
+    extra_seeds: tuple[int, ...] = ()
     timeout_s: float = 3600.0
 
     @classmethod
@@ -72,6 +77,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     from benchmarks.metrics import evaluate
     from benchmarks.opencv_handeye import ALL_METHODS
     from posegraph_map.config import PipelineConfig
+    from posegraph_map import evaluation as ev
     from posegraph_map.pipeline import refine
     from posegraph_map.session import load_session, load_truth
 
@@ -99,7 +105,16 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     for ab in ablations if ablations is not None else tuple(bl.ABLATIONS):
         outcomes.append(bl.ablation_outcome(full, ab, front_s))
     rows = [evaluate(o, truth, session) for o in outcomes]
+    g = full.graph
+    ours_codes = outcomes[0].codes
+    honesty = ev.sigma_consistency(session, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base,
+                                   g.cov_world_base, g.T_hand_camera, g.cov_hand_eye)
+    calib = full.arm_calibration or {}
     return {
+        "sigma_consistency": honesty,
+        "arm_calibration": {"identified": calib.get("identified", {}), "dropped": calib.get("dropped", {}),
+                            "variance_scales": calib.get("variance_scales", {})},
+        "sensor_consider": {k: v for k, v in g.sensor_consider.items() if k != "hand_eye_added"},
         "session": str(session_dir), "name": session.name, "captures": len(session.captures),
         "stations": len(session.stations), "codes_true": len(truth.qr_codes),
         "qr_observations": sum(len(fe.observations) for fe in full.front_end.values()),
@@ -198,7 +213,7 @@ def run_benchmark(opts: BenchOptions) -> dict:
     """Simulate, measure, and write BENCHMARKS.md and the plots; returns every figure."""
     from benchmarks.report import write_report
 
-    work = Path(opts.cache) / ("results-quick" if opts.quick else "results")
+    work = Path(opts.cache) / ("results-quick" if opts.quick else "results-accuracy" if opts.accuracy_only else "results")
     work.mkdir(parents=True, exist_ok=True)
     results: dict = {"meta": _meta(opts), "accuracy": {}, "end_to_end": None, "scaling": []}
     t_all = time.perf_counter()
@@ -208,6 +223,25 @@ def run_benchmark(opts: BenchOptions) -> dict:
         _say(f"accuracy on {scenario} ({capture_count(folder)} captures)")
         results["accuracy"][scenario] = accuracy_point(folder, work / f"accuracy-{scenario}.json", opts, scenario)
         (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
+    for scenario in opts.accuracy_scenarios:
+        for seed in opts.extra_seeds:
+            if seed == opts.seed:
+                continue
+            _say(f"simulating {scenario} seed {seed}")
+            folder = ensure_session(scenario, opts.cache, seed, opts.scenario_scale, opts.scenario_overrides)
+            _say(f"accuracy on {scenario} seed {seed} ({capture_count(folder)} captures)")
+            point = accuracy_point(folder, work / f"accuracy-{scenario}-s{seed}.json",
+                                   dataclasses.replace(opts, methods=(), scenario_ablations={}, ablations=()), scenario)
+            results.setdefault("accuracy_seeds", {}).setdefault(scenario, {})[str(seed)] = point
+            (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
+    if opts.accuracy_only:
+        from benchmarks.report import write_accuracy_sections
+
+        results["meta"]["benchmark_wall_s"] = time.perf_counter() - t_all
+        (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
+        write_accuracy_sections(results, opts.out, opts.plots_dir)
+        _say(f"rewrote the accuracy sections of {opts.out}")
+        return results
     if opts.end_to_end_scenario:
         folder = ensure_session(opts.end_to_end_scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
         _say(f"end to end on {opts.end_to_end_scenario}")

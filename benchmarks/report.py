@@ -338,25 +338,9 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
     md += [table(["target", "measured", "verdict", "what limits it"], [list(r) for r in tg]) if tg else "(no target measured)", ""]
 
     for scenario, acc in results["accuracy"].items():
-        md += [f"## Accuracy: `{scenario}`", "",
-               f"{acc['captures']} captures, {acc['stations']} station(s), {acc['codes_true']} QR codes on the wall, "
-               f"{acc['qr_observations']} QR observations, {acc['icp_edges']} ICP edges kept; machine load "
-               f"(1-minute average) {_load(acc)}.", ""]
-        md += [accuracy_table(acc["rows"]), ""]
-        cv = [r for r in acc["rows"] if r["family"] == "opencv" and r.get("detail")]
-        if cv:
-            d = cv[0]["detail"]
-            md += [f"OpenCV target: code `{d.get('target')}` at station {d.get('station')}, seen in {d.get('views')} captures.", ""]
-        mw = _row(acc["rows"], "open3d-multiway")
-        if mw and mw.get("detail"):
-            d = mw["detail"]
-            md += [f"Open3D multiway: {d.get('pairs')} pairs registered, {d.get('odometry_edges')} odometry + "
-                   f"{d.get('loop_edges')} loop-closure edges, {d.get('edges_kept')} kept after pruning.", ""]
-        png = plots_dir / f"accuracy-{scenario}.png"
-        bar_chart(png, f"QR centre RMSE, {scenario} (mm, lower is better)", "QR centre RMSE, mm",
-                  [(r["method"], r["qr_rmse_mm"]) for r in acc["rows"]], highlight="posegraph-map")
-        if png.is_file():
-            md += [f"![QR centre RMSE per method, {scenario}]({rel}/{png.name})", ""]
+        md += accuracy_section(scenario, acc, plots_dir, rel)
+    if results.get("accuracy_seeds"):
+        md += per_seed_section(results)
 
     e2e = results.get("end_to_end")
     if e2e:
@@ -412,6 +396,32 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
             md += [f"`{e['scenario']}` at scale {e.get('scale')}, {e.get('resolution', '?')}: {e['captures']} captures.", ""]
         md += [scaling_table(extras), "", stage_memory_table(extras), ""]
     out.write_text("\n".join(md).rstrip() + "\n" + _kept_sections(out))
+
+
+def accuracy_section(scenario: str, acc: dict, plots_dir: Path, rel: str) -> list[str]:
+    """The ``## Accuracy: `scenario``` section: every method's row, its details and the bar chart."""
+    md: list[str] = []
+    md += [f"## Accuracy: `{scenario}`", "",
+           f"{acc['captures']} captures, {acc['stations']} station(s), {acc['codes_true']} QR codes on the wall, "
+           f"{acc['qr_observations']} QR observations, {acc['icp_edges']} ICP edges kept; machine load "
+           f"(1-minute average) {_load(acc)}.", ""]
+    md += [accuracy_table(acc["rows"]), ""]
+    cv = [r for r in acc["rows"] if r["family"] == "opencv" and r.get("detail")]
+    if cv:
+        d = cv[0]["detail"]
+        md += [f"OpenCV target: code `{d.get('target')}` at station {d.get('station')}, seen in {d.get('views')} captures.", ""]
+    mw = _row(acc["rows"], "open3d-multiway")
+    if mw and mw.get("detail"):
+        d = mw["detail"]
+        md += [f"Open3D multiway: {d.get('pairs')} pairs registered, {d.get('odometry_edges')} odometry + "
+               f"{d.get('loop_edges')} loop-closure edges, {d.get('edges_kept')} kept after pruning.", ""]
+    png = plots_dir / f"accuracy-{scenario}.png"
+    bar_chart(png, f"QR centre RMSE, {scenario} (mm, lower is better)", "QR centre RMSE, mm",
+              [(r["method"], r["qr_rmse_mm"]) for r in acc["rows"]], highlight="posegraph-map")
+    if png.is_file():
+        md += [f"![QR centre RMSE per method, {scenario}]({rel}/{png.name})", ""]
+    md += honesty_lines(acc)
+    return md
 
 
 def stage_table(points: list[dict]) -> str:
@@ -473,3 +483,146 @@ def stage_memory_table(points: list[dict]) -> str:
             (f"{by[n]['seconds']:.1f} s" + (f" / {by[n]['cpu_s']:.1f} CPU s" if "cpu_s" in by[n] else "")
              + f" / {by[n]['peak_rss_mb']:.0f} MB") if n in by else "–" for n in names])
     return "Per stage (wall time / CPU time / peak RSS during the stage):\n\n" + table(["captures", *names], rows)
+
+
+# --------------------------------------------------------------------------- issue 15: per seed, sigma consistency
+
+ISSUE15_TARGETS = (("gauge_free_qr_rmse_mm", "QR RMSE", 2.0), ("gauge_free_camera_median_mm", "camera median", 2.0),
+                   ("identifiable_hand_eye_mm", "hand-eye mm", 1.0), ("identifiable_hand_eye_deg", "hand-eye °", 0.1),
+                   ("gauge_free_map_p95_mm", "map p95", 4.0))
+
+
+def _z2(entry: dict, *path: str) -> list[float] | None:
+    for k in path:
+        if not isinstance(entry, dict) or k not in entry:
+            return None
+        entry = entry[k]
+    return entry if isinstance(entry, list) else None
+
+
+def _z2_cell(v: list[float] | None) -> str:
+    return "–" if not v else " / ".join(f"{x:.2f}" for x in v)
+
+
+def honesty_lines(acc: dict) -> list[str]:
+    """Sigma consistency (mean (error / sigma)^2 per axis; 1 = honest) of posegraph-map's reported covariances."""
+    sc = acc.get("sigma_consistency")
+    if not sc:
+        return []
+    out = ["Sigma consistency of posegraph-map (mean (error / reported sigma)² per axis, x / y / z; 1 = honest, "
+           "target 0.5-2; `identifiable` = after the unobservable base-z gauge, against the identifiable hand-eye):", ""]
+    rows = []
+    for frame in ("identifiable", "truth"):
+        e = sc.get(frame, {})
+        rows.append([frame, _z2_cell(_z2(e, "qr_xyz")), _z2_cell(_z2(e, "cameras", "position_xyz")),
+                     _z2_cell(_z2(e, "cameras", "rotation_xyz")), _z2_cell(_z2(e, "hand_eye", "translation_xyz")),
+                     _z2_cell(_z2(e, "hand_eye", "rotation_xyz"))])
+    out += [table(["frame", "QR centres", "camera positions", "camera rotations", "hand-eye translation", "hand-eye rotation"], rows), ""]
+    cons = acc.get("sensor_consider", {}).get("parameters")
+    if cons:
+        med = acc["sensor_consider"].get("landmark_added_sigma_median_m")
+        out += ["Unestimated sensor errors carried into the covariances (consider parameters, a-priori 1-sigma): "
+                + ", ".join(f"{k} {v:g}" for k, v in cons.items())
+                + (f"; they add {med * 1e3:.2f} mm (median, RSS over axes) to a QR centre's sigma." if med else "."), ""]
+    ident = acc.get("arm_calibration", {}).get("identified", {})
+    if ident:
+        out += [f"Arm calibration: {len(ident)} parameters identified, {len(acc['arm_calibration'].get('dropped', {}))} dropped "
+                "(report.json `arm_calibration` lists each with its value, sigma and why).", ""]
+    return out
+
+
+def _seed_rows(results: dict) -> dict[str, list[tuple[str, dict]]]:
+    """scenario -> [(seed, accuracy point)], the benchmark seed first."""
+    seed0 = str(results["meta"]["options"].get("seed", 0))
+    out: dict[str, list[tuple[str, dict]]] = {}
+    for scenario, acc in results.get("accuracy", {}).items():
+        out.setdefault(scenario, []).append((seed0, acc))
+    for scenario, seeds in results.get("accuracy_seeds", {}).items():
+        for seed, acc in sorted(seeds.items(), key=lambda kv: int(kv[0])):
+            out.setdefault(scenario, []).append((seed, acc))
+    return out
+
+
+def per_seed_section(results: dict) -> list[str]:
+    """Per scenario and seed: posegraph-map's identifiable figures, the paper method's, and the sigma consistency."""
+    md = ["## Accuracy per seed (issue 15 targets)", "",
+          "posegraph-map on each simulator seed of the accuracy scenarios (new simulator: the arm and camera as built, "
+          "truth/arm_errors.yaml and truth/sensor_errors.yaml). Gauge-free = after removing the unobservable rotation "
+          "about and shift along the fixed base's z axis (fitted to the cameras); hand-eye against the identifiable "
+          "hand-eye. Sigma consistency: mean (error / sigma)² per axis x / y / z in the identifiable frame. Targets "
+          "(issue 15, `paper`, mean over seeds): QR ≤ 2 mm, camera ≤ 2 mm, hand-eye ≤ 1 mm / 0.1°, map p95 ≤ 4 mm, "
+          "≥ 4× the paper's method in QR RMSE, sigma consistency 0.5-2 on every axis; `faults` and `degenerate` "
+          "within 1.5× of that.", ""]
+    header = ["scenario", "seed", "QR RMSE mm", "QR gauge-free mm", "paper method QR gauge-free mm", "× paper",
+              "camera median gauge-free mm", "hand-eye vs identifiable mm / °", "map p95 gauge-free mm",
+              "σ-consistency QR", "σ-consistency cameras", "σ-consistency hand-eye t / r"]
+    for scenario, seeds in _seed_rows(results).items():
+        rows, keep = [], []
+        for seed, acc in seeds:
+            ours, paper = _row(acc["rows"], "posegraph-map"), _row(acc["rows"], "paper method")
+            if ours is None:
+                continue
+            sc = acc.get("sigma_consistency", {}).get("identifiable", {})
+            k = ratio(paper["gauge_free_qr_rmse_mm"], ours["gauge_free_qr_rmse_mm"]) if paper else float("nan")
+            z_qr, z_cam = _z2(sc, "qr_xyz"), _z2(sc, "cameras", "position_xyz")
+            z_he = (_z2(sc, "hand_eye", "translation_xyz") or []) + (_z2(sc, "hand_eye", "rotation_xyz") or [])
+            keep.append((ours, paper, k, z_qr, z_cam, z_he))
+            rows.append([f"`{scenario}`", seed, _f(ours["qr_rmse_mm"], 2), _f(ours["gauge_free_qr_rmse_mm"], 2),
+                         _f(paper["gauge_free_qr_rmse_mm"], 2) if paper else "–", _f(k, 1),
+                         _f(ours["gauge_free_camera_median_mm"], 2),
+                         f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}",
+                         _f(ours["gauge_free_map_p95_mm"], 2), _z2_cell(z_qr), _z2_cell(z_cam),
+                         _z2_cell(z_he[:3]) + " / " + _z2_cell(z_he[3:]) if z_he else "–"])
+        if len(keep) > 1:
+            mean = lambda key: float(np.nanmean([o[key] for o, *_ in keep]))  # noqa: E731
+            mz = lambda idx: [float(v) for v in np.mean([z[idx] for z in keep if z[idx]], axis=0)] if all(z[idx] for z in keep) else None  # noqa: E731
+            z_he = mz(5)
+            rows.append([f"`{scenario}`", "**mean**", _f(mean("qr_rmse_mm"), 2), _f(mean("gauge_free_qr_rmse_mm"), 2),
+                         _f(float(np.nanmean([p["gauge_free_qr_rmse_mm"] for _, p, *_ in keep if p])), 2),
+                         _f(float(np.nanmean([k for _, _, k, *_ in keep])), 1), _f(mean("gauge_free_camera_median_mm"), 2),
+                         f"{_f(mean('identifiable_hand_eye_mm'), 2)} / {_f(mean('identifiable_hand_eye_deg'), 3)}",
+                         _f(mean("gauge_free_map_p95_mm"), 2), _z2_cell(mz(3)), _z2_cell(mz(4)),
+                         _z2_cell(z_he[:3]) + " / " + _z2_cell(z_he[3:]) if z_he else "–"])
+        md += [table(header, rows), ""]
+    return md
+
+
+def _replace_section(text: str, head: str, body: str, after: str | None = None) -> str:
+    """``text`` with the section starting at the line ``head`` replaced by ``body`` (added after ``after``'s section, or at the end)."""
+    start = text.find("\n" + head + "\n")
+    if start >= 0:
+        end = text.find("\n## ", start + len(head) + 2)
+        return text[: start + 1] + body.rstrip() + "\n" + (text[end:] if end >= 0 else "")
+    if after is not None:
+        a = text.find("\n" + after + "\n")
+        if a >= 0:
+            end = text.find("\n## ", a + len(after) + 2)
+            if end >= 0:
+                return text[: end + 1] + body.rstrip() + "\n" + text[end:]
+    return text.rstrip() + "\n\n" + body.rstrip() + "\n"
+
+
+def write_accuracy_sections(results: dict, out: Path, plots_dir: Path) -> None:
+    """Rewrite only the ``## Accuracy: ...`` sections and the per-seed section of ``out``; every other section is kept."""
+    out, plots_dir = Path(out), Path(plots_dir)
+    plots_dir.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(plots_dir, out.parent)
+    meta = results["meta"]
+    seeds = ",".join(str(s) for s in meta["options"].get("extra_seeds", ()))
+    stamp = (f"Regenerated by `python -m benchmarks --accuracy-only" + (f" --seeds {seeds}" if seeds else "")
+             + f"` on {meta['date_utc']}, commit `{meta['commit']}` (seed {meta['options'].get('seed', 0)}).")
+    text = out.read_text() if out.exists() else "# Benchmarks\n"
+    previous = None
+    for scenario, acc in results["accuracy"].items():
+        md = accuracy_section(scenario, acc, plots_dir, rel)
+        md.insert(2, stamp)
+        md.insert(3, "")
+        head = f"## Accuracy: `{scenario}`"
+        text = _replace_section(text, head, "\n".join(md), previous)
+        previous = head
+    if results.get("accuracy_seeds"):
+        md = per_seed_section(results)
+        md.insert(2, stamp)
+        md.insert(3, "")
+        text = _replace_section(text, md[0], "\n".join(md), previous)
+    out.write_text(text.rstrip() + "\n")

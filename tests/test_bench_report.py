@@ -95,3 +95,36 @@ def test_charts_skip_when_nothing_is_plottable(tmp_path):
     loglog_chart(tmp_path / "a.png", "t", "x", "y", {"s": ([1, 2], [float("nan"), 0.0])})
     bar_chart(tmp_path / "b.png", "t", "x", [("m", float("nan"))])
     assert not (tmp_path / "a.png").exists() and not (tmp_path / "b.png").exists()
+
+
+def _seed_point(qr, z2_qr):
+    ours = {**_row("posegraph-map", "posegraph-map", qr, 4.0, 1.0, 0.1), "gauge_free_qr_rmse_mm": qr,
+            "gauge_free_camera_median_mm": 1.5, "identifiable_hand_eye_mm": 0.5, "identifiable_hand_eye_deg": 0.05,
+            "gauge_free_map_p95_mm": 3.5}
+    paper = {**_row("paper method", "paper", 10.0, 9.0, 7.0, 1.0), "gauge_free_qr_rmse_mm": 10.0}
+    ident = {"qr_xyz": z2_qr, "cameras": {"position_xyz": [1.0, 1.0, 1.0], "rotation_xyz": [1.0, 1.0, 1.0]},
+             "hand_eye": {"translation_xyz": [1.0, 2.0, 3.0], "rotation_xyz": [0.5, 0.5, 0.5]}}
+    return {"captures": 25, "stations": 1, "codes_true": 10, "qr_observations": 80, "icp_edges": 40, "rows": [ours, paper],
+            "sigma_consistency": {"identifiable": ident, "truth": ident},
+            "sensor_consider": {"parameters": {"depth_scale_error": 0.004}, "landmark_added_sigma_median_m": 0.002}}
+
+
+def test_accuracy_only_rewrites_its_sections_and_keeps_every_other(tmp_path):
+    out = tmp_path / "BENCH.md"
+    out.write_text("# Benchmarks\n\nintro\n\n## Targets\n\nold targets\n\n## Accuracy: `paper`\n\nold paper\n\n"
+                   "## End to end: x\n\nspeed owner's text\n\n## Multi-station mapping: `large`\n\nstations text\n")
+    results = {"meta": {"date_utc": "now", "commit": "abc", "options": {"seed": 0, "extra_seeds": [1]}},
+               "accuracy": {"paper": _seed_point(2.0, [1.0, 2.0, 3.0])},
+               "accuracy_seeds": {"paper": {"1": _seed_point(4.0, [3.0, 2.0, 1.0])}}}
+    rp.write_accuracy_sections(results, out, tmp_path / "docs")
+    text = out.read_text()
+    assert "old paper" not in text and "| **posegraph-map** | 2.00 |" in text
+    for kept in ("intro", "old targets", "speed owner's text", "stations text"):
+        assert text.count(kept) == 1
+    assert text.index("## Accuracy: `paper`") < text.index("## Accuracy per seed") < text.index("## End to end")
+    # per seed: both seeds and their mean (QR 3.00, 10 / 2 and 10 / 4 -> 3.8x, z2 2 / 2 / 2)
+    assert "| `paper` | **mean** | 3.00 | 3.00 | 10.00 | 3.8 |" in text
+    assert "2.00 / 2.00 / 2.00" in text
+    assert "--accuracy-only --seeds 1" in text
+    rp.write_accuracy_sections(results, out, tmp_path / "docs")  # idempotent
+    assert out.read_text() == text
