@@ -36,6 +36,7 @@ def build_report(result, truth: Truth | None) -> dict:
         "hand_pose_source": result.arm_priors.source,
         "arm_calibration": result.arm_calibration,
         "camera_model": _camera_model(g.camera_model),
+        "sensor_consider": g.sensor_consider or None,
         "codes_relocated_from_other_views": result.relocated_codes,
         "capture_flags": capture_flags,
         "codes": {
