@@ -11,8 +11,9 @@ from benchmarks.harness import DEFAULT_CACHE, REPO, BenchOptions, run_benchmark
 
 def options_from(quick: bool, out: Path | None, cache: Path | None, plots: Path | None, seed: int, workers: int,
                  scaling: str | None, extra_scaling: str | None = None, accuracy_only: bool = False,
-                 seeds: str | None = None) -> BenchOptions:
-    kw: dict = {"seed": seed, "workers": workers, "cache": cache or DEFAULT_CACHE, "accuracy_only": accuracy_only}
+                 seeds: str | None = None, seeds_only: bool = False) -> BenchOptions:
+    kw: dict = {"seed": seed, "workers": workers, "cache": cache or DEFAULT_CACHE, "accuracy_only": accuracy_only,
+                "seeds_only": seeds_only}
     if seeds:
         kw["extra_seeds"] = tuple(int(x) for x in seeds.split(",") if x)
     if extra_scaling:
@@ -46,18 +47,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default=None,
                     help="comma-separated further simulator seeds of each accuracy scenario (posegraph-map and the paper's "
                     "method only), e.g. 1,2,3: the per-seed section")
+    ap.add_argument("--seeds-only", action="store_true",
+                    help="with --seeds: only the further seeds (e.g. in a second process beside the base seed's run)")
+    ap.add_argument("--merge-results", type=Path, nargs="*", default=None,
+                    help="with --from-results: further results.json files whose accuracy points are added first")
     ap.add_argument("--from-results", type=Path, default=None,
                     help="only rewrite the report from an earlier run's results.json (in CACHE/results/)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     opts = options_from(args.quick, args.out, args.cache, args.plots, args.seed, args.workers, args.scaling, args.extra_scaling,
-                        args.accuracy_only, args.seeds)
+                        args.accuracy_only, args.seeds, args.seeds_only)
     if args.from_results is not None:
         import json
 
         from benchmarks.report import write_report
 
         results = json.loads(args.from_results.read_text())
+        for extra in args.merge_results or ():
+            more = json.loads(Path(extra).read_text())
+            results["accuracy"].update(more.get("accuracy", {}))
+            for scenario, seeds in more.get("accuracy_seeds", {}).items():
+                results.setdefault("accuracy_seeds", {}).setdefault(scenario, {}).update(seeds)
+            extra_seeds = sorted({*results["meta"]["options"].get("extra_seeds", ()), *more["meta"]["options"].get("extra_seeds", ())})
+            results["meta"]["options"]["extra_seeds"] = extra_seeds
         if opts.accuracy_only:
             from benchmarks.report import write_accuracy_sections
 

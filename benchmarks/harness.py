@@ -60,6 +60,7 @@ class BenchOptions:
     accuracy_only: bool = False
     # further simulator seeds of each accuracy scenario, posegraph-map and the paper's method only (per-seed section)
     extra_seeds: tuple[int, ...] = ()
+    seeds_only: bool = False  # only the extra seeds (the base seed's full accuracy points are run by another process)
     timeout_s: float = 3600.0
 
     @classmethod
@@ -217,7 +218,7 @@ def run_benchmark(opts: BenchOptions) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     results: dict = {"meta": _meta(opts), "accuracy": {}, "end_to_end": None, "scaling": []}
     t_all = time.perf_counter()
-    for scenario in opts.accuracy_scenarios:
+    for scenario in () if opts.seeds_only else opts.accuracy_scenarios:
         _say(f"simulating {scenario}")
         folder = ensure_session(scenario, opts.cache, opts.seed, opts.scenario_scale, opts.scenario_overrides)
         _say(f"accuracy on {scenario} ({capture_count(folder)} captures)")
