@@ -555,7 +555,7 @@ def per_seed_section(results: dict) -> list[str]:
           "within 1.5× of that.", ""]
     header = ["scenario", "seed", "QR RMSE mm", "QR gauge-free mm", "paper method QR gauge-free mm", "× paper",
               "camera median gauge-free mm", "hand-eye vs identifiable mm / °", "map p95 gauge-free mm",
-              "σ-consistency QR", "σ-consistency cameras", "σ-consistency hand-eye t / r"]
+              "σ-consistency QR", "σ-consistency cameras", "σ-consistency hand-eye translation; rotation"]
     for scenario, seeds in _seed_rows(results).items():
         rows, keep = [], []
         for seed, acc in seeds:
@@ -572,7 +572,7 @@ def per_seed_section(results: dict) -> list[str]:
                          _f(ours["gauge_free_camera_median_mm"], 2),
                          f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}",
                          _f(ours["gauge_free_map_p95_mm"], 2), _z2_cell(z_qr), _z2_cell(z_cam),
-                         _z2_cell(z_he[:3]) + " / " + _z2_cell(z_he[3:]) if z_he else "–"])
+                         _z2_cell(z_he[:3]) + "; " + _z2_cell(z_he[3:]) if z_he else "–"])
         if len(keep) > 1:
             mean = lambda key: float(np.nanmean([o[key] for o, *_ in keep]))  # noqa: E731
             mz = lambda idx: [float(v) for v in np.mean([z[idx] for z in keep if z[idx]], axis=0)] if all(z[idx] for z in keep) else None  # noqa: E731
@@ -582,7 +582,7 @@ def per_seed_section(results: dict) -> list[str]:
                          _f(float(np.nanmean([k for _, _, k, *_ in keep])), 1), _f(mean("gauge_free_camera_median_mm"), 2),
                          f"{_f(mean('identifiable_hand_eye_mm'), 2)} / {_f(mean('identifiable_hand_eye_deg'), 3)}",
                          _f(mean("gauge_free_map_p95_mm"), 2), _z2_cell(mz(3)), _z2_cell(mz(4)),
-                         _z2_cell(z_he[:3]) + " / " + _z2_cell(z_he[3:]) if z_he else "–"])
+                         _z2_cell(z_he[:3]) + "; " + _z2_cell(z_he[3:]) if z_he else "–"])
         md += [table(header, rows), ""]
     return md
 
