@@ -125,7 +125,9 @@ def wall_coverage(points_world: np.ndarray, mesh, within_m: float = 0.01, sample
         return 0.0
     o3d.utility.random.seed(seed)
     wall = np.asarray(mesh.sample_points_uniformly(samples).points)
-    d, _ = cKDTree(np.asarray(points_world, float)).query(wall, k=1, distance_upper_bound=within_m)
+    # an unbalanced, non-compact tree builds 2-3x faster on a million map points; the query answers the same
+    tree = cKDTree(np.asarray(points_world, float), balanced_tree=False, compact_nodes=False)
+    d, _ = tree.query(wall, k=1, distance_upper_bound=within_m)
     return float(np.mean(np.isfinite(d)))
 
 

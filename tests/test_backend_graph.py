@@ -283,3 +283,18 @@ def test_camera_model_recovers_a_depth_scale_error_the_arm_poses_reveal(scene, r
     err_modelled = np.sqrt(np.mean(_landmark_errors_m(scene, modelled.landmarks) ** 2))
     assert err_modelled < 0.8 * err_plain
     assert not plain.camera_model  # off by default
+
+
+def test_outlier_gates_are_the_chi_square_quantiles():
+    """_gates computes chi2.ppf without importing scipy.stats (about a second at start-up): the same numbers."""
+    from types import SimpleNamespace
+
+    from scipy.stats import chi2
+
+    from posegraph_map.backend.graph import _gates
+
+    config = BackendConfig()
+    gates = _gates([SimpleNamespace(dof=d) for d in (1, 2, 3, 6, 6, 12)], config)
+    assert sorted(gates) == [1, 2, 3, 6, 12]
+    for dof, gate in gates.items():
+        assert gate == float(chi2.ppf(config.outlier_probability, dof))

@@ -34,7 +34,7 @@ from functools import partial
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from posegraph_map.backend.association import LandmarkGroup, associate
 from posegraph_map.backend.config import BackendConfig
@@ -526,7 +526,8 @@ def _lock_prior(T_hand_camera_nominal, cov_prior, directions, config) -> gtsam.P
 
 def _gates(records: list[_Record], config: BackendConfig) -> dict[int, float]:
     """Squared whitened error beyond which a factor of each dof is an outlier (chi-square quantile)."""
-    return {dof: float(chi2.ppf(config.outlier_probability, dof)) for dof in {rec.dof for rec in records}}
+    # chi-square quantile, as scipy.stats.chi2.ppf computes it (importing scipy.stats costs ~1 s)
+    return {dof: float(2.0 * gammaincinv(dof / 2, config.outlier_probability)) for dof in {rec.dof for rec in records}}
 
 
 def _whitened_sq(rec: _Record, values: gtsam.Values) -> float:
