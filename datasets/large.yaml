@@ -31,6 +31,8 @@ random_codes:
   shared_per_pair: 2
   shared_sizes_mm: [30, 50, 20, 40]
   shared_band_m: 0.2
+  shared_spread_heights: true   # one low, one high: codes far apart fix the roll between stations
+  shared_grow_size: true        # a code too small to shoot from both stations is printed bigger
 robot:
   wall_distance_m: 0.6
 captures:

@@ -80,6 +80,14 @@ class RandomCodes(_Model):
     )
     shared_sizes_mm: list[float] = Field([30, 50, 20], description="sizes of the shared-band codes to cycle through, millimetres")
     shared_band_m: float = Field(0.25, gt=0, description="half width of the shared band around the midpoint between stations, metres")
+    shared_spread_heights: bool = Field(
+        False, description="place the j-th shared code of a pair in the j-th of shared_per_pair equal height slices of the "
+        "arm's reach (codes far apart fix the roll between the stations, as the scan-plan advice asks); false = any height"
+    )
+    shared_grow_size: bool = Field(
+        False, description="when a shared code of its size cannot be shot near from both stations, try the next larger of "
+        "shared_sizes_mm (a careful operator prints a bigger code) before skipping it"
+    )
 
 
 class StationSpec(_Model):

@@ -181,19 +181,30 @@ def place_codes(
             mid = 0.5 * (stations_u[a] + stations_u[a + 1])
             for j in range(rc.shared_per_pair):
                 k = len(codes)
-                size = rc.shared_sizes_mm[(a * rc.shared_per_pair + j) % len(rc.shared_sizes_mm)] * 1e-3
-                text = text_for(k, size)
-                mods = qr_modules(text)
-                h = half(size, mods.shape[0])
-                for _attempt in range(200):
-                    u = mid + rng_sh.uniform(-rc.shared_band_m, rc.shared_band_m)
-                    v = rng_sh.uniform(max(reach_v[0], h + 0.02), min(reach_v[1], wall.height_m - h - 0.02))
-                    if not all(abs(u - pu) > h + ph + rc.min_gap_m or abs(v - pv) > h + ph + rc.min_gap_m for pu, pv, ph in placed):
-                        continue
-                    code = PrintedCode(text, size, float(u), float(v), mods)
-                    if shared(a, code) and shared(a + 1, code):
+                first = rc.shared_sizes_mm[(a * rc.shared_per_pair + j) % len(rc.shared_sizes_mm)]
+                # a code too small to be shot from both stations is replaced by the next larger size
+                sizes = [first] + (sorted(s for s in set(rc.shared_sizes_mm) if s > first) if rc.shared_grow_size else [])
+                lo, hi = reach_v
+                if rc.shared_spread_heights:  # the j-th code in the j-th height slice of the arm's reach
+                    lo, hi = reach_v[0] + (reach_v[1] - reach_v[0]) * np.array([j, j + 1]) / rc.shared_per_pair
+                code = None
+                for size_mm in sizes:
+                    size = size_mm * 1e-3
+                    text = text_for(k, size)
+                    mods = qr_modules(text)
+                    h = half(size, mods.shape[0])
+                    for _attempt in range(200 if len(sizes) == 1 else 80):
+                        u = mid + rng_sh.uniform(-rc.shared_band_m, rc.shared_band_m)
+                        v = rng_sh.uniform(max(lo, h + 0.02), min(hi, wall.height_m - h - 0.02))
+                        if not all(abs(u - pu) > h + ph + rc.min_gap_m or abs(v - pv) > h + ph + rc.min_gap_m for pu, pv, ph in placed):
+                            continue
+                        candidate = PrintedCode(text, size, float(u), float(v), mods)
+                        if shared(a, candidate) and shared(a + 1, candidate):
+                            code = candidate
+                            break
+                    if code is not None:
                         break
-                else:
+                if code is None:
                     log.warning("could not place shared code %d between stations %d and %d; skipped", j, a, a + 1)
                     continue
                 shared_out[len(codes)] = (a, a + 1)
