@@ -1,6 +1,6 @@
 """The multi-station table of BENCHMARKS.md: posegraph-map, the paper's method and Open3D multiway on `large` and its variants.
 
-    python -m benchmarks.multistation                      # large seeds 0, 1 + large_no_overlap, large_flat (seed 0)
+    python -m benchmarks.multistation                      # large seeds 0, 1 + large_no_overlap, large_flat, five_station (seed 0)
     python -m benchmarks.multistation --runs large@0,large_flat@0 --resolution 640x480
 
 Each run is ``SCENARIO@SEED`` or ``SCENARIO@SEED=FOLDER`` (a session already simulated with
@@ -25,7 +25,7 @@ from benchmarks.sessions import capture_count, ensure_session
 
 REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- multi-station:begin -->", "<!-- multi-station:end -->"
-DEFAULT_RUNS = "large@0,large@1,large_no_overlap@0,large_flat@0"
+DEFAULT_RUNS = "large@0,large@1,large_no_overlap@0,large_flat@0,five_station@0"
 METHODS = {"posegraph-map": "**posegraph-map**"}
 
 
@@ -115,6 +115,21 @@ def table(results: list[dict]) -> str:
                  (p95 <= 8, f"{p95:.2f} mm"), (cov >= 0.9, f"{100 * cov:.0f} %"),
                  (secs <= 90, f"{secs:.0f} s (load {r['load_average'][0]:.0f})")]
         lines.append(f"| `large` seed {r['seed']} | " + " | ".join(f"{t} {'met' if ok else '**not met**'}" for ok, t in cells) + " |")
+    lines += ["", "The other targets of issue 14 (five_station is the held-out check, nothing was tuned on it):", "",
+              "| session | every moving station determined beyond its prior | undetermined directions named, with advice "
+              "| QR RMSE identifiable vs the paper's method |", "|---|---|---|---|"]
+    for r in results:
+        if r["scenario"] == "large":
+            continue
+        ours = next(x for x in r["rows"] if x["method"] == "posegraph-map")
+        paper = next(x for x in r["rows"] if x["method"] != "posegraph-map" and "multiway" not in x["method"])
+        q, qp = ours["gauge_free_qr_rmse_mm"], paper["gauge_free_qr_rmse_mm"]
+        links = r.get("station_links") or {}
+        named = [p for p in links.get("pairs", []) if p["undetermined"]]
+        n_und = len(r["undetermined_warnings"])
+        lines.append(f"| `{r['scenario']}` seed {r['seed']} | {'yes' if n_und == 0 else f'no: {n_und} not'} | "
+                     f"{len(named)} pair(s) named, {len(r.get('advice') or [])} advice | {q:.2f} vs {qp:.2f} mm: "
+                     f"{'not worse' if q <= qp else '**worse**'} |")
     lines += ["", END]
     return "\n".join(lines)
 

@@ -27,6 +27,9 @@ def test_table_gives_every_method_and_the_verdicts():
     # targets only for `large`: 3.60 mm met, 27.00 / 3.60 = 7.5x met, 80 s met
     verdicts = [line for line in text.splitlines() if line.startswith("| `large` seed 0 | 3.60 mm met")]
     assert len(verdicts) == 1 and "7.5x met" in verdicts[0] and "93 % met" in verdicts[0]
+    # the variants: determination, advice and the comparison with the paper's method
+    (flat,) = [line for line in text.splitlines() if line.startswith("| `large_flat` seed 0 | yes |")]
+    assert "1 pair(s) named, 1 advice" in flat and "3.60 vs 27.00 mm: not worse" in flat
 
 
 def test_write_section_replaces_only_its_part(tmp_path):
