@@ -196,3 +196,19 @@ def test_consecutive_stations_without_shared_wall_get_advice():
     (pair,) = links.pairs
     assert len(pair.undetermined) == 6 and pair.geometry_rank == 0
     assert links.advice and "share no wall" in links.advice[0]
+
+
+def test_the_station_beyond_a_neighbour_is_no_pair():
+    """Three stations along a flat wall: 0 and 2 share a 5 cm sliver, far less than either shares with 1."""
+    rng = np.random.default_rng(2)
+    T_wb = {k: make_T(np.eye(3), [1.2 * k, 0.0, 0.0]) for k in range(3)}
+    clouds, T_wc, station_of = {}, {}, {}
+    for k, (lo, hi) in enumerate(((-0.8, 1.25), (0.5, 2.1), (1.2, 3.2))):
+        P, N = wall_points(lo, hi, None, rng, step_m=0.02)
+        T_bw = invert(T_wb[k])
+        clouds[k] = PreparedCloud(transform_points(T_bw, P).astype(np.float32), (N @ T_bw[:3, :3].T).astype(np.float32))
+        T_wc[k], station_of[k] = T_wb[k], k
+    subs = station_submaps(clouds, T_wc, T_wb, station_of)
+    loose = StationPairsConfig(min_overlap_fraction=0.0)
+    assert (0, 2) in [(a, b) for a, b, _ in overlapping_pairs(subs, T_wb, loose)]  # the sliver is found ...
+    assert [(a, b) for a, b, _ in overlapping_pairs(subs, T_wb)] == [(0, 1), (1, 2)]  # ... and is no pair

@@ -465,6 +465,13 @@ def test_shared_band_codes_are_shot_near_from_both_stations():
                 assert 0 <= u < cam.width and 0 <= v < cam.height  # the code is in the picture
                 shooters.add(c.station)
         assert shooters == {a, b}
+    # large spreads each band's codes in height (one in the lower, one in the upper half of the arm's reach)
+    # and prints a code bigger when its size cannot be shot from both stations: every band keeps both codes
+    assert config.random_codes.shared_spread_heights and config.random_codes.shared_grow_size
+    for a in range(len(config.stations) - 1):
+        band = sorted((k for k, p in plan.shared_codes.items() if p[0] == a))
+        assert len(band) == 2
+        assert plan.codes[band[0]].v_center_m < plan.codes[band[1]].v_center_m
     # without shared codes asked for, none is placed and the random codes are the same
     plain = plan_scan(config.with_overrides(**{"random_codes.shared_per_pair": 0}), seed=0)
     assert plain.shared_codes == {}

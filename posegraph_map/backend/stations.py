@@ -72,6 +72,10 @@ class StationPairsConfig(BaseModel):
         2, ge=1, description="A pair is registered only when it is among this many largest overlaps of both its stations "
         "(2: neighbours along a wall)."
     )
+    min_overlap_fraction: float = Field(
+        0.2, ge=0, le=1, description="A pair is kept only when its shared area is at least this fraction of the largest "
+        "shared area of each of its stations: the station beyond a neighbour, seeing a sliver of the same wall, is no pair."
+    )
     crop_margin_m: float = Field(0.2, gt=0, description="Each submap is cropped to within this (metres) of the other before ICP.")
     icp_start_gate_m: float = Field(0.12, gt=0, description="First correspondence gate (metres) of the submap ICP.")
     icp_end_gate_m: float = Field(0.012, gt=0, description="Final correspondence gate (metres) of the submap ICP.")
@@ -245,7 +249,7 @@ def overlapping_pairs(
     top: dict[int, set[tuple[int, int]]] = {}
     for sid in ids:
         mine = sorted((p for p in out if sid in p[:2]), key=lambda p: -p[2])[: cfg.max_partners]
-        top[sid] = {(a, b) for a, b, _ in mine}
+        top[sid] = {(a, b) for a, b, area in mine if area >= cfg.min_overlap_fraction * mine[0][2]}
     return [(a, b, area) for a, b, area in out if (a, b) in top[a] and (a, b) in top[b]]
 
 
