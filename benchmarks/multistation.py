@@ -52,15 +52,45 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
     rows = [evaluate(o, truth, session) for o in outcomes]
     acc = accuracy(full, truth)
     links = full.station_links.as_report() if full.station_links is not None else {}
+    gauge = acc["posegraph_map"].get("without_unobservable_base_z") or {}
+    fixed = next(st for st in session.stations.values() if st.fixed)
+    factor_errors = pair_factor_errors(
+        full.station_links.edges if full.station_links is not None else [],
+        {sid: st.T_world_base for sid, st in truth.stations.items()}, fixed.T_world_base,
+        gauge.get("removed_rotation_about_base_z_deg", 0.0), gauge.get("removed_shift_along_base_z_mm", 0.0))
     return {
         "scenario": scenario, "seed": seed, "resolution": f"{session.camera.width}x{session.camera.height}", "captures": capture_count(folder),
         "stations": len(session.stations), "codes_true": len(truth.qr_codes), "seconds": total_s, "cpu_seconds_main": cpu_s,
         "timings_s": {k: float(v) for k, v in full.timings.items()},
         "load_average": [load_before, os.getloadavg()[0]], "rows": rows, "station_links": links,
         "advice": full.station_links.advice if full.station_links is not None else [],
-        "station_nees": acc["posegraph_map"].get("stations", {}),
+        "station_nees": acc["posegraph_map"].get("stations", {}), "pair_factor_errors": factor_errors,
         "undetermined_warnings": [w for w in full.warnings if "not determined by the data" in w],
     }
+
+
+def pair_factor_errors(edges, T_world_base_true: dict, T_world_base_fixed: np.ndarray, rotation_about_base_z_deg: float,
+                       shift_along_base_z_mm: float) -> list[dict]:
+    """Each station-pair factor against the truth: chi2 = xi^T H xi (xi = Log(T_a_b_true^-1 T_a_b)) over its rank.
+
+    ``xi`` is taken in the identifiable frame (the arm error that is the map frame's gauge sits in
+    every station estimate, as in ``evaluation.station_accuracy``); chi2 / rank near 1 means the
+    factor's sigmas are honest, far above 1 that it claims more than the overlap determines.
+    """
+    from posegraph_map.evaluation import Rz
+    from posegraph_map.geometry import invert, make_T, se3_log
+
+    E = make_T(Rz(np.radians(rotation_about_base_z_deg)), [0.0, 0.0, shift_along_base_z_mm * 1e-3])
+    out = []
+    for e in edges:
+        if e.a not in T_world_base_true or e.b not in T_world_base_true:
+            continue
+        T_true = invert(T_world_base_true[e.a]) @ T_world_base_true[e.b]
+        xi = se3_log(invert(T_true) @ E @ np.asarray(e.T_a_b) @ invert(E))
+        chi2 = float(xi @ np.asarray(e.information) @ xi)
+        out.append({"stations": [e.a, e.b], "rank": int(e.rank), "chi2": chi2, "chi2_per_rank": chi2 / max(e.rank, 1),
+                    "error_mrad_mm": [float(v * 1e3) for v in xi], "global_registration": bool(e.global_registration)})
+    return out
 
 
 def _f(v, digits: int = 1) -> str:
@@ -89,15 +119,22 @@ def table(results: list[dict]) -> str:
             )
             name = ""
     lines += ["", "| session | refine s (load) | station pairs registered | pairs with undetermined directions | "
-              "stations not determined beyond their prior | station NEES mean (6 = honest) | advice |", "|---|---|---|---|---|---|---|"]
+              "stations not determined beyond their prior | station NEES mean (6 = honest) | pair factors: chi2 / rank "
+              "against the truth (1 = honest) | station errors mm (translation, identifiable) | advice |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         links = r.get("station_links") or {}
         free = [f"{p['stations'][0]}-{p['stations'][1]}: {', '.join(p['undetermined'])}" for p in links.get("pairs", []) if p["undetermined"]]
         nees = (r.get("station_nees") or {}).get("nees_mean")
         advice = "<br>".join(r.get("advice") or []) or "none"
+        chi = ", ".join(f"{f['stations'][0]}-{f['stations'][1]}: {f['chi2_per_rank']:.1f} (rank {f['rank']})"
+                        for f in r.get("pair_factor_errors") or []) or "–"
+        per = (r.get("station_nees") or {}).get("per_station") or {}
+        st_err = ", ".join(f"{k}: {v['translation_mm']:.0f}" for k, v in per.items()) or "–"
         lines.append(
             f"| `{r['scenario']}` seed {r['seed']} | {r['seconds']:.0f} ({r['load_average'][0]:.0f}-{r['load_average'][1]:.0f}) | "
-            f"{len(links.get('factors', []))} | {'<br>'.join(free) or 'none'} | {len(r['undetermined_warnings'])} | {_f(nees, 2)} | {advice} |"
+            f"{len(links.get('factors', []))} | {'<br>'.join(free) or 'none'} | {len(r['undetermined_warnings'])} | {_f(nees, 2)} | "
+            f"{chi} | {st_err} | {advice} |"
         )
     lines += ["", "Targets of issue 14 on `large` (identifiable frame):", "",
               "| session | QR RMSE <= 5 mm | >= 5x the paper's method | camera median <= 4 mm | map p95 <= 8 mm "

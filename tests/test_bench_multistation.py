@@ -41,3 +41,30 @@ def test_write_section_replaces_only_its_part(tmp_path):
     fresh = tmp_path / "C.md"
     write_section(fresh, f"{BEGIN}\nx\n{END}")
     assert BEGIN in fresh.read_text()
+
+
+def test_pair_factor_errors_whiten_the_error_in_the_factor_directions():
+    import numpy as np
+
+    from benchmarks.multistation import pair_factor_errors
+    from posegraph_map.geometry import invert, make_T, matrix_from_rotvec, se3_exp
+
+    class Edge:
+        def __init__(self, T_a_b, H):
+            self.a, self.b, self.T_a_b, self.information, self.rank, self.global_registration = 0, 1, T_a_b, H, 3, False
+
+    T_true = {0: np.eye(4), 1: make_T(matrix_from_rotvec([0.0, 0.0, 0.4]), [1.6, -0.2, 0.01])}
+    H = np.diag([1e5, 0.0, 1e5, 0.0, 1e6, 0.0])  # a flat overlap: two tilts and the distance to the wall
+    T_01 = invert(T_true[0]) @ T_true[1]
+    # a 1-sigma error in the distance, and 5 cm of free slide that must not count
+    (at_truth,) = pair_factor_errors([Edge(T_01 @ se3_exp(np.r_[0, 0, 0, 0.05, 1e-3, 0]), H)], T_true, np.eye(4), 0.0, 0.0)
+    assert abs(at_truth["chi2"] - 1.0) < 1e-6 and abs(at_truth["chi2_per_rank"] - 1 / 3) < 1e-6
+    # the identifiable frame: an estimate carrying the base-z gauge E on both stations is not an error
+    from posegraph_map.evaluation import Rz
+
+    E = make_T(Rz(np.radians(0.3)), [0.0, 0.0, 0.004])
+    gauged = invert(E) @ T_01 @ E
+    (g,) = pair_factor_errors([Edge(gauged, H)], T_true, np.eye(4), 0.3, 4.0)
+    assert g["chi2"] < 1e-9
+    (wrong,) = pair_factor_errors([Edge(gauged, H)], T_true, np.eye(4), 0.0, 0.0)
+    assert wrong["chi2"] > 1.0
