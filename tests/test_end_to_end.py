@@ -120,5 +120,9 @@ def test_two_stations_are_joined_by_one_pair_factor_and_beat_the_paper_method(tw
     assert g_ours["qr_rmse_mm"] < g_seed["qr_rmse_mm"], (g_ours, g_seed)  # identifiable frame
     st = ours["stations"]["per_station"]["1"]
     assert np.isfinite(st["nees"]) and len(st["sigma_mm_xyz"]) == 3
+    # honest station uncertainty (issue 14 item 7): the error against the reported 6x6 covariance is a
+    # plausible chi-square(6) draw (22.5 = its 99.9 % point), neither overconfident nor a prior left at 5 cm
+    assert st["nees"] < 22.5, st
+    assert max(st["sigma_mm_xyz"]) < 25.0, st  # the pair factor and the shared codes at least halve the 50 mm prior
     assert isinstance(report["advice"], list)
     assert 0.0 < ours["map"]["wall_within_10mm_fraction"] <= 1.0
