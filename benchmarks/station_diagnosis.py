@@ -1,0 +1,118 @@
+"""What limits multi-station mapping, against the truth: per station and per station-pair factor.
+
+    posegraph-map simulate three_station /tmp/three --seed 0
+    python -m benchmarks.station_diagnosis /tmp/three                      # as run does
+    python -m benchmarks.station_diagnosis /tmp/three --no-icp-edges       # without the capture ICP edges
+    python -m benchmarks.station_diagnosis /tmp/three --no-stations        # capture edges across stations instead
+
+Prints, in the identifiable frame (the fixed base's unobservable z rotation / shift removed):
+every station's pose error in its own base axes (x along the wall, y into it, z up) beside its
+reported sigma, and the median camera error within the station (camera in base) and in the
+world; every pair factor's error along each of its eigen-directions beside the sigma it
+claims, and its chi2 against its rank; the codes decoded from several stations with their
+error and sigma; the QR RMSE of the codes of each set of stations. The front-end and the ICP
+edges are cached in ``--cache`` (reruns solve only the graph).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    from posegraph_map import evaluation as ev
+    from posegraph_map.config import PipelineConfig
+    from posegraph_map.geometry import invert, make_T, se3_log, transform_points
+    from posegraph_map.progress import Progress
+    from posegraph_map.session import load_session, load_truth
+    from posegraph_map.stages.arm_priors import arm_priors
+    from posegraph_map.stages.front_end import run_front_end
+    from posegraph_map.stages.graph import solve_graph
+    from posegraph_map.stages.icp_edges import icp_edges
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("session", type=Path)
+    ap.add_argument("--no-icp-edges", action="store_true", help="solve without the capture ICP edges")
+    ap.add_argument("--no-stations", action="store_true", help="stations.enabled = false (capture edges across stations)")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/posegraph-map-bench/station-diagnosis"))
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+
+    session, truth = load_session(args.session), load_truth(args.session)
+    data = PipelineConfig(workers=args.workers).model_dump()
+    data["stations"]["enabled"] = not args.no_stations
+    cfg = PipelineConfig.model_validate(data)
+    progress = Progress()
+    cache = args.cache / f"{args.session.resolve().name}.pkl"
+    priors = arm_priors(session, cfg)
+    if cache.is_file():
+        front, edges = pickle.loads(cache.read_bytes())
+    else:
+        front = run_front_end(session, cfg, progress, None)
+        edges = icp_edges(session, front, priors, cfg, progress, None).edges
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_bytes(pickle.dumps((front, edges)))
+    if args.no_icp_edges:
+        edges = []
+    g_solved = solve_graph(session, front, priors, edges, cfg, progress)
+    g = g_solved.graph
+
+    codes = [ev.MappedCode(lm.text, lm.p_world, lm.cov_world) for lm in g.landmarks]
+    fixed = next(st for st in session.stations.values() if st.fixed)
+    gz = ev.without_base_z_gauge(codes, truth.qr_codes, g.T_world_camera, truth.T_world_camera, fixed.T_world_base)
+    E = make_T(ev.Rz(np.radians(gz["removed_rotation_about_base_z_deg"])), [0.0, 0.0, gz["removed_shift_along_base_z_mm"] * 1e-3])
+    G = fixed.T_world_base @ E @ invert(fixed.T_world_base)  # world-frame gauge; E is the same in base coordinates
+    T_true = {k: st.T_world_base for k, st in truth.stations.items()}
+    station_of = {c.id: c.station for c in session.captures}
+    np.set_printoptions(precision=2, suppress=True, linewidth=160)
+    print(f"identifiable: QR RMSE {gz['qr_rmse_mm']:.2f} mm, camera median {gz['camera_position_median_mm']:.2f} mm")
+    print("station: error rotation mrad (base x, y, z), translation mm | sigma | camera median mm in base, in world")
+    for sid in sorted(g.T_world_base):
+        T_est = G @ g.T_world_base[sid] @ invert(E)
+        xi = se3_log(invert(T_true[sid]) @ T_est)
+        sig = np.sqrt(np.clip(np.diag(g.cov_world_base[sid]), 0, None))
+        in_base, in_world = [], []
+        for cid, T in g.T_world_camera.items():
+            if station_of[cid] != sid:
+                continue
+            in_base.append(np.linalg.norm((invert(T_est) @ G @ T)[:3, 3] - (invert(T_true[sid]) @ truth.T_world_camera[cid])[:3, 3]))
+            in_world.append(np.linalg.norm((G @ T)[:3, 3] - truth.T_world_camera[cid][:3, 3]))
+        print(f"  {sid}: {xi[:3] * 1e3} {xi[3:] * 1e3} | {sig[:3] * 1e3} {sig[3:] * 1e3} | "
+              f"{np.median(in_base) * 1e3:.1f} {np.median(in_world) * 1e3:.1f}")
+    links = g_solved.station_links
+    if links is not None:
+        print("pair factors: error along each eigen-direction (rotation first) vs its claimed sigma (mm, mrad)")
+        for e in links.edges:
+            xi = se3_log(invert(invert(T_true[e.a]) @ T_true[e.b]) @ E @ e.T_a_b @ invert(E))
+            print(f"  {e.a}-{e.b}: rank {e.rank}, fitness {e.fitness:.2f}, RMSE {e.inlier_rmse_m * 1e3:.1f} mm, global "
+                  f"{e.global_registration}, chi2 {float(xi @ e.information @ xi):.1f}; error {xi[:3] * 1e3} {xi[3:] * 1e3}")
+            vals, vecs = np.linalg.eigh(e.information)
+            for lam, v in zip(vals, vecs.T):
+                if lam > 1e-9:
+                    print(f"      direction {v} sigma {1e3 / np.sqrt(lam):.2f} error {float(v @ xi) * 1e3:.2f}")
+        for p in links.pairs:
+            print(f"  pair {p.a}-{p.b}: {p.overlap_m2:.2f} m^2, rank {p.geometry_rank}, shared {p.shared_codes}, "
+                  f"undetermined {p.undetermined}")
+    truth_of = {q.text: q for q in truth.qr_codes}
+    by_stations: dict[tuple, list[float]] = {}
+    print("codes decoded from several stations: error mm (world) | sigma mm")
+    for lm in g.landmarks:
+        if lm.text not in truth_of:
+            continue
+        st = tuple(sorted({station_of[c] for c in lm.capture_ids}))
+        err = transform_points(G, lm.p_world) - truth_of[lm.text].center_world
+        by_stations.setdefault(st, []).append(float(np.linalg.norm(err)))
+        if len(st) > 1:
+            sig = np.sqrt(np.clip(np.diag(lm.cov_world), 0, None)) if lm.cov_world is not None else np.full(3, np.nan)
+            print(f"  {lm.text} {list(st)}: {err * 1e3} | {sig * 1e3}")
+    for st, errs in sorted(by_stations.items()):
+        print(f"codes of stations {list(st)}: {len(errs)}, RMSE {np.sqrt(np.mean(np.square(errs))) * 1e3:.1f} mm")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
