@@ -277,7 +277,7 @@ def test_bad_scenario_yaml_names_the_field(tmp_path):
         load_scenario("does-not-exist")
 
 
-@pytest.mark.parametrize("name", ["paper", "large", "faults", "degenerate"])
+@pytest.mark.parametrize("name", ["paper", "large", "faults", "degenerate", "large_flat", "large_no_overlap", "five_station", "three_station"])
 def test_shipped_scenarios_validate(name):
     config = load_scenario(name)
     assert config.name == name and config.description
