@@ -96,9 +96,24 @@ def private_api_uses(source: str, filename: str = "<planted>") -> list[str]:
     return found
 
 
+# Known exceptions, each with its reason (to be replaced by a public option, then removed from here):
+KNOWN_PATCHES = {
+    "arm_calibration_bench.py": "--before swaps arm_model.identification_jacobian and variance.DENSE_VARIABLES "
+                                "to time the earlier implementation",
+}
+
+
 def test_benchmarks_call_the_public_api_only():
-    found = [v for p in sorted((REPO / "benchmarks").glob("*.py")) for v in private_api_uses(p.read_text(), p.name)]
+    found = [v for p in sorted((REPO / "benchmarks").glob("*.py")) if p.name not in KNOWN_PATCHES
+             for v in private_api_uses(p.read_text(), p.name)]
     assert found == []
+
+
+def test_the_known_exceptions_are_still_needed():
+    """An entry of KNOWN_PATCHES whose file no longer patches anything must be removed."""
+    for name in KNOWN_PATCHES:
+        path = REPO / "benchmarks" / name
+        assert path.is_file() and private_api_uses(path.read_text(), name), name
 
 
 PLANTED_BENCHMARK = '''
