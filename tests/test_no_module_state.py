@@ -20,7 +20,6 @@ MUTATING_METHODS = {"append", "extend", "insert", "update", "setdefault", "pop",
 CACHE_DECORATORS = {"cache", "lru_cache", "functools.cache", "functools.lru_cache"}
 # Module-level memo caches kept on purpose (each is a pure function of what never changes in a run):
 CACHES_ALLOWED = {
-    "qr/opencv_decoder.py:_get_detector": "one OpenCV QR detector per process, built on first use (loading its models is slow)",
     "front_end_cache.py:code_version": "a hash of the installed source files and library versions, memoised",
 }
 

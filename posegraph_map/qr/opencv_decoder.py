@@ -8,7 +8,6 @@ own where zxing-cpp found nothing.
 
 from __future__ import annotations
 
-import functools
 import logging
 from dataclasses import dataclass
 
@@ -26,12 +25,6 @@ class OpenCvResult:
     corners_px: np.ndarray  # 4x2 float64, pixel-centre convention
 
 
-@functools.cache
-def _get_detector() -> cv2.QRCodeDetectorAruco:
-    """One detector per process, built on first use (building it loads its models)."""
-    return cv2.QRCodeDetectorAruco()
-
-
 def _quads(points: np.ndarray | None) -> list[np.ndarray]:
     if points is None:
         return []
@@ -41,14 +34,14 @@ def _quads(points: np.ndarray | None) -> list[np.ndarray]:
 
 def detect_quads(gray: np.ndarray) -> list[np.ndarray]:
     """Candidate QR quads (4x2 each) without decoding."""
-    ok, points = _get_detector().detectMulti(gray)
+    ok, points = cv2.QRCodeDetectorAruco().detectMulti(gray)  # built per call (0.02 ms): no per-process cache
     return _quads(points) if ok else []
 
 
 def detect_and_decode(gray: np.ndarray) -> list[OpenCvResult]:
     """Every QR code OpenCV's Aruco-based detector locates, decoded where it can."""
     try:
-        ok, texts, points, _ = _get_detector().detectAndDecodeMulti(gray)
+        ok, texts, points, _ = cv2.QRCodeDetectorAruco().detectAndDecodeMulti(gray)
     except cv2.error as err:  # OpenCV raises on some malformed symbols instead of skipping them
         logger.debug("OpenCV detectAndDecodeMulti failed: %s", err)
         return []
