@@ -333,7 +333,10 @@ def write_report(results: dict, out: Path, plots_dir: Path) -> None:
         "end of the method in the benchmark process, front-end included.",
         "",
     ]
-    md += ["## Targets", ""]
+    md += ["## Targets", "",
+           "The first release's targets (issue 8). The second wave's targets and figures are in their own "
+           "sections: 'Accuracy per seed' (issue 15), 'Profile and floor' (issue 16) and 'Multi-station "
+           "mapping' (issue 14).", ""]
     tg = _targets(results)
     md += [table(["target", "measured", "verdict", "what limits it"], [list(r) for r in tg]) if tg else "(no target measured)", ""]
 
