@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.markdown import replace_section
 from benchmarks.sessions import capture_count, ensure_session
 
 REPO = Path(__file__).resolve().parents[1]
@@ -172,13 +173,7 @@ def table(results: list[dict]) -> str:
 
 
 def write_section(md: Path, section: str) -> None:
-    text = md.read_text() if md.is_file() else "# Benchmarks\n"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    md.write_text(text)
+    replace_section(md, section, BEGIN, END)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.markdown import replace_section
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("POSEGRAPH_MAP_SHARED_DATA", REPO.parent / "shared" / "data"))
 SLAMBOOK = DATA / "slambook2_rgbd_5frames"
@@ -345,13 +347,7 @@ def section(sim_rows: list[dict], real_rows: list[dict], args) -> str:
 
 
 def write_section(md: Path, text_section: str) -> None:
-    text = md.read_text() if md.is_file() else "# Benchmarks\n"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + text_section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip() + "\n\n" + text_section + "\n"
-    md.write_text(text)
+    replace_section(md, text_section, BEGIN, END)
 
 
 def main(argv: list[str] | None = None) -> None:

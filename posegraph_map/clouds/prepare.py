@@ -72,9 +72,8 @@ def backproject(
     return points
 
 
-def _backproject_with_pixels(
-    depth_u16: np.ndarray, intrinsics: CameraIntrinsics, min_range_m: float, max_range_m: float, stride: int
-) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+def _checked_depth(depth_u16: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """The depth image as an array, refused when its size is not the camera's; warns that distortion is ignored."""
     depth = np.asarray(depth_u16)
     if depth.shape != (intrinsics.height, intrinsics.width):
         raise ValueError(
@@ -82,6 +81,13 @@ def _backproject_with_pixels(
         )
     if intrinsics.has_distortion:
         log.warning("back-projection ignores lens distortion %s", intrinsics.distortion)
+    return depth
+
+
+def _backproject_with_pixels(
+    depth_u16: np.ndarray, intrinsics: CameraIntrinsics, min_range_m: float, max_range_m: float, stride: int
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    depth = _checked_depth(depth_u16, intrinsics)
     u, v = _pixel_grid(intrinsics, stride)
     z = depth[::stride, ::stride].astype(np.float64) * intrinsics.depth_scale
     valid = (z >= min_range_m) & (z <= max_range_m) & (depth[::stride, ::stride] > 0)
@@ -312,13 +318,7 @@ def _image_blocks(
     depth_u16: np.ndarray, intrinsics: CameraIntrinsics, color: np.ndarray | None, cfg: PrepareConfig
 ) -> tuple[np.ndarray, np.ndarray | None, float]:
     """Block centroids (and mean colours) at a block size of about voxel_size_m at the median depth; the median depth."""
-    depth = np.asarray(depth_u16)
-    if depth.shape != (intrinsics.height, intrinsics.width):
-        raise ValueError(
-            f"depth image is {depth.shape[1]}x{depth.shape[0]} but the camera is {intrinsics.width}x{intrinsics.height}"
-        )
-    if intrinsics.has_distortion:
-        log.warning("back-projection ignores lens distortion %s", intrinsics.distortion)
+    depth = _checked_depth(depth_u16, intrinsics)
     if color is not None:
         _check_color(color, intrinsics)
     strided = depth[:: cfg.stride_px, :: cfg.stride_px]
