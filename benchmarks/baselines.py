@@ -179,7 +179,7 @@ def ablation_config(base: PipelineConfig, ablation: str) -> PipelineConfig:
 
 def posegraph_outcome(result, name: str, family: str, seconds: float) -> MethodOutcome:
     g = result.graph
-    codes = [MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
+    codes = [MappedCode(l.text, l.p_world, l.cov_world, l.key) for l in g.landmarks]
     detail = {"edges": len(result.edges), "timings_s": dict(result.timings), "warnings": len(result.warnings)}
     sig = np.sqrt(np.clip(np.diag(np.asarray(g.cov_hand_eye, dtype=float)), 0, None))
     if sig.size == 6 and np.all(np.isfinite(sig)):  # the solver's own 1-sigma (rotation first)

@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated further simulator seeds of each accuracy scenario (posegraph-map and the paper's "
                     "method only), e.g. 1,2,3: the per-seed section")
     ap.add_argument("--seeds-only", action="store_true",
-                    help="with --seeds: only the further seeds (e.g. in a second process beside the base seed's run)")
+                    help="with --seeds: only the per-seed points (posegraph-map and the paper's method), the base seed "
+                    "too when listed (e.g. --seeds 0,1,2,3 --seeds-only: the per-seed section alone)")
     ap.add_argument("--merge-results", type=Path, nargs="*", default=None,
                     help="with --from-results: further results.json files whose accuracy points are added first")
     ap.add_argument("--from-results", type=Path, default=None,

@@ -109,7 +109,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     g = full.graph
     ours_codes = outcomes[0].codes
     honesty = ev.sigma_consistency(session, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base,
-                                   g.cov_world_base, g.T_hand_camera, g.cov_hand_eye)
+                                   g.cov_world_base, g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable)
     calib = full.arm_calibration or {}
     return {
         "sigma_consistency": honesty,
@@ -226,7 +226,7 @@ def run_benchmark(opts: BenchOptions) -> dict:
         (work / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     for scenario in opts.accuracy_scenarios:
         for seed in opts.extra_seeds:
-            if seed == opts.seed:
+            if seed == opts.seed and not opts.seeds_only:  # the base seed ran above with every method
                 continue
             _say(f"simulating {scenario} seed {seed}")
             folder = ensure_session(scenario, opts.cache, seed, opts.scenario_scale, opts.scenario_overrides)

@@ -21,6 +21,7 @@ class MappedCode:
     text: str
     p_world: np.ndarray
     cov_world: np.ndarray | None = None
+    key: str | None = None  # the landmark's key (a repeated text gets ``text#2``), to find it in an IdentifiableFrame
 
 
 def match_codes(estimated: list[MappedCode], truth: list[QRTruth]) -> list[tuple[MappedCode, QRTruth]]:
@@ -221,9 +222,22 @@ def identifiable_accuracy(
 # --------------------------------------------------------------------------- sigma consistency
 
 
-def _z2_axes(errors: np.ndarray, variances: np.ndarray) -> list[float]:
-    """Mean over rows of error^2 / variance, per column (axis)."""
-    return [float(v) for v in np.mean(errors**2 / np.maximum(variances, 1e-18), axis=0)]
+def _z2_axes(errors: np.ndarray, variances: np.ndarray, before: np.ndarray | None = None) -> list[float | None]:
+    """Mean over rows of error^2 / variance, per column (axis).
+
+    ``before``: the variances as reported, before some coordinates were held fixed; an axis that
+    kept less than ``HELD_FRACTION`` of it (or has no variance at all) was held, not estimated: None.
+    """
+    variances = np.asarray(variances, float)
+    floor = np.full_like(variances, 1e-18) if before is None else np.maximum(HELD_FRACTION * np.asarray(before, float), 1e-18)
+    out = []
+    for e, v, f in zip(np.asarray(errors, float).T, variances.T, floor.T):
+        keep = v > f
+        out.append(float(np.mean(e[keep] ** 2 / v[keep])) if np.any(keep) else None)
+    return out
+
+
+HELD_FRACTION = 1e-4  # an axis left with less than this share of its variance (1 % of its sigma) counts as held fixed
 
 
 def _pose_z2(T_est: dict, cov: dict, T_true: dict, G: np.ndarray) -> dict:
@@ -245,53 +259,104 @@ def _pose_z2(T_est: dict, cov: dict, T_true: dict, G: np.ndarray) -> dict:
             "rotation_xyz": _z2_axes(np.array(rot_err), np.array(rot_var))}
 
 
+@dataclass
+class _Estimate:
+    """What ``sigma_consistency`` compares in one frame: estimates and their covariances."""
+
+    codes: list[MappedCode]
+    T_world_camera: dict[int, np.ndarray]
+    cov_world_camera: dict[int, np.ndarray]
+    T_world_base: dict[int, np.ndarray]
+    cov_world_base: dict[int, np.ndarray]
+    xi_hand_eye: np.ndarray | None  # Log(T_hand_camera^-1 X_true), the hand-eye's error in its tangent
+    cov_hand_eye: np.ndarray
+    cov_hand_eye_reported: np.ndarray | None = None  # before coordinates were held (None: not held)
+
+
+def _held_fixed(est: _Estimate, frame, T_hand_camera: np.ndarray, X_identifiable: np.ndarray) -> _Estimate:
+    """The estimate moved to where it would be had the unobservable hand-eye coordinates been the true ones,
+    with the covariances conditioned on them (``backend.identifiable.IdentifiableFrame``).
+
+    ``c = F^T Log(X_est^-1 X_id)`` is the true value of the coordinates the scan cannot determine;
+    every variable moves by its response ``B c`` (a rigid shift of the map for a hand that never
+    turns). Codes without an entry in ``frame`` (e.g. placed afterwards from other views) are left out.
+    """
+    from posegraph_map.geometry import se3_exp, se3_log
+
+    xi = se3_log(invert(T_hand_camera) @ X_identifiable)
+    c = frame.functionals.T @ xi
+    codes = []
+    for e in est.codes:
+        k = e.key
+        if k in frame.cov_landmarks and np.allclose(frame.p_landmarks[k], e.p_world, atol=1e-9):
+            codes.append(MappedCode(e.text, e.p_world + frame.response_landmarks[k] @ c, frame.cov_landmarks[k], k))
+    cams = {i: T @ se3_exp(frame.response_cameras[i] @ c) for i, T in est.T_world_camera.items() if i in frame.response_cameras}
+    bases = {i: (T @ se3_exp(frame.response_stations[i] @ c) if i in frame.response_stations else T)
+             for i, T in est.T_world_base.items()}
+    return _Estimate(codes, cams, frame.cov_world_camera, bases, {**est.cov_world_base, **frame.cov_world_base},
+                     xi - frame.response_hand_eye @ c, frame.cov_hand_eye, est.cov_hand_eye)
+
+
 def sigma_consistency(
     session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], cov_world_camera: dict[int, np.ndarray],
     T_world_base: dict[int, np.ndarray], cov_world_base: dict[int, np.ndarray], T_hand_camera: np.ndarray,
-    cov_hand_eye: np.ndarray,
+    cov_hand_eye: np.ndarray, identifiable=None,
 ) -> dict:
     """Mean (error / reported sigma)^2 per axis of QR centres, cameras, moving stations and the hand-eye (1 = honest).
 
-    ``identifiable``: after removing the base-z gauge fitted to the cameras (as
-    ``without_base_z_gauge``) and against the identifiable hand-eye, i.e. the errors the
-    reported covariances are about; ``truth``: against ``truth/`` as it is (the gauge's error
-    has no sigma, since the fixed station defines the map frame).
+    ``identifiable``: the errors the reported covariances are about, i.e. what no scan can
+    separate removed. When the graph held unobservable hand-eye directions at the nominal
+    (``identifiable``: its ``backend.identifiable.IdentifiableFrame``), the estimate is first moved
+    by its response to the true value of those directions and compared with the covariances
+    conditioned on them (an axis held fixed reports None); then the base-z gauge is fitted to
+    the cameras (as ``without_base_z_gauge``), and the hand-eye is compared with the
+    identifiable one. ``truth``: against ``truth/`` as it is, with the covariances as reported
+    (the gauge's error has no sigma, since the fixed station defines the map frame).
     """
     from posegraph_map.geometry import make_T, se3_log
 
     fixed = next((st for st in session.stations.values() if st.fixed), None)
-    out: dict = {}
-    frames = {"truth": np.eye(4)}
-    if fixed is not None:
-        g = without_base_z_gauge(codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base)
-        if g:
-            G_base = make_T(Rz(np.radians(g["removed_rotation_about_base_z_deg"])), [0.0, 0.0, g["removed_shift_along_base_z_mm"] * 1e-3])
-            frames["identifiable"] = fixed.T_world_base @ G_base @ invert(fixed.T_world_base)
-    X_true = {"truth": truth.T_hand_camera}
+    X_id = None
     if truth.arm_yaml is not None and session.has_joints:
         from posegraph_map.kinematics import load_arm
 
         X_id = identifiable_hand_eye(truth.T_hand_camera, session.load_arm(), load_arm(truth.arm_yaml))
-        if X_id is not None:
-            X_true["identifiable"] = X_id
-    pairs = [(e, t) for e, t in match_codes(codes, truth.qr_codes) if e.cov_world is not None and np.all(np.isfinite(e.cov_world))]
+    as_reported = _Estimate(codes, T_world_camera, cov_world_camera, T_world_base, cov_world_base,
+                            se3_log(invert(T_hand_camera) @ truth.T_hand_camera), cov_hand_eye)
+    frames = {"truth": (as_reported, np.eye(4))}
+    if X_id is not None:
+        ident = _held_fixed(as_reported, identifiable, T_hand_camera, X_id) if identifiable is not None else \
+            _Estimate(codes, T_world_camera, cov_world_camera, T_world_base, cov_world_base,
+                      se3_log(invert(T_hand_camera) @ X_id), cov_hand_eye)
+    else:
+        ident = _Estimate(codes, T_world_camera, cov_world_camera, T_world_base, cov_world_base, None, cov_hand_eye)
+    if fixed is not None:
+        g = without_base_z_gauge(ident.codes, truth.qr_codes, ident.T_world_camera, truth.T_world_camera, fixed.T_world_base)
+        if g:
+            G_base = make_T(Rz(np.radians(g["removed_rotation_about_base_z_deg"])), [0.0, 0.0, g["removed_shift_along_base_z_mm"] * 1e-3])
+            frames["identifiable"] = (ident, fixed.T_world_base @ G_base @ invert(fixed.T_world_base))
     true_stations = {k: st.T_world_base for k, st in truth.stations.items()}
-    for name, G in frames.items():
+    out: dict = {}
+    for name, (est, G) in frames.items():
         entry: dict = {}
+        pairs = [(e, t) for e, t in match_codes(est.codes, truth.qr_codes)
+                 if e.cov_world is not None and np.all(np.isfinite(e.cov_world))]
         if pairs:
             R = G[:3, :3]
             err = np.array([transform_points(G, e.p_world) - t.center_world for e, t in pairs])
             var = np.array([np.diag(R @ e.cov_world @ R.T) for e, _ in pairs])
             entry["qr_xyz"] = _z2_axes(err, var)
-        entry["cameras"] = _pose_z2(T_world_camera, cov_world_camera, truth.T_world_camera, G)
-        moving = {k: T for k, T in T_world_base.items() if k in session.stations and not session.stations[k].fixed}
+        entry["cameras"] = _pose_z2(est.T_world_camera, est.cov_world_camera, truth.T_world_camera, G)
+        moving = {k: T for k, T in est.T_world_base.items() if k in session.stations and not session.stations[k].fixed}
         if moving:
-            entry["stations"] = _pose_z2(moving, cov_world_base, true_stations, G)
-        if name in X_true and np.all(np.isfinite(cov_hand_eye)):
-            xi = se3_log(invert(T_hand_camera) @ X_true[name])
-            z2 = xi**2 / np.maximum(np.diag(cov_hand_eye), 1e-18)
-            entry["hand_eye"] = {"rotation_xyz": [float(v) for v in z2[:3]], "translation_xyz": [float(v) for v in z2[3:]]}
+            entry["stations"] = _pose_z2(moving, est.cov_world_base, true_stations, G)
+        if est.xi_hand_eye is not None and np.all(np.isfinite(est.cov_hand_eye)):
+            before = None if est.cov_hand_eye_reported is None else np.diag(est.cov_hand_eye_reported)[None, :]
+            z2 = _z2_axes(est.xi_hand_eye[None, :], np.diag(est.cov_hand_eye)[None, :], before)
+            entry["hand_eye"] = {"rotation_xyz": z2[:3], "translation_xyz": z2[3:]}
         out[name] = entry
+    if identifiable is not None:
+        out["held_fixed"] = list(identifiable.directions)
     return out
 
 

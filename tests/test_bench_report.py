@@ -128,3 +128,30 @@ def test_accuracy_only_rewrites_its_sections_and_keeps_every_other(tmp_path):
     assert "--accuracy-only --seeds 1" in text
     rp.write_accuracy_sections(results, out, tmp_path / "docs")  # idempotent
     assert out.read_text() == text
+
+
+def test_a_per_seed_run_of_the_base_seed_replaces_its_row_and_the_sections_honesty_and_held_axes_print_as_held(tmp_path):
+    out = tmp_path / "BENCH.md"
+    results = {"meta": {"date_utc": "now", "commit": "abc", "options": {"seed": 0, "extra_seeds": [1]}},
+               "accuracy": {"paper": _seed_point(2.0, [1.0, 2.0, 3.0])},
+               "accuracy_seeds": {"paper": {"1": _seed_point(4.0, [3.0, 2.0, 1.0])}}}
+    out.write_text("# Benchmarks\n")
+    rp.write_accuracy_sections(results, out, tmp_path / "docs")  # the base run: every method, seed 0
+    again = _seed_point(6.0, [0.5, 0.5, 0.5])
+    again["sigma_consistency"]["identifiable"]["hand_eye"]["translation_xyz"] = [None, None, None]
+    per_seed = {"meta": {"date_utc": "later", "commit": "def", "options": {"seed": 0, "extra_seeds": [0, 1], "seeds_only": True}},
+                "accuracy": {}, "accuracy_seeds": {"paper": {"0": again, "1": _seed_point(4.0, [3.0, 2.0, 1.0])}}}
+    rp.write_accuracy_sections(per_seed, out, tmp_path / "docs")
+    text = out.read_text()
+    section = text[text.index("## Accuracy: `paper`"):text.index("## Accuracy per seed")]
+    assert "| **posegraph-map** | 2.00 |" in section  # the method table is kept ...
+    assert "0.50 / 0.50 / 0.50" in section and "1.00 / 2.00 / 3.00" not in section  # ... its honesty is the new one
+    assert section.count("Sigma consistency of posegraph-map") == 1 and "commit `def`" in section
+    seeds = text[text.index("## Accuracy per seed"):]
+    assert seeds.count("| `paper` | 0 |") == 1 and "| `paper` | 0 | 6.00 |" in seeds  # seed 0 once, the new point
+    assert "held / held / held; 0.50 / 0.50 / 0.50" in seeds
+    # the mean leaves a held axis out of the seeds that held it: translation (held, 1.0 -> 1.0, 2.0, 3.0)
+    assert "| `paper` | **mean** | 5.00 |" in seeds and "1.00 / 2.00 / 3.00; 0.50 / 0.50 / 0.50" in seeds
+    assert "--seeds 0,1 --seeds-only" in seeds
+    rp.write_accuracy_sections(per_seed, out, tmp_path / "docs")  # idempotent
+    assert out.read_text() == text

@@ -143,9 +143,13 @@ def sensitivities(
     for r0, key, T in rows_icp:
         B = A[r0:r0 + 6, columns[key]].toarray()
         D[r0:r0 + 6] = -B @ icp_columns(T)[:, idx]
+    return solve_normal(A, np.asarray(A.T @ D))
+
+
+def solve_normal(A: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
+    """``N^-1 rhs`` with ``N = A^T A`` (dense up to 3000 variables, a sparse symmetric LU beyond)."""
     n = A.shape[1]
     N = (A.T @ A).tocsc() + 1e-12 * sp.identity(n, format="csc")
-    rhs = np.asarray(A.T @ D)
     if n <= 3000:
         return np.linalg.solve(N.toarray(), rhs)
     lu = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})

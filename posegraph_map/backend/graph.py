@@ -108,6 +108,7 @@ class GraphResult:
     camera_model: dict = field(default_factory=dict)  # names, values, covariance of the QR points' camera-model correction
     cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per capture, tangent of W (rotation first)
     sensor_consider: dict = field(default_factory=dict)  # unestimated sensor errors carried into the covariances (consider.py)
+    identifiable: object | None = None  # identifiable.IdentifiableFrame when hand-eye directions are unobservable, else None
 
 
 @dataclass
@@ -750,6 +751,7 @@ def refine_graph(
 
     cov_hand_eye = np.full((6, 6), np.nan)
     observability: dict = {"unobservable": [], "locked_to_nominal": False}
+    unobservable: list[np.ndarray] = []
     if marginals is not None:
         cov_hand_eye = marginals.marginalCovariance(H)
         observability, unobservable = _observability(cov_prior, cov_hand_eye, config)
@@ -793,10 +795,14 @@ def refine_graph(
                       "cov": marginals.marginalCovariance(A) if marginals is not None else np.full((k, k), np.nan),
                       "prior_sigma": np.asarray(arm_model.prior_sigma, float)}
     consider_report: dict = {}
-    if config.consider_sensor_errors and marginals is not None:
-        consider_report = _consider_sensor_errors(graph, values, records, qr, edges, config, landmarks, cov_world_camera)
-        if consider_report:
-            cov_hand_eye = cov_hand_eye + consider_report.pop("hand_eye_added")
+    considered = _consider_sensor_errors(graph, values, records, qr, edges, config) if marginals is not None else None
+    if considered is not None:
+        consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
+        cov_hand_eye = cov_hand_eye + considered.added(H)
+    identifiable = None
+    if marginals is not None and unobservable:
+        identifiable = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
+                                           observability["unobservable"], landmarks, cov_world_base)
     residuals, outliers, variance = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
@@ -830,13 +836,53 @@ def refine_graph(
         camera_model=camera_result,
         cov_world_camera=cov_world_camera,
         sensor_consider=consider_report,
+        identifiable=identifiable,
     )
 
 
-def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendConfig, landmarks, cov_world_camera) -> dict:
-    """Add the unestimated sensor errors' share to landmark, camera and hand-eye covariances (``consider.py``), in place."""
+@dataclass
+class _Considered:
+    """The unestimated sensor errors' linear response of every variable (``consider.sensitivities``) at their sigmas."""
+
+    S: np.ndarray  # n x k
+    columns: dict[int, slice]
+    names: tuple[str, ...]
+    sigmas: np.ndarray
+
+    def added(self, key: int) -> np.ndarray:
+        from posegraph_map.backend import consider
+
+        return consider.added_covariance(self.S, self.columns, key, self.sigmas)
+
+    def add_to(self, values, landmarks, cov_world_camera: dict, cov_world_base: dict) -> dict:
+        """Add the considered share to landmark, camera and moving-station covariances in place; the report."""
+        added_rms = []
+        for j, lm in enumerate(landmarks):
+            if values.exists(L(j)) and np.all(np.isfinite(lm.cov_world)):
+                add = self.added(L(j))
+                lm.cov_world = lm.cov_world + add
+                added_rms.append(np.sqrt(np.trace(add)))
+        for cid in list(cov_world_camera):
+            cov_world_camera[cid] = cov_world_camera[cid] + self.added(C(cid))
+        station_rms = []
+        for sid in list(cov_world_base):
+            if values.exists(S(sid)) and np.all(np.isfinite(cov_world_base[sid])):
+                add = self.added(S(sid))
+                cov_world_base[sid] = cov_world_base[sid] + add
+                station_rms.append(np.sqrt(np.trace(add[3:, 3:])))
+        return {
+            "parameters": {n: float(s) for n, s in zip(self.names, self.sigmas)},
+            "landmark_added_sigma_median_m": float(np.median(added_rms)) if added_rms else None,
+            "station_added_sigma_median_m": float(np.median(station_rms)) if station_rms else None,
+        }
+
+
+def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendConfig) -> _Considered | None:
+    """The unestimated sensor errors' response of every variable (``consider.py``), or None when off or nothing is measured."""
     from posegraph_map.backend import consider
 
+    if not config.consider_sensor_errors:
+        return None
     names = tuple(n for n in consider.PARAMETERS
                   if not (values.exists(K) and n in consider.ESTIMATED_BY_CAMERA_MODEL))
     rows_qr, rows_icp = [], []
@@ -849,27 +895,50 @@ def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendCo
             e = edges[rec.ids["edge"]]
             rows_icp.append((int(offsets[rec.index]), C(e.j), np.asarray(e.T_i_j, float)))
     if not rows_qr and not rows_icp:
-        return {}
+        return None
     sig = consider.ConsiderSigmas(config.consider_sigma_depth_scale, config.consider_sigma_focal_scale,
                                   config.consider_sigma_principal_point_rad, config.consider_sigma_k1,
                                   config.consider_sigma_registration_rad, config.consider_sigma_registration_m)
     sigmas = np.array([sig.of(n) for n in names])
     A_, _ = vce.whitened_system(graph, values)
     columns = consider.key_columns(values)
-    S = consider.sensitivities(A_, columns, rows_qr, rows_icp, names)
-    added_rms = []
+    return _Considered(consider.sensitivities(A_, columns, rows_qr, rows_icp, names), columns, names, sigmas)
+
+
+def _identifiable_frame(graph, values, marginals, considered: _Considered | None, cov_prior, unobservable, names,
+                        landmarks, cov_world_base) -> object:
+    """Covariances (consider share included) with the unobservable hand-eye coordinates held fixed, and every
+    variable's response to them (``identifiable.py``), from the solved graph's own linearisation."""
+    from posegraph_map.backend import consider, identifiable as ident
+
+    F = ident.functionals(cov_prior, unobservable)
+    A_, _ = vce.whitened_system(graph, values)
+    columns = consider.key_columns(values)
+    B, M = ident.response(A_, columns, H, F)
+    S_held = None if considered is None else ident.conditioned_sensitivities(considered.S, B, F, columns[H])
+
+    def cov(key: int) -> np.ndarray:
+        c = ident.conditioned(marginals.marginalCovariance(key), B[columns[key]], M)
+        return c if S_held is None else c + consider.added_covariance(S_held, columns, key, considered.sigmas)
+
+    B_h = B[columns[H]]
+    P = np.eye(6) - B_h @ F.T  # F^T P = 0: the held coordinates get exactly no variance (rounding left none either)
+    frame = ident.IdentifiableFrame(list(names), F, P @ cov(H) @ P.T, B_h)
     for j, lm in enumerate(landmarks):
-        if values.exists(L(j)) and np.all(np.isfinite(lm.cov_world)):
-            add = consider.added_covariance(S, columns, L(j), sigmas)
-            lm.cov_world = lm.cov_world + add
-            added_rms.append(np.sqrt(np.trace(add)))
-    for cid in list(cov_world_camera):
-        cov_world_camera[cid] = cov_world_camera[cid] + consider.added_covariance(S, columns, C(cid), sigmas)
-    return {
-        "parameters": {n: float(s) for n, s in zip(names, sigmas)},
-        "landmark_added_sigma_median_m": float(np.median(added_rms)) if added_rms else None,
-        "hand_eye_added": consider.added_covariance(S, columns, H, sigmas),
-    }
+        if values.exists(L(j)):
+            frame.cov_landmarks[lm.key] = cov(L(j))
+            frame.response_landmarks[lm.key] = B[columns[L(j)]]
+            frame.p_landmarks[lm.key] = np.asarray(lm.p_world, float).copy()
+    for key in values.keys():
+        sym = gtsam.Symbol(key)
+        if sym.chr() == ord("c"):
+            frame.cov_world_camera[int(sym.index())] = cov(key)
+            frame.response_cameras[int(sym.index())] = B[columns[key]]
+    for sid in cov_world_base:
+        if values.exists(S(sid)):
+            frame.cov_world_base[sid] = cov(S(sid))
+            frame.response_stations[sid] = B[columns[S(sid)]]
+    return frame
 
 
 def _station_covariances(stations, marginals, config: BackendConfig, warnings: list[str]) -> dict[int, np.ndarray]:

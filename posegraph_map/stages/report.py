@@ -37,6 +37,7 @@ def build_report(result, truth: Truth | None) -> dict:
         "arm_calibration": result.arm_calibration,
         "camera_model": _camera_model(g.camera_model),
         "sensor_consider": g.sensor_consider or None,
+        "identifiable_frame": identifiable_summary(g.identifiable),
         "codes_relocated_from_other_views": result.relocated_codes,
         "capture_flags": capture_flags,
         "codes": {
@@ -78,6 +79,24 @@ def build_report(result, truth: Truth | None) -> dict:
     return report
 
 
+def identifiable_summary(frame) -> dict | None:
+    """The sigmas with the unobservable hand-eye directions held (``backend.identifiable``), or None when none is."""
+    if frame is None:
+        return None
+
+    def mm(cov: np.ndarray) -> list[float]:
+        return [float(v) for v in np.sqrt(np.clip(np.diag(cov), 0, None)) * 1e3]
+
+    return {
+        "held_fixed": list(frame.directions),
+        "why": "the data cannot tell these hand-eye directions (kept at the nominal): they move the whole map rigidly. "
+               "These sigmas are relative to that shift; the codes' sigmas in qr_map.csv carry its prior.",
+        "code_sigma_mm_xyz": {key: mm(cov) for key, cov in frame.cov_landmarks.items()},
+        "camera_position_sigma_mm_median_camera_axes": [float(v) for v in np.median(
+            [mm(c[3:, 3:]) for c in frame.cov_world_camera.values()], axis=0)] if frame.cov_world_camera else None,
+    }
+
+
 def accuracy(result, truth: Truth) -> dict:
     """posegraph-map and the paper's method against the truth, side by side."""
     from posegraph_map import evaluation as ev
@@ -85,7 +104,7 @@ def accuracy(result, truth: Truth) -> dict:
 
     g, s = result.graph, result.session
     paper = paper_method(s, result.front_end)
-    ours_codes = [ev.MappedCode(l.text, l.p_world, l.cov_world) for l in g.landmarks]
+    ours_codes = [ev.MappedCode(l.text, l.p_world, l.cov_world, l.key) for l in g.landmarks]
     paper_codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
     paper_pts, _ = merged_cloud(result.front_end, paper.T_world_camera, 200_000)
     out = {}
@@ -100,7 +119,7 @@ def accuracy(result, truth: Truth) -> dict:
         }
     out["posegraph_map"]["sigma_consistency"] = ev.sigma_consistency(
         s, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base, g.cov_world_base,
-        g.T_hand_camera, g.cov_hand_eye,
+        g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable,
     )
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
                   "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},

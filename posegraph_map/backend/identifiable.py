@@ -1,0 +1,86 @@
+"""Covariances in the identifiable frame: the hand-eye directions no motion of this scan reveals held fixed.
+
+When the arm never turns the hand (``degenerate``: every capture with one hand orientation)
+the data cannot tell the hand-eye translation: moving it by ``delta`` moves every camera by
+``R_world_hand delta`` and the codes with them, and no measurement changes. The graph keeps the
+nominal there (``graph._lock_prior``) and its honest covariance carries the hand-eye prior's
+sigma (20 mm per axis, the CAD drawing) into every camera and code: true of the map's place in
+the world, but it hides what the scan did determine (the codes relative to one another, to the
+cameras, to the fixed station up to that shift).
+
+This module gives the second view: every covariance *conditioned* on the unobservable
+hand-eye coordinates ``c = F^T xi`` (``F``: 6 x k, the functionals the lock prior fixes; ``xi``
+the tangent of T_hand_camera, rotation first), i.e. what is left of each variable's
+uncertainty once that shift is known, and the *response* of every variable to it,
+
+    B = Sigma_{x,h} F (F^T Sigma_{h,h} F)^-1            (n x k)
+
+(the posterior regression of the state on ``c``; for the pure-translation case it is the
+rigid shift of the whole map). ``x + B c`` is where the variables would be had ``c`` been
+known: the evaluation moves the estimate by ``B c`` with ``c`` from the truth before it
+compares errors with the conditioned covariances (``evaluation.sigma_consistency``). The
+conditioned covariance is the Schur complement ``Sigma_xx - B M B^T`` (``M = F^T Sigma_hh F``),
+zero along the fixed coordinates themselves; the consider share (``consider.py``) is added with
+the same coordinates held (``conditioned_sensitivities``). Both come from the graph as solved,
+with its honest hand-eye prior: no second solve or marginalisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from posegraph_map.backend.consider import solve_normal
+
+
+@dataclass
+class IdentifiableFrame:
+    """Covariances and responses of the solved graph with the unobservable hand-eye coordinates held fixed."""
+
+    directions: list[str]  # readable names of the hand-eye directions held fixed
+    functionals: np.ndarray  # 6 x k: c = F^T xi, xi the tangent of T_hand_camera (rotation first)
+    cov_hand_eye: np.ndarray  # 6x6, singular along the fixed directions
+    response_hand_eye: np.ndarray  # 6 x k, F^T response = I
+    cov_landmarks: dict[str, np.ndarray] = field(default_factory=dict)  # landmark key -> 3x3 (world, m^2)
+    response_landmarks: dict[str, np.ndarray] = field(default_factory=dict)  # key -> 3 x k (metres per unit of c)
+    p_landmarks: dict[str, np.ndarray] = field(default_factory=dict)  # key -> the estimate these belong to
+    cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # capture -> 6x6 (right tangent of T_world_camera)
+    response_cameras: dict[int, np.ndarray] = field(default_factory=dict)  # capture -> 6 x k
+    cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # moving station -> 6x6
+    response_stations: dict[int, np.ndarray] = field(default_factory=dict)  # moving station -> 6 x k
+
+
+def functionals(cov_prior: np.ndarray, directions: list[np.ndarray]) -> np.ndarray:
+    """6 x k: the hand-eye coordinates the lock prior fixes, ``a = P^-1/2 v`` for each prior-whitened unit ``v``."""
+    Pm = np.diag(1.0 / np.sqrt(np.diag(cov_prior)))
+    return np.column_stack([Pm @ np.asarray(v, float) for v in directions])
+
+
+def response(A: sp.csr_matrix, columns: dict[int, slice], hand_eye_key: int, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(B, M)``: n x k ``B = Sigma_{x,h} F M^-1`` and ``M = F^T Sigma_{h,h} F`` (k x k, the fixed coordinates' variance)
+    from the whitened system ``A`` (columns per key as ``consider.key_columns``)."""
+    h = columns[hand_eye_key]
+    E = np.zeros((A.shape[1], h.stop - h.start))
+    E[h, :] = np.eye(h.stop - h.start)
+    sigma_xh = solve_normal(A, E)  # n x 6: the hand-eye's columns of N^-1
+    M = F.T @ sigma_xh[h] @ F
+    B = sigma_xh @ F @ np.linalg.inv(M)
+    # F^T B_h = I in exact arithmetic; make it so to rounding (the held coordinates are then exactly removed)
+    return B @ np.linalg.inv(F.T @ B[h]), M
+
+
+def conditioned(cov: np.ndarray, B_x: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """A variable's covariance given the fixed coordinates: ``Sigma_xx - B_x M B_x^T`` (Schur complement)."""
+    out = cov - B_x @ M @ B_x.T
+    return 0.5 * (out + out.T)
+
+
+def conditioned_sensitivities(S: np.ndarray, B: np.ndarray, F: np.ndarray, hand_eye: slice) -> np.ndarray:
+    """Consider sensitivities (n x m) with the fixed coordinates held: ``S - B F^T S_h``.
+
+    A data change that moves the estimate by ``s`` moves the fixed coordinates by ``F^T s_h``;
+    holding them, the rest moves by ``s - B F^T s_h`` (exact for the linearised system).
+    """
+    return S - B @ (F.T @ S[hand_eye])
