@@ -212,3 +212,51 @@ def test_the_station_beyond_a_neighbour_is_no_pair():
     loose = StationPairsConfig(min_overlap_fraction=0.0)
     assert (0, 2) in [(a, b) for a, b, _ in overlapping_pairs(subs, T_wb, loose)]  # the sliver is found ...
     assert [(a, b) for a, b, _ in overlapping_pairs(subs, T_wb)] == [(0, 1), (1, 2)]  # ... and is no pair
+
+
+def _with_noisy_normals(clouds: dict, degrees: float, seed: int) -> dict:
+    """The captures' normals tilted by Gaussian noise (per axis, radians from ``degrees``), as real normals are."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for cid, c in clouds.items():
+        n = c.normals.astype(np.float64)
+        e = rng.normal(0, np.radians(degrees), n.shape)
+        e -= np.einsum("ij,ij->i", e, n)[:, None] * n
+        n = n + e
+        out[cid] = PreparedCloud(c.points, (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32))
+    return out
+
+
+@pytest.mark.parametrize("arc, expected_rank", [(False, 3), (True, 5)])
+def test_noisy_normals_neither_hide_the_junctions_slide_nor_fake_one(arc, expected_rank):
+    """5 deg of normal noise on every capture: the submap's smoothed normals and the subtracted noise information
+    keep the junction's slide honestly, and on a flat wall add nothing (nor the vertical shift anywhere)."""
+    clouds, T_wc, T_wb, station_of = two_station_scene(arc)
+    subs = station_submaps(_with_noisy_normals(clouds, 5.0, 7), T_wc, T_wb, station_of)
+    T_true = invert(T_wb[0]) @ T_wb[1]
+    edge = register_station_pair(subs[0], subs[1], perturbed(T_true, 2, 0.02, 1.0), 0.5)
+    assert edge is not None and edge.rank == expected_rank
+    err = se3_log(invert(T_true) @ edge.T_a_b)
+    assert float(err @ edge.information @ err) < 3.0 * expected_rank
+    Q, _ = np.linalg.qr(edge.null_basis)
+    assert np.linalg.norm(Q.T @ np.eye(6)[5]) > 0.95  # the vertical shift is never claimed
+    # the submap's normals are smoothed: far closer to the wall's than the captures' 5 deg
+    true_n = station_submaps(clouds, T_wc, T_wb, station_of)[0].cloud.normals.astype(np.float64)
+    cos = np.abs(np.einsum("ij,ij->i", true_n, subs[0].cloud.normals.astype(np.float64)))
+    assert np.degrees(np.median(np.arccos(np.clip(cos, 0, 1)))) < 1.5
+
+
+def test_a_global_registration_beyond_the_priors_reach_is_not_taken():
+    """FPFH + RANSAC on repeated panels can fit another panel metres away (five_station's pair 3-4, whose sparse far
+    view kept every fitness below 0.6): a better fit is taken only where the prior allows it."""
+    from posegraph_map.backend.stations import take_global_registration
+
+    cfg = StationPairsConfig()
+    T0 = make_T(matrix_from_rotvec([0, 0, 0.3]), [1.2, 0.1, 0.0])
+    near = T0 @ make_T(matrix_from_rotvec([0, 0, np.radians(2.0)]), [0.08, 0.0, 0.0])
+    panel_away = T0 @ make_T(matrix_from_rotvec([0, 0, np.radians(150.0)]), [3.0, 0.0, 0.0])
+    assert take_global_registration(0.4, 0.7, T0, near, cfg)
+    assert not take_global_registration(0.4, 0.7, T0, panel_away, cfg)
+    assert not take_global_registration(0.4, 0.42, T0, near, cfg)  # not better enough
+    turned = T0 @ make_T(matrix_from_rotvec([0, 0, 0.2]), [0.0, 0.0, 0.0])  # 11 deg > the 0.1 rad gate
+    assert not take_global_registration(0.4, 0.9, T0, turned, cfg)

@@ -130,3 +130,100 @@ def test_information_is_honest_in_constrained_directions(surface):
     assert 0.25 < float(np.std(z_all)) < 1.2
     expected_rank = 3 if isinstance(surface, PlaneWall) else 4
     assert np.mean(np.array(ranks) == expected_rank) >= 0.9
+
+
+# --------------------------------------------------------------------------- normal noise, subtracted
+
+
+def _junction(rng, normal_noise_deg: float, arc: bool = True, half_width_m: float = 0.5, step_m: float = 0.01):
+    """Points of a flat/concave-arc junction 1 m ahead along y: flat for s < 0 along x, then an arc of radius 2 m.
+
+    A vertical extrusion along z.
+    Returns points, true normals, two independently noisy copies of the normals.
+    """
+    s, z = np.meshgrid(np.arange(-half_width_m, half_width_m, step_m), np.arange(-0.5, 0.5, step_m))
+    s, z = s.ravel(), z.ravel()
+    x, y = s.copy(), np.full_like(s, 1.0)
+    nx, ny = np.zeros_like(s), np.full_like(s, -1.0)
+    if arc:
+        on = s > 0
+        t = s[on] / 2.0
+        x[on], y[on] = 2.0 * np.sin(t), 1.0 - 2.0 + 2.0 * np.cos(t)
+        nx[on], ny[on] = -np.sin(t), -np.cos(t)
+    P = np.stack([x, y, z], axis=1)
+    N = np.stack([nx, ny, np.zeros_like(s)], axis=1)
+
+    def noisy():
+        e = rng.normal(0, np.radians(normal_noise_deg), N.shape)
+        e -= np.einsum("ij,ij->i", e, N)[:, None] * N
+        out = N + e
+        return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+    return P, N, noisy(), noisy()
+
+
+def test_normal_noise_information_is_what_noisy_normals_add():
+    from posegraph_map.clouds.information import normal_noise_information
+
+    rng = np.random.default_rng(5)
+    P, N, _, _ = _junction(rng, 0.0, step_m=0.03)
+    T = se3_exp(np.array([0.01, -0.02, 0.015, 0.02, 0.01, -0.03]))
+    p_j = (P - T[:3, 3]) @ T[:3, :3]  # the same points in camera j
+    s = np.radians(2.0)
+    J0 = point_to_plane_jacobians(T, p_j, N)
+    extra = np.zeros((6, 6))
+    trials = 200
+    for _ in range(trials):
+        e = rng.normal(0, s, N.shape)
+        e -= np.einsum("ij,ij->i", e, N)[:, None] * N
+        dJ = point_to_plane_jacobians(T, p_j, N + e) - J0  # J is linear in the normal: the cross terms average out
+        extra += dJ.T @ dJ / trials
+    predicted = s**2 * normal_noise_information(T, p_j, N)
+    # per direction: the Monte-Carlo mean of what the noise adds matches the prediction
+    _, V = np.linalg.eigh(predicted)
+    ratio = np.einsum("ik,ij,jk->k", V, extra, V) / np.einsum("ik,ij,jk->k", V, predicted, V)
+    np.testing.assert_allclose(ratio, 1.0, atol=0.1)
+
+
+@pytest.mark.parametrize("arc, expected_rank", [(False, 3), (True, 5)])
+def test_debiased_information_keeps_a_junctions_slide_that_the_noise_threshold_drops(arc, expected_rank):
+    from posegraph_map.clouds.information import debiased_edge_information, edge_information
+
+    rng = np.random.default_rng(11)
+    P, N, n_i, n_j = _junction(rng, 1.0, arc=arc, half_width_m=0.3)
+    q = P + N * rng.normal(0, 0.001, (len(P), 1))  # depth noise along the normal
+    p_j = P + N * rng.normal(0, 0.001, (len(P), 1))
+    T = np.eye(4)
+    cfg = CFG.information.model_copy(update={"rank_threshold": 1e-5})
+    thresholded = edge_information(T, p_j, q, n_i, cfg, 0.01, None, n_j)
+    free_z = np.array([0.0, 0, 0, 0, 0, 1])
+    debiased = debiased_edge_information(T, p_j, q, n_i, n_j, cfg, 0.01, None, 1.5, free_z)
+    assert debiased.rank == expected_rank
+    if arc:
+        assert thresholded.rank < expected_rank  # the normal-noise threshold (10 x s^2) loses the slide
+    # the vertical shift is never claimed, and on the flat wall neither the slide nor the roll
+    expected_null = [[0, 0, 0, 0, 0, 1]] if arc else [[0, 0, 0, 0, 0, 1], [0, 0, 0, 1, 0, 0], [0, 1, 0, 0, 0, 0]]
+    D = np.diag([1.0 / debiased.truncated.length_m] * 3 + [1.0] * 3)
+    null = debiased.truncated.null_basis
+    angles = subspace_angles(np.linalg.inv(D) @ null, np.linalg.inv(D) @ np.array(expected_null, float).T)
+    assert np.degrees(angles.max()) < 10.0
+
+
+def test_calibrated_noise_scale_grows_when_the_two_clouds_share_their_normal_errors():
+    from posegraph_map.clouds.information import calibrated_noise_information, normal_noise_information
+
+    rng = np.random.default_rng(3)
+    P, N, n_i, n_j = _junction(rng, 1.0)
+    shared = n_i  # target normals noisy, the source's equal to them: the differences see no noise
+    T = np.eye(4)
+    H = point_to_plane_jacobians(T, P, n_i).T @ point_to_plane_jacobians(T, P, n_i)
+    independent = calibrated_noise_information(H, T, P, n_i, n_j)
+    # the free vertical shift calibrates the scale: what the noise put there is all of H there
+    ez = np.array([0.0, 0, 0, 0, 0, 1])
+    assert 0.7 < float(ez @ independent @ ez) / float(ez @ H @ ez) <= 1.0 + 1e-6
+    mixed = 0.5 * (shared + n_j)
+    mixed /= np.linalg.norm(mixed, axis=1, keepdims=True)
+    partly = calibrated_noise_information(H, T, P, n_i, mixed)
+    unit = normal_noise_information(T, P, n_i)
+    assert float(ez @ partly @ ez) / float(ez @ H @ ez) > 0.7  # rescaled up to what the free direction shows
+    assert np.all(np.isfinite(unit))

@@ -36,7 +36,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from posegraph_map.clouds.config import CloudConfig
-from posegraph_map.clouds.information import edge_information, truncate_information
+from posegraph_map.clouds.information import (
+    debiased_edge_information,
+    calibrated_noise_information,
+    point_to_plane_jacobians,
+    point_to_plane_residuals,
+    scale_matrix,
+    truncate_information,
+)
 from posegraph_map.backend.texture import TextureConfig
 from posegraph_map.clouds.prepare import PreparedCloud
 from posegraph_map.geometry import invert, se3_log, transform_points
@@ -62,6 +69,11 @@ class StationPairsConfig(BaseModel):
     enabled: bool = Field(True, description="Register station submaps and add one factor per overlapping station pair "
                           "(replacing the capture edges across stations); off = capture edges only, as before.")
     submap_voxel_m: float = Field(0.015, gt=0, description="Voxel (metres) of a station's merged submap.")
+    submap_normal_radius_m: float = Field(
+        0.07, ge=0, description="A submap's normals are re-estimated (PCA) over this radius (metres; 0 = keep the captures' "
+        "averaged normals): a pair factor's weak directions (a junction's slide) stand out of normal noise only when "
+        "the noise is averaged over several centimetres."
+    )
     coarse_cell_m: float = Field(0.05, gt=0, description="Cell (metres) of the coarse submap used to find overlaps.")
     overlap_radius_m: float = Field(
         0.15, gt=0, description="A coarse cell overlaps the other submap when its surface is within this (metres): covers "
@@ -98,6 +110,18 @@ class StationPairsConfig(BaseModel):
         0.005, gt=0, description="A pair factor keeps only directions whose sigma (metres; rotations times the overlap's "
         "RMS radius) is below this: weaker ones are left to the codes and the priors."
     )
+    noise_bias_ratio: float = Field(
+        1.5, gt=0, description="A pair factor keeps an eigen-direction only where its information, after subtracting "
+        "what normal noise adds in expectation, exceeds this many times that noise information "
+        "(``clouds.information.debiased_truncation``): the noise model's scale is uncertain by tens of per cent when "
+        "the two stations' normal errors are partly shared."
+    )
+    vertical_extrusion: bool = Field(
+        True, description="Walls are vertical extrusions (base z up): a pair factor never claims the vertical shift, "
+        "which only normal noise and the submaps' shape errors fake (the codes fix it)."
+    )
+    refine_iterations: int = Field(30, ge=0, description="Gauss-Newton steps of the debiased final refinement of a pair.")
+    refine_source_points: int = Field(6000, ge=200, description="Source points of the debiased final refinement.")
     slide_starts_m: list[float] = Field(
         [0.0, -0.04, 0.04], description="Offsets (metres) along the wall of the ICP starts tried; the best fit is kept."
     )
@@ -179,6 +203,21 @@ def _voxel_merge(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     return P, N, C
 
 
+def smoothed_normals(points: np.ndarray, normals: np.ndarray, radius_m: float, max_neighbours: int = 120) -> np.ndarray:
+    """Normals from the PCA of each point's neighbours within ``radius_m`` (Open3D), oriented as ``normals``."""
+    import open3d as o3d
+
+    if len(points) < 3:
+        return np.array(normals, float, copy=True)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_neighbours))
+    out = np.asarray(pc.normals).copy()
+    bad = ~np.isfinite(out).all(axis=1) | (np.linalg.norm(out, axis=1) < 0.5)
+    out[bad] = np.asarray(normals, float)[bad]
+    out *= np.where(np.einsum("ij,ij->i", out, normals) < 0, -1.0, 1.0)[:, None]
+    return out
+
+
 def station_submaps(
     clouds: dict[int, PreparedCloud],
     T_world_camera: dict[int, np.ndarray],
@@ -208,6 +247,8 @@ def station_submaps(
                 col.append(clouds[cid].colors)
         P, N, C = _voxel_merge(np.concatenate(pts), np.concatenate(nrm), np.concatenate(col) if with_colors else None,
                                cfg.submap_voxel_m, np.concatenate(wts))
+        if cfg.submap_normal_radius_m > 0:
+            N = smoothed_normals(P, N, cfg.submap_normal_radius_m)
         Pc, Nc, _ = _voxel_merge(P, N, None, cfg.coarse_cell_m)
         cloud = PreparedCloud(P.astype(np.float32), N.astype(np.float32), C)
         out[sid] = Submap(sid, cloud, Pc, Nc, cids)
@@ -323,9 +364,7 @@ def _slide_constrained(res, src: PreparedCloud, tgt: PreparedCloud, icp_cfg: Clo
     c = res.correspondences
     if len(c.src_idx) < 200:
         return False
-    info = edge_information(res.T_i_j, src.points[c.src_idx].astype(np.float64), tgt.points[c.tgt_idx].astype(np.float64),
-                            tgt.normals[c.tgt_idx].astype(np.float64), icp_cfg.information, cfg.submap_voxel_m, c.weights,
-                            src.normals[c.src_idx].astype(np.float64))
+    info = _pair_information(res, src, tgt, icp_cfg, cfg)
     _, rank, null = _bounded_information(info.information, info.truncated.length_m, cfg.min_sigma_translation_m, cfg.max_sigma_m)
     if rank == 6 or null.size == 0:
         return True
@@ -334,11 +373,90 @@ def _slide_constrained(res, src: PreparedCloud, tgt: PreparedCloud, icp_cfg: Clo
     return bool(np.linalg.norm(Q.T @ e) < 0.9)
 
 
+def _within_gates(T_init: np.ndarray, T: np.ndarray, cfg: StationPairsConfig) -> bool:
+    """Whether T is within the correction gates (``max_correction_*``) of T_init."""
+    correction = se3_log(invert(T_init) @ T)
+    return bool(np.linalg.norm(correction[3:]) <= cfg.max_correction_translation_m
+                and np.linalg.norm(correction[:3]) <= cfg.max_correction_rotation_rad)
+
+
+def take_global_registration(fit_local: float, fit_global: float, T_init: np.ndarray, T_global: np.ndarray,
+                             cfg: StationPairsConfig) -> bool:
+    """Whether the global registration replaces the fit from the estimate: it fits clearly better (+0.05) and is
+    within the correction gates of the estimate (a far-off prior is what it is for, but not beyond the gates)."""
+    return fit_global > fit_local + 0.05 and _within_gates(T_init, T_global, cfg)
+
+
 def _tight_inliers(res, src: PreparedCloud, tgt: PreparedCloud, tol_m: float = 0.002) -> int:
     c = res.correspondences
     r = np.einsum("ni,ni->n", tgt.normals[c.tgt_idx].astype(np.float64),
                   transform_points(res.T_i_j, src.points[c.src_idx].astype(np.float64)) - tgt.points[c.tgt_idx])
     return int(np.count_nonzero(np.abs(r) < tol_m))
+
+
+def _free_directions(cfg: StationPairsConfig) -> np.ndarray | None:
+    """The vertical shift (base z; tangent order rotation first) when walls are vertical extrusions."""
+    return np.array([0.0, 0, 0, 0, 0, 1.0]) if cfg.vertical_extrusion else None
+
+
+def _pair_information(res, src: PreparedCloud, tgt: PreparedCloud, icp_cfg: CloudConfig, cfg: StationPairsConfig):
+    """Debiased information of a submap registration (``clouds.information.debiased_edge_information``)."""
+    c = res.correspondences
+    return debiased_edge_information(
+        res.T_i_j, src.points[c.src_idx].astype(np.float64), tgt.points[c.tgt_idx].astype(np.float64),
+        tgt.normals[c.tgt_idx].astype(np.float64), src.normals[c.src_idx].astype(np.float64), icp_cfg.information,
+        cfg.submap_voxel_m, c.weights, cfg.noise_bias_ratio, _free_directions(cfg),
+    )
+
+
+def _refine_debiased(src: PreparedCloud, tgt: PreparedCloud, tree: cKDTree, T0: np.ndarray, icp_cfg: CloudConfig,
+                     cfg: StationPairsConfig):
+    """Point-to-plane Gauss-Newton steps in every direction the debiased information keeps.
+
+    The capture ICP steps only where the information exceeds 10x what normal noise fakes; a
+    junction's slide along the wall is weaker than that, so from an aligned start it would never
+    move. Here the expected normal-noise information is subtracted first
+    (``debiased_truncation``), and the step is the least-squares step within the kept subspace.
+    """
+    from posegraph_map.clouds.information import debiased_truncation
+    from posegraph_map.clouds.registration import IcpResult, _match
+    from posegraph_map.geometry import se3_exp
+
+    reg = icp_cfg.registration
+    cos_normal = float(np.cos(reg.max_normal_angle_rad))
+    P_all, N_all = src.points.astype(np.float64), src.normals.astype(np.float64)
+    if len(P_all) > cfg.refine_source_points:
+        sub = np.random.default_rng(0).choice(len(P_all), cfg.refine_source_points, replace=False)
+        P, N = P_all[sub], N_all[sub]
+    else:
+        P, N = P_all, N_all
+    length = float(np.sqrt(np.mean(np.sum((P - P.mean(0)) ** 2, axis=1)))) or 1.0
+    D = scale_matrix(length)
+    T = np.array(T0, float)
+    it = 0
+    for it in range(1, cfg.refine_iterations + 1):
+        c = _match(tree, tgt, P, N, T, reg.max_correspondence_end_m, cos_normal, reg.huber_m)
+        if len(c.src_idx) < 200:
+            break
+        p, q = P[c.src_idx], tgt.points[c.tgt_idx].astype(np.float64)
+        n_i = tgt.normals[c.tgt_idx].astype(np.float64)
+        J = point_to_plane_jacobians(T, p, n_i)
+        r = point_to_plane_residuals(T, p, q, n_i)
+        Jw = J * c.weights[:, None]
+        H, g = Jw.T @ J, Jw.T @ r
+        bias = calibrated_noise_information(H, T, p, n_i, N[c.src_idx] @ T[:3, :3].T, c.weights)
+        kept = debiased_truncation(H, bias, length, icp_cfg.information.rank_threshold, cfg.noise_bias_ratio,
+                                   _free_directions(cfg))
+        if kept.rank == 0:
+            break
+        V = D @ kept.range_basis  # the kept subspace, orthonormal in scaled coordinates
+        Hs, gs = D @ H @ D, D @ g
+        step = D @ (-V @ np.linalg.solve(V.T @ Hs @ V, V.T @ gs))
+        T = T @ se3_exp(step)
+        if np.linalg.norm(step[:3]) < reg.convergence_rotation_rad and np.linalg.norm(step[3:]) < reg.convergence_translation_m:
+            break
+    final = _match(tree, tgt, P_all, N_all, T, reg.max_correspondence_end_m, cos_normal, reg.huber_m)
+    return IcpResult(T, it, True, final)
 
 
 def register_station_pair(
@@ -363,6 +481,7 @@ def register_station_pair(
         # inflates the normal-noise floor), then, aligned, the weak ones such as a junction's slide
         res = icp_gauss_newton(src, tgt, T0, coarse_cfg, tree)
         res = icp_gauss_newton(src, tgt, res.T_i_j, icp_cfg, tree)
+        res = _refine_debiased(src, tgt, tree, res.T_i_j, icp_cfg, cfg)
         return res, len(res.correspondences.src_idx) / max(len(src), 1)
 
     # nearest-point ICP creeps along a weakly curved wall: also start shifted along the wall's
@@ -382,10 +501,16 @@ def register_station_pair(
     _, res, fitness = best
     used_global = False
     if fitness < cfg.global_min_fitness:
+        # a far-off prior is what the global search is for, but its answer must still be one the
+        # prior allows (the correction gates): on a wall of repeated flat panels FPFH + RANSAC fits
+        # another panel metres away about as well, and a sparse far view keeps every fitness low
         T_glob, _ = global_registration(src, tgt, cfg.global_voxel_m)
         res_g, fit_g = fine(T_glob)
-        if fit_g > fitness + 0.05:
+        if take_global_registration(fitness, fit_g, T_a_b_init, res_g.T_i_j, cfg):
             res, fitness, used_global = res_g, fit_g, True
+        elif fit_g > fitness + 0.05:
+            log.info("station pair %d-%d: global registration fits better (%.2f > %.2f) but moved beyond the prior's "
+                     "reach: kept the fit from the estimate", sub_a.station, sub_b.station, fit_g, fitness)
     c = res.correspondences
     if len(c.src_idx) < 200:
         return None
@@ -395,8 +520,8 @@ def register_station_pair(
     if rmse > cfg.max_inlier_rmse_m:
         log.info("station pair %d-%d: inlier RMSE %.1f mm after registration: rejected", sub_a.station, sub_b.station, rmse * 1e3)
         return None
-    correction = se3_log(invert(T_a_b_init) @ res.T_i_j)
-    if np.linalg.norm(correction[3:]) > cfg.max_correction_translation_m or np.linalg.norm(correction[:3]) > cfg.max_correction_rotation_rad:
+    if not _within_gates(T_a_b_init, res.T_i_j, cfg):
+        correction = se3_log(invert(T_a_b_init) @ res.T_i_j)
         log.info("station pair %d-%d: registration moved %.0f mm / %.1f deg from the estimate: rejected", sub_a.station,
                  sub_b.station, np.linalg.norm(correction[3:]) * 1e3, np.degrees(np.linalg.norm(correction[:3])))
         return None
@@ -404,7 +529,7 @@ def register_station_pair(
     q_i = tgt.points[c.tgt_idx].astype(np.float64)
     n_i = tgt.normals[c.tgt_idx].astype(np.float64)
     n_j = src.normals[c.src_idx].astype(np.float64)
-    info = edge_information(res.T_i_j, p_j, q_i, n_i, icp_cfg.information, cfg.submap_voxel_m, c.weights, n_j)
+    info = _pair_information(res, src, tgt, icp_cfg, cfg)
     length = info.truncated.length_m
     H, rank, null = _bounded_information(info.information, length, cfg.min_sigma_translation_m, cfg.max_sigma_m)
     if rank == 0:

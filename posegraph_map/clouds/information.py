@@ -192,3 +192,135 @@ def edge_information(
         threshold = effective_threshold(cfg, normal_noise_floor(n_i, np.asarray(n_j, float) @ T_i_j[:3, :3].T))
     trunc = truncate_information(H, length, threshold)
     return EdgeInformation(trunc.information, trunc.rank, sigma, factor, trunc)
+
+
+
+def normal_noise_covariance(n_i: np.ndarray, n_j_in_i: np.ndarray, keep_fraction: float = 0.98) -> np.ndarray:
+    """3x3 per-cloud covariance of normal errors (camera i axes) from matched normals' differences.
+
+    Half the mean outer product of the differences (projected onto the tangent plane of n_i),
+    trimmed of the largest ``1 - keep_fraction`` (matches across an edge differ by geometry).
+    Errors the two clouds share are not in it: ``calibrated_noise_information`` rescales it.
+    """
+    n = np.asarray(n_i, float)
+    d = np.asarray(n_j_in_i, float) * np.sign(np.einsum("ij,ij->i", n, n_j_in_i))[:, None] - n
+    d -= np.einsum("ij,ij->i", d, n)[:, None] * n
+    d2 = np.einsum("ij,ij->i", d, d)
+    if len(d) == 0:
+        return np.zeros((3, 3))
+    ok = d2 <= np.quantile(d2, keep_fraction)
+    return 0.5 * (d[ok].T @ d[ok]) / max(int(ok.sum()), 1)
+
+
+def normal_noise_information(T_i_j: np.ndarray, p_j: np.ndarray, n_i: np.ndarray, weights: np.ndarray | None = None,
+                             covariance_i: np.ndarray | None = None) -> np.ndarray:
+    """Expected 6x6 ``sum w J^T J`` that normal errors of covariance ``covariance_i`` (camera i axes) add.
+
+    A row is ``J = m^T [[p]x; I]^T`` with ``m = R^T n_i``; a noisy normal ``m + e`` with
+    ``E[e e^T] = S`` (S = P C P, P the tangent projector of m, C the covariance in camera j axes;
+    default C = I) adds ``[[p]x; I] S [[p]x; I]^T`` per point in expectation. That is information in
+    directions the surface does not constrain (the nearest-point matches slide along with the
+    pose there), so it is subtracted (``debiased_truncation``) instead of hidden under a threshold.
+    """
+    R = T_i_j[:3, :3]
+    m = np.asarray(n_i, float) @ R
+    p = np.asarray(p_j, float)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, float)
+    C = np.eye(3) if covariance_i is None else R.T @ np.asarray(covariance_i, float) @ R
+    px = np.zeros((len(p), 3, 3))
+    px[:, 0, 1], px[:, 0, 2], px[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    px[:, 1, 0], px[:, 2, 0], px[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    B = np.concatenate([px, np.broadcast_to(np.eye(3), px.shape)], axis=1)  # N x 6 x 3
+    P = np.eye(3)[None] - m[:, :, None] * m[:, None, :]
+    S = np.einsum("kab,bc,kcd->kad", P, C, P)
+    out = np.einsum("k,kia,kab,kjb->ij", w, B, S, B)
+    return 0.5 * (out + out.T)
+
+
+def calibrated_noise_information(
+    H: np.ndarray, T_i_j: np.ndarray, p_j: np.ndarray, n_i: np.ndarray, n_j_in_i: np.ndarray,
+    weights: np.ndarray | None = None, max_scale: float = 4.0,
+) -> np.ndarray:
+    """What normal errors add to ``H = sum w J^T J`` (same units), calibrated on its least constrained direction.
+
+    The shape comes from the matched normals' differences (``normal_noise_covariance``); their
+    scale misses the errors both clouds share (views of the same patch), which add information
+    all the same. The true information is >= 0, so ``H >= c * bias`` in every direction and the
+    smallest generalized eigenvalue of (H, bias) bounds c; on a vertical wall the vertical shift
+    is free and that bound is the scale. c is kept within [1, ``max_scale``].
+    """
+    from scipy.linalg import eigh
+
+    bias = normal_noise_information(T_i_j, p_j, n_i, weights, normal_noise_covariance(n_i, n_j_in_i))
+    try:
+        c = float(eigh(0.5 * (H + H.T), bias + 1e-12 * np.trace(bias) * np.eye(6), eigvals_only=True)[0])
+    except np.linalg.LinAlgError:
+        c = 1.0
+    return float(np.clip(c, 1.0, max_scale)) * bias
+
+
+def debiased_truncation(
+    H: np.ndarray, bias: np.ndarray, length_m: float, rank_threshold: float, bias_ratio: float,
+    free_directions: np.ndarray | None = None,
+) -> TruncatedInformation:
+    """``H - bias`` with its eigen-directions kept only where they exceed ``bias_ratio`` x the bias there.
+
+    The bias (``calibrated_noise_information``) is known to some tens of per cent, so a
+    direction the surface does not constrain is left with a fraction of its bias; one it does
+    constrain, however weakly (a flat/curved junction's slide along the wall), keeps what the
+    geometry gives. ``free_directions`` (6 x k, tangent of T_i_j) are known to be unconstrained
+    (the vertical shift on a vertically extruded wall) and are projected out first.
+    """
+    D = scale_matrix(length_m)
+    Hs, Bs = D @ H @ D, D @ bias @ D
+    if free_directions is not None and np.size(free_directions):
+        F = np.linalg.qr(np.linalg.inv(D) @ np.asarray(free_directions, float).reshape(6, -1))[0]  # scaled coordinates
+        Pf = np.eye(6) - F @ F.T
+        Hs, Bs = Pf @ Hs @ Pf, Pf @ Bs @ Pf
+    C = 0.5 * ((Hs - Bs) + (Hs - Bs).T)
+    vals, vecs = np.linalg.eigh(C)
+    vals, vecs = vals[::-1], vecs[:, ::-1]
+    top = max(float(vals[0]), 0.0)
+    noise = np.einsum("ik,ij,jk->k", vecs, Bs, vecs)
+    keep = (vals > rank_threshold * top) & (vals > bias_ratio * noise) if top > 0 else np.zeros(6, bool)
+    Vk, Lk = vecs[:, keep], vals[keep]
+    D_inv = np.linalg.inv(D)
+    H_trunc = D_inv @ ((Vk * Lk) @ Vk.T) @ D_inv
+    return TruncatedInformation(0.5 * (H_trunc + H_trunc.T), int(keep.sum()), D_inv @ Vk, D @ vecs[:, ~keep], vals, length_m)
+
+
+def debiased_edge_information(
+    T_i_j: np.ndarray,
+    p_j: np.ndarray,
+    q_i: np.ndarray,
+    n_i: np.ndarray,
+    n_j: np.ndarray,
+    config: InformationConfig | None = None,
+    voxel_size_m: float = 0.01,
+    weights: np.ndarray | None = None,
+    bias_ratio: float = 1.0,
+    free_directions: np.ndarray | None = None,
+) -> EdgeInformation:
+    """As ``edge_information``, with the normal noise's expected information subtracted instead of thresholded.
+
+    For registrations with many points (station submaps), where the normal-noise threshold
+    (``normal_noise_floor_factor`` x s^2 of the largest eigenvalue) would also drop weak but real
+    directions. The noise comes from the matched normals (``n_j`` in camera j), see
+    ``calibrated_noise_information``.
+    """
+    cfg = config or InformationConfig()
+    J = point_to_plane_jacobians(T_i_j, p_j, n_i)
+    r = point_to_plane_residuals(T_i_j, p_j, q_i, n_i)
+    w = np.ones(len(r)) if weights is None else np.asarray(weights, float)
+    mad = float(np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
+    sigma = max(1.4826 * mad, float(np.sqrt(np.average(r**2, weights=w))) if len(r) else 0.0, cfg.min_residual_sigma_m)
+    area = footprint_area_m2(np.asarray(q_i, float), np.asarray(n_i, float), voxel_size_m)
+    factor = effective_sample_factor(len(r), area, cfg.noise_correlation_length_m, voxel_size_m)
+    scale = 1.0 / sigma**2 / factor
+    H = (J * w[:, None]).T @ J
+    bias = calibrated_noise_information(H, T_i_j, p_j, n_i, np.asarray(n_j, float) @ T_i_j[:3, :3].T, w) * scale
+    H = H * scale
+    p = np.asarray(p_j, float)
+    length = cfg.characteristic_length_m or float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) or 1.0
+    trunc = debiased_truncation(H, bias, length, cfg.rank_threshold, bias_ratio, free_directions)
+    return EdgeInformation(trunc.information, trunc.rank, sigma, factor, trunc)
