@@ -13,10 +13,13 @@ As Open3D's reconstruction system does with fragments (make, register, refine, i
 3. ``register_station_pair``: the overlap of b is registered onto a. When the fine
    point-to-plane ICP from the estimate fits badly, a global FPFH + RANSAC registration is
    tried (the prior may be far off) and kept only if it fits better. The fine ICP is the
-   project's degeneracy-aware Gauss-Newton (``clouds.registration``), and the information is
-   ``clouds.information.edge_information``: it has the rank and the directions the shared
-   geometry constrains (a flat/curved junction fixes the slide along the wall, a flat overlap
-   does not). One factor per pair replaces the many capture-to-capture edges across the two
+   project's degeneracy-aware Gauss-Newton (``clouds.registration``), finished by steps in every
+   direction the debiased information keeps (``_refine_debiased``); the information is
+   ``clouds.information.debiased_edge_information`` on smoothed submap normals: the information
+   normal noise fakes is subtracted rather than hidden under a threshold that would also drop a
+   junction's weak slide, so it has the rank and the directions the shared geometry constrains
+   (a flat/curved junction fixes the slide along the wall, a flat overlap does not; the vertical
+   shift is never claimed on vertically extruded walls). One factor per pair replaces the many capture-to-capture edges across the two
    stations, which share one patch of wall and are not independent; its information is also
    capped (``min_sigma_*``) because the submaps carry the within-station pose errors, which
    more points do not average away.
@@ -306,9 +309,10 @@ def _crop(cloud: PreparedCloud, near_points: np.ndarray, margin_m: float) -> Pre
 def _icp_config(cfg: StationPairsConfig) -> CloudConfig:
     """The capture ICP's settings with wider gates and a relative rank threshold low enough to keep a junction.
 
-    A submap pair has thousands of points, so a junction's weak direction (1e-3 of the
+    A submap pair has thousands of points, so a junction's weak direction (1e-4 of the
     largest eigenvalue) is still well determined in absolute terms; what is kept is decided
-    by ``max_sigma_m`` (absolute) and the normal-noise floor (the bias guard) instead.
+    by ``max_sigma_m`` (absolute) and the subtracted normal-noise information
+    (``noise_bias_ratio``) instead.
     """
     base = CloudConfig()
     reg = base.registration.model_copy(update={
