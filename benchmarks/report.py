@@ -523,7 +523,12 @@ def honesty_lines(acc: dict) -> list[str]:
     if not sc:
         return []
     out = ["Sigma consistency of posegraph-map (mean (error / reported sigma)² per axis, x / y / z; 1 = honest, "
-           "target 0.5-2; `identifiable` = after the unobservable base-z gauge, against the identifiable hand-eye):", ""]
+           "target 0.5-2; `identifiable` = after the unobservable base-z gauge, against the identifiable hand-eye, and "
+           "with the hand-eye directions the motion leaves unobservable held (their share removed from errors and "
+           "covariances; `held` = an axis held fixed):", ""]
+    held = sc.get("held_fixed")
+    if held:
+        out[0] = out[0][:-1] + f"; held here: {', '.join(held)}:"
     rows = []
     for frame in ("identifiable", "truth"):
         e = sc.get(frame, {})
@@ -561,13 +566,16 @@ def per_seed_section(results: dict) -> list[str]:
           "posegraph-map on each simulator seed of the accuracy scenarios (new simulator: the arm and camera as built, "
           "truth/arm_errors.yaml and truth/sensor_errors.yaml). Gauge-free = after removing the unobservable rotation "
           "about and shift along the fixed base's z axis (fitted to the cameras); hand-eye against the identifiable "
-          "hand-eye. Sigma consistency: mean (error / sigma)² per axis x / y / z in the identifiable frame. Targets "
+          "hand-eye. Sigma consistency: mean (error / sigma)² per axis x / y / z in the identifiable frame (where the "
+          "motion leaves hand-eye directions unobservable, `degenerate`, with them held: `held` = an axis held fixed, "
+          "left out of the mean). Targets "
           "(issue 15, `paper`, mean over seeds): QR ≤ 2 mm, camera ≤ 2 mm, hand-eye ≤ 1 mm / 0.1°, map p95 ≤ 4 mm, "
           "≥ 4× the paper's method in QR RMSE, sigma consistency 0.5-2 on every axis; `faults` and `degenerate` "
           "within 1.5× of that.", ""]
     header = ["scenario", "seed", "QR RMSE mm", "QR gauge-free mm", "paper method QR gauge-free mm", "× paper",
               "camera median gauge-free mm", "hand-eye vs identifiable mm / °", "map p95 gauge-free mm",
-              "σ-consistency QR", "σ-consistency cameras", "σ-consistency hand-eye translation; rotation"]
+              "σ-consistency QR", "σ-consistency camera positions", "σ-consistency camera rotations",
+              "σ-consistency hand-eye translation; rotation"]
     for scenario, seeds in _seed_rows(results).items():
         rows, keep = [], []
         for seed, acc in seeds:
@@ -578,12 +586,13 @@ def per_seed_section(results: dict) -> list[str]:
             k = ratio(paper["gauge_free_qr_rmse_mm"], ours["gauge_free_qr_rmse_mm"]) if paper else float("nan")
             z_qr, z_cam = _z2(sc, "qr_xyz"), _z2(sc, "cameras", "position_xyz")
             z_he = (_z2(sc, "hand_eye", "translation_xyz") or []) + (_z2(sc, "hand_eye", "rotation_xyz") or [])
-            keep.append((ours, paper, k, z_qr, z_cam, z_he))
+            z_rot = _z2(sc, "cameras", "rotation_xyz")
+            keep.append((ours, paper, k, z_qr, z_cam, z_he, z_rot))
             rows.append([f"`{scenario}`", seed, _f(ours["qr_rmse_mm"], 2), _f(ours["gauge_free_qr_rmse_mm"], 2),
                          _f(paper["gauge_free_qr_rmse_mm"], 2) if paper else "–", _f(k, 1),
                          _f(ours["gauge_free_camera_median_mm"], 2),
                          f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}",
-                         _f(ours["gauge_free_map_p95_mm"], 2), _z2_cell(z_qr), _z2_cell(z_cam),
+                         _f(ours["gauge_free_map_p95_mm"], 2), _z2_cell(z_qr), _z2_cell(z_cam), _z2_cell(z_rot),
                          _z2_cell(z_he[:3]) + "; " + _z2_cell(z_he[3:]) if z_he else "–"])
         if len(keep) > 1:
             mean = lambda key: float(np.nanmean([o[key] for o, *_ in keep]))  # noqa: E731
@@ -593,7 +602,7 @@ def per_seed_section(results: dict) -> list[str]:
                          _f(float(np.nanmean([p["gauge_free_qr_rmse_mm"] for _, p, *_ in keep if p])), 2),
                          _f(float(np.nanmean([k for _, _, k, *_ in keep])), 1), _f(mean("gauge_free_camera_median_mm"), 2),
                          f"{_f(mean('identifiable_hand_eye_mm'), 2)} / {_f(mean('identifiable_hand_eye_deg'), 3)}",
-                         _f(mean("gauge_free_map_p95_mm"), 2), _z2_cell(mz(3)), _z2_cell(mz(4)),
+                         _f(mean("gauge_free_map_p95_mm"), 2), _z2_cell(mz(3)), _z2_cell(mz(4)), _z2_cell(mz(6)),
                          _z2_cell(z_he[:3]) + "; " + _z2_cell(z_he[3:]) if z_he else "–"])
         md += [table(header, rows), ""]
     return md
