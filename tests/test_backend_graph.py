@@ -272,9 +272,10 @@ def test_camera_model_recovers_a_depth_scale_error_the_arm_poses_reveal(scene, r
     from dataclasses import replace
 
     short = [replace(o, p_camera=o.p_camera * (1 - 0.004)) if o.p_camera is not None else o for o in scene.qr]
-    plain = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, short, scene.edges, BackendConfig())
+    plain = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, short, scene.edges,
+                         BackendConfig(camera_model=False))
     modelled = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, short, scene.edges,
-                            BackendConfig(camera_model=True))
+                            BackendConfig(camera_model_parameters=("depth_scale_error", "focal_scale_error", "radial_k1")))
     cm = modelled.camera_model
     k = cm["names"].index("depth_scale_error")
     sigma = np.sqrt(cm["cov"][k, k])
@@ -282,7 +283,8 @@ def test_camera_model_recovers_a_depth_scale_error_the_arm_poses_reveal(scene, r
     err_plain = np.sqrt(np.mean(_landmark_errors_m(scene, plain.landmarks) ** 2))
     err_modelled = np.sqrt(np.mean(_landmark_errors_m(scene, modelled.landmarks) ** 2))
     assert err_modelled < 0.8 * err_plain
-    assert not plain.camera_model  # off by default
+    assert not plain.camera_model  # switched off
+    assert "depth_scale_error" not in BackendConfig().camera_model_parameters  # on by default, without the depth scale
 
 
 def test_outlier_gates_are_the_chi_square_quantiles():

@@ -62,12 +62,40 @@ class BackendConfig(_Section):
     )
     # --- camera model of the QR points (factors.camera_model_columns)
     camera_model: bool = Field(
-        False, description="Estimate one depth-scale error, focal-length error and radial distortion k1 shared by every "
-        "QR point measurement (a D435 as built is 0.2-0.5 % off in depth scale and focal length)."
+        True, description="Estimate the colour camera's errors against the depth it is registered to (by default the "
+        "focal-length error, radial k1 and the principal point; camera_model_parameters), shared by every QR point "
+        "measurement (a D435 as built is 0.3-0.5 % off in focal length and 1-3 px in principal point)."
     )
     camera_model_sigma_depth_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the depth-scale error (fraction).")
     camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction).")
     camera_model_sigma_k1: float = Field(0.02, gt=0, description="Prior 1-sigma of the radial distortion k1 (unitless, r in normalised coordinates).")
+    camera_model_parameters: tuple[
+        Literal["depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad"], ...
+    ] = Field(
+        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad"), min_length=1,
+        description="What the camera model estimates (factors.camera_model_columns). 'depth_scale_error' on the QR "
+        "points alone disagrees with the ICP edges, which carry the same scale (measured wrong on the as-built "
+        "simulator); backend.depth_scale estimates it for every depth measurement instead, and then it is left out here."
+    )
+    camera_model_sigma_principal_point_rad: float = Field(
+        0.005, gt=0, description="Prior 1-sigma of each principal-point error as an angle (pixels / focal length)."
+    )
+    # --- the depth camera's length scale as a graph variable (backend/depth_scale.py)
+    depth_scale: bool = Field(
+        False, description="Estimate one depth-scale factor shared by every depth measurement (QR points, capture ICP "
+        "edges, station pairs): the graph is solved in the world the sensor sees (scaled about the fixed station) and "
+        "the result scaled back to metres; the fused map uses the corrected depth scale."
+    )
+    depth_scale_sigma: float = Field(
+        0.004, gt=0, description="Prior 1-sigma of the depth-scale error (fraction; a D435 is 0.2-0.5 % off, issue 15)."
+    )
+    depth_scale_arm_scale_sigma: float = Field(
+        0.0, ge=0, description="With the depth scale and the arm model: prior 1-sigma (fraction) of the arm's overall "
+        "length scale as the scan's length reference (a scaled arm mimics a scaled depth camera exactly, so nothing "
+        "else in a scan tells them apart). 0 = none: the arm model may scale the arm within its link-length priors and "
+        "the depth scale is left to its own prior. Measured: 0.0005 made paper seeds 1-3 worse (the as-built "
+        "simulator's link errors scale the arm by as much as the depth camera)."
+    )
     # --- sensor errors not estimated, carried into the covariances (backend/consider.py)
     consider_sensor_errors: bool = Field(
         True, description="Add to the reported covariances of QR centres, cameras and the hand-eye what the camera's "

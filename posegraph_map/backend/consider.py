@@ -52,6 +52,14 @@ PARAMETERS = (
 ESTIMATED_BY_CAMERA_MODEL = {"depth_scale_error", "focal_x_scale_error", "focal_y_scale_error", "radial_k1"}
 
 
+def estimated_by_camera_model(names) -> set[str]:
+    """The considered parameters a camera model over ``names`` (factors.CAMERA_MODEL_CHOICES) estimates instead."""
+    out = set()
+    for n in names:
+        out |= {"focal_x_scale_error", "focal_y_scale_error"} if n == "focal_scale_error" else {n}
+    return out
+
+
 @dataclass(frozen=True)
 class ConsiderSigmas:
     """Prior 1-sigma of each sensor error (fraction, radians, metres, unitless)."""

@@ -187,6 +187,7 @@ def arm_model_prior_factor(
 # --------------------------------------------------------------------------- camera-model correction of QR points
 
 CAMERA_MODEL_PARAMETERS = ("depth_scale_error", "focal_scale_error", "radial_k1")
+CAMERA_MODEL_CHOICES = CAMERA_MODEL_PARAMETERS + ("principal_point_x_rad", "principal_point_y_rad")
 
 
 def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS) -> np.ndarray:
@@ -199,11 +200,15 @@ def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_M
 
         p_m = p + s (-x, -y, -z) + f (x, y, 0) + k1 r^2 (x, y, 0).
 
-    (A principal-point error is to first order a rotation of the camera: the hand-eye.)
+    A principal-point error (as an angle: pixels / focal length, true = stated + c) turns the
+    colour rays against the depth the point is cut from: ``c_x (z, 0, 0) + c_y (0, z, 0)``. Were
+    QR points the only data it would be a rotation of the camera (the hand-eye); the capture ICP
+    edges, which see only the depth camera, hold that rotation, so the two can be told apart.
     """
     x, y, z = (float(v) for v in p_camera)
     r2 = (x * x + y * y) / (z * z)
-    cols = {"depth_scale_error": (-x, -y, -z), "focal_scale_error": (x, y, 0.0), "radial_k1": (r2 * x, r2 * y, 0.0)}
+    cols = {"depth_scale_error": (-x, -y, -z), "focal_scale_error": (x, y, 0.0), "radial_k1": (r2 * x, r2 * y, 0.0),
+            "principal_point_x_rad": (z, 0.0, 0.0), "principal_point_y_rad": (0.0, z, 0.0)}
     return np.array([cols[n] for n in names], dtype=float).T
 
 
@@ -223,3 +228,49 @@ def camera_model_point_factor(
     """The QR centre measurement of ``qr_point_factors`` with the shared camera-model correction: keys (q, k)."""
     p = np.asarray(p_camera, dtype=float)
     return gtsam.CustomFactor(noise, [aux_key, model_key], partial(_camera_model_point_error, p, camera_model_columns(p, names)))
+
+
+# --------------------------------------------------------------------------- station prior in the sensor world (depth_scale.py)
+
+
+def _scaled_station_prior_error(P_inv: gtsam.Pose3, column: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    """keys (S, A): ``e = Log(Exp(v) P^-1 S)``, ``v = -j x`` with ``x`` the last entry of A (the length scale - 1).
+
+    The prior ``P`` scaled about the map origin is ``P Exp(j x)`` (``depth_scale``); the
+    Jacobians are those of ``_arm_model_error``: de/dS = Jr^-1(e), de/dx = -Jr^-1(e) Ad(E^-1) Jr(v) j.
+    """
+    S = values.atPose3(this.keys()[0])
+    a = values.atVector(this.keys()[1])
+    v = -column * float(a[-1])
+    E = P_inv.compose(S)
+    e = gtsam.Pose3.Logmap(gtsam.Pose3.Expmap(v).compose(E))
+    if H is not None:
+        Jr_inv = gtsam.Pose3.LogmapDerivative(e)
+        _fill(H, 0, Jr_inv)
+        Ja = np.zeros((6, len(a)))
+        Ja[:, -1] = -Jr_inv @ E.inverse().AdjointMap() @ gtsam.Pose3.ExpmapDerivative(v) @ column
+        _fill(H, 1, Ja)
+    return e
+
+
+def scaled_station_prior_factor(
+    noise: gtsam.noiseModel.Base, station_key: int, model_key: int, T_world_base_prior: np.ndarray, origin: np.ndarray,
+) -> gtsam.CustomFactor:
+    """The station's prior (metric, from session.yaml) in the world scaled about ``origin`` by the model's last entry."""
+    from posegraph_map.backend.depth_scale import translation_column
+
+    T = np.asarray(T_world_base_prior, dtype=float)
+    return gtsam.CustomFactor(noise, [station_key, model_key],
+                              partial(_scaled_station_prior_error, gtsam.Pose3(T).inverse(), translation_column(T, origin)))
+
+
+def _linear_prior_error(c: np.ndarray, offset: float, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    x = values.atVector(this.keys()[0])
+    if H is not None:
+        _fill(H, 0, c[None, :])
+    return np.array([float(c @ x) + offset])
+
+
+def linear_combination_prior_factor(noise: gtsam.noiseModel.Base, key: int, c: np.ndarray, offset: float = 0.0) -> gtsam.CustomFactor:
+    """A 1-row prior ``c . x + offset ~ N(0, sigma^2)`` on a vector variable (``depth_scale.arm_scale_functional``)."""
+    return gtsam.CustomFactor(noise, [key], partial(_linear_prior_error, np.asarray(c, dtype=float), float(offset)))

@@ -34,6 +34,8 @@ from functools import partial
 
 import gtsam
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.special import gammaincinv
 
 from posegraph_map.backend.association import LandmarkGroup, associate
@@ -41,7 +43,7 @@ from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend import variance as vce
 from posegraph_map.backend.factors import (
     CAMERA_MODEL_PARAMETERS, arm_model_prior_factor, arm_prior_factor, camera_model_point_factor, icp_noise, pose_sigmas,
-    qr_point_factors, robust,
+    qr_point_factors, robust, scaled_station_prior_factor,
 )
 from posegraph_map.datatypes import IcpEdge, QRObservation, Station
 from posegraph_map.errors import InputError
@@ -109,6 +111,7 @@ class GraphResult:
     cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per capture, tangent of W (rotation first)
     sensor_consider: dict = field(default_factory=dict)  # unestimated sensor errors carried into the covariances (consider.py)
     identifiable: object | None = None  # identifiable.IdentifiableFrame when hand-eye directions are unobservable, else None
+    depth_scale: dict = field(default_factory=dict)  # the estimated depth scale (depth_scale.py): lambda, origin_m, sigma
 
 
 @dataclass
@@ -142,16 +145,30 @@ def _point_residual(camera_key: int, landmark_key: int, p_measured: np.ndarray):
     return residual
 
 
-def _point_residual_camera_model(camera_key: int, landmark_key: int, p_measured: np.ndarray):
+def _point_residual_camera_model(camera_key: int, landmark_key: int, p_measured: np.ndarray, names=CAMERA_MODEL_PARAMETERS):
     from posegraph_map.backend.factors import camera_model_columns
 
-    Kp = camera_model_columns(p_measured)
+    Kp = camera_model_columns(p_measured, tuple(names))
 
     def residual(values: gtsam.Values) -> np.ndarray:
         predicted = values.atPose3(camera_key).transformTo(values.atPoint3(landmark_key))
         return predicted + Kp @ values.atVector(K) - p_measured
 
     return residual
+
+
+def camera_model_names(config: BackendConfig, depth_scale_estimated: bool) -> tuple[str, ...]:
+    """The camera model's parameters (none when it is off); without the depth scale when the graph estimates it for all."""
+    if not config.camera_model:
+        return ()
+    return tuple(n for n in config.camera_model_parameters if not (depth_scale_estimated and n == "depth_scale_error"))
+
+
+def camera_model_prior_sigmas(config: BackendConfig, names) -> np.ndarray:
+    by = {"depth_scale_error": config.camera_model_sigma_depth_scale, "focal_scale_error": config.camera_model_sigma_focal_scale,
+          "radial_k1": config.camera_model_sigma_k1, "principal_point_x_rad": config.camera_model_sigma_principal_point_rad,
+          "principal_point_y_rad": config.camera_model_sigma_principal_point_rad}
+    return np.array([by[n] for n in names], dtype=float)
 
 
 def C(capture_id: int) -> int:
@@ -208,6 +225,7 @@ def _build(
     captures, stations, T_hand_camera_nominal, qr, groups: list[LandmarkGroup], edges, config: BackendConfig, warnings,
     arm_model=None,
     station_edges=(),
+    scale_origin: np.ndarray | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[_Record], int]:
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -225,7 +243,7 @@ def _build(
     he_prior = gtsam.PriorFactorPose3(H, gtsam.Pose3(T_hand_camera_nominal), he_noise)
     he_index = add(_Record("hand_eye", he_prior, he_noise, 6, {}))
 
-    # stations
+    # stations (with the depth scale: the metric prior scaled about the map origin, depth_scale.py)
     for st in stations.values():
         if st.fixed:
             continue
@@ -233,8 +251,14 @@ def _build(
         noise = pose_sigmas(
             max(st.sigma_rotation_rad, config.station_min_sigma), max(st.sigma_translation_m, config.station_min_sigma)
         )
-        factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
-        add(_Record("station", factor, noise, 6, {"station": st.id},
+        make = None
+        if scale_origin is None:
+            factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
+        else:
+            make = partial(scaled_station_prior_factor, station_key=S(st.id), model_key=A,
+                           T_world_base_prior=st.T_world_base, origin=scale_origin)
+            factor = make(noise)
+        add(_Record("station", factor, noise, 6, {"station": st.id}, rebuild=make,
                     components=(("station_rotation", (0, 1, 2), 3.0), ("station_translation", (3, 4, 5), 3.0))))
 
     # the shared arm-model variable (corrections of the identified arm parameters) and its prior
@@ -263,9 +287,10 @@ def _build(
                     rebuild=make, components=arm_components))
 
     # the camera model (depth scale, focal length, radial distortion) shared by every QR point
-    camera_model = config.camera_model and any(not (o.bearing_only or o.p_camera is None) for o in qr)
+    camera_names = camera_model_names(config, scale_origin is not None)
+    camera_model = bool(camera_names) and any(not (o.bearing_only or o.p_camera is None) for o in qr)
     if camera_model:
-        sig = np.array([config.camera_model_sigma_depth_scale, config.camera_model_sigma_focal_scale, config.camera_model_sigma_k1])
+        sig = camera_model_prior_sigmas(config, camera_names)
         values.insert(K, np.zeros(len(sig)))
         noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
         add(_Record("camera_model", gtsam.PriorFactorVector(K, np.zeros(len(sig)), noise), noise, len(sig), {}))
@@ -304,9 +329,10 @@ def _build(
                 residual = _point_residual(C(obs.capture_id), L(j), p_measured)
                 make = None
                 if camera_model:
-                    make = partial(camera_model_point_factor, aux_key=Q(index), model_key=K, p_camera=p_measured)
+                    make = partial(camera_model_point_factor, aux_key=Q(index), model_key=K, p_camera=p_measured,
+                                   names=camera_names)
                     factor = make(robust(base, config.robust_kernel, config.qr_robust_k))
-                    residual = _point_residual_camera_model(C(obs.capture_id), L(j), p_measured)
+                    residual = _point_residual_camera_model(C(obs.capture_id), L(j), p_measured, camera_names)
                 add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k, rebuild=make,
                             components=(("qr_point", (0, 1, 2), 3.0),)))
 
@@ -352,7 +378,7 @@ def station_pair_records(station_edges, stations: dict[int, Station], config: Ba
             factor = gtsam.PriorFactorPose3(S(b), gtsam.Pose3(sa.T_world_base @ T_a_b), noise)
         else:
             factor = gtsam.BetweenFactorPose3(S(a), S(b), gtsam.Pose3(T_a_b), noise)
-        out.append(_Record("station_pair", factor, base, int(e.rank), {"station_a": a, "station_b": b},
+        out.append(_Record("station_pair", factor, base, int(e.rank), {"station_a": a, "station_b": b, "T_a_b": T_a_b},
                            robust_k=config.icp_robust_k))
     return out
 
@@ -698,13 +724,26 @@ def refine_graph(
     }
     groups, assoc_warnings = associate(qr, T_wc_nominal, config)
     warnings += assoc_warnings
+    scale_origin, graph_arm_model = None, arm_model
+    if config.depth_scale:
+        fixed = [st for st in stations if st.fixed]
+        if len(fixed) == 1:
+            from posegraph_map.backend.depth_scale import augmented_arm_model
+
+            scale_origin = np.asarray(fixed[0].T_world_base, float)[:3, 3].copy()
+            graph_arm_model = augmented_arm_model(arm_model, {c.id: c.T_base_hand for c in captures}, config.depth_scale_sigma)
+        else:
+            warnings.append(f"depth scale not estimated: {len(fixed)} fixed stations (scaling about one would move the others)")
     timings["association"] = time.perf_counter() - t0
     timings["association_cpu"] = time.process_time() - c0
 
     t0, c0 = time.perf_counter(), time.process_time()
     graph, initial, records, he_index = _build(
-        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings, arm_model, station_edges
+        captures, by_station, T_hand_camera_nominal, qr, groups, edges, config, warnings, graph_arm_model, station_edges,
+        scale_origin,
     )
+    if scale_origin is not None and arm_model is not None and config.depth_scale_arm_scale_sigma > 0:
+        _add_arm_scale_prior(graph, records, graph_arm_model, {c.id: c.station for c in captures}, config, warnings)
     timings["build"] = time.perf_counter() - t0
     timings["build_cpu"] = time.process_time() - c0
     log.info("graph: %d factors, %d variables", graph.size(), initial.size())
@@ -782,20 +821,28 @@ def refine_graph(
     cov_world_camera = {} if marginals is None else {cap.id: marginals.marginalCovariance(C(cap.id)) for cap in captures}
     camera_result: dict = {}
     if values.exists(K):
-        n = len(CAMERA_MODEL_PARAMETERS)
-        camera_result = {"names": list(CAMERA_MODEL_PARAMETERS), "values": np.asarray(values.atVector(K), float),
+        names = camera_model_names(config, scale_origin is not None)
+        n = len(names)
+        camera_result = {"names": list(names), "values": np.asarray(values.atVector(K), float),
                          "cov": marginals.marginalCovariance(K) if marginals is not None else np.full((n, n), np.nan),
-                         "prior_sigma": [config.camera_model_sigma_depth_scale, config.camera_model_sigma_focal_scale,
-                                         config.camera_model_sigma_k1]}
+                         "prior_sigma": list(camera_model_prior_sigmas(config, names))}
+        ratio = np.sqrt(np.clip(np.diag(camera_result["cov"]), 0, None)) / camera_model_prior_sigmas(config, names)
+        weak = [f"{n} ({r:.2f} of its prior sigma)" for n, r in zip(names, ratio) if not r <= config.observability_ratio]
+        if weak:
+            warnings.append("camera model: the data hardly determine " + ", ".join(weak) + " (estimate is mostly the prior's 0)")
     arm_result: dict = {}
+    cov_a = None
+    if graph_arm_model is not None:
+        n_a = len(graph_arm_model.names)
+        cov_a = marginals.marginalCovariance(A) if marginals is not None else np.full((n_a, n_a), np.nan)
     if arm_model is not None:
         x = np.asarray(values.atVector(A), dtype=float)
         k = len(arm_model.names)
-        arm_result = {"names": list(arm_model.names), "delta": np.asarray(arm_model.delta0, float) + x,
-                      "cov": marginals.marginalCovariance(A) if marginals is not None else np.full((k, k), np.nan),
-                      "prior_sigma": np.asarray(arm_model.prior_sigma, float)}
+        arm_result = {"names": list(arm_model.names), "delta": np.asarray(arm_model.delta0, float) + x[:k],
+                      "cov": cov_a[:k, :k], "prior_sigma": np.asarray(arm_model.prior_sigma, float)}
     consider_report: dict = {}
-    considered = _consider_sensor_errors(graph, values, records, qr, edges, config) if marginals is not None else None
+    considered = (_consider_sensor_errors(graph, values, records, qr, edges, config,
+                                          depth_scale_estimated=scale_origin is not None) if marginals is not None else None)
     if considered is not None:
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
         cov_hand_eye = cov_hand_eye + considered.added(H)
@@ -803,6 +850,15 @@ def refine_graph(
     if marginals is not None and unobservable:
         identifiable = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
                                            observability["unobservable"], landmarks, cov_world_base)
+    T_world_camera = {cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures}
+    T_world_base = {st.id: (st.T_world_base.copy() if st.fixed else values.atPose3(S(st.id)).matrix()) for st in stations}
+    T_hand_camera = values.atPose3(H).matrix()
+    depth_scale_result: dict = {}
+    if scale_origin is not None:  # (the identifiable frame above stays in the sensor world: 0.2-0.5 % off in scale)
+        depth_scale_result, cov_hand_eye = _to_metric(
+            graph, values, marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
+            cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings,
+        )
     residuals, outliers, variance = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
@@ -814,11 +870,9 @@ def refine_graph(
     timings["report_cpu"] = time.process_time() - c0
 
     return GraphResult(
-        T_world_camera={cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures},
-        T_world_base={
-            st.id: (st.T_world_base.copy() if st.fixed else values.atPose3(S(st.id)).matrix()) for st in stations
-        },
-        T_hand_camera=values.atPose3(H).matrix(),
+        T_world_camera=T_world_camera,
+        T_world_base=T_world_base,
+        T_hand_camera=T_hand_camera,
         cov_hand_eye=cov_hand_eye,
         landmarks=landmarks,
         residuals=residuals,
@@ -837,7 +891,78 @@ def refine_graph(
         cov_world_camera=cov_world_camera,
         sensor_consider=consider_report,
         identifiable=identifiable,
+        depth_scale=depth_scale_result,
     )
+
+
+def _add_arm_scale_prior(graph, records, graph_arm_model, station_of, config: BackendConfig, warnings) -> None:
+    """The arm's overall length scale as the length reference: one prior on its share of the arm model (depth_scale.py)."""
+    from posegraph_map.backend.depth_scale import arm_scale_functional
+    from posegraph_map.backend.factors import linear_combination_prior_factor
+
+    k = len(graph_arm_model.names) - 1
+    c, fit = arm_scale_functional(graph_arm_model, station_of)
+    if not np.any(c):
+        return
+    c_full = np.append(c, 0.0)
+    offset = float(c @ np.asarray(graph_arm_model.delta0, float)[:k])
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, config.depth_scale_arm_scale_sigma)
+    factor = linear_combination_prior_factor(noise, A, c_full, offset)
+    graph.add(factor)
+    records.append(_Record("arm_scale", factor, noise, 1, {"fit": fit}, index=graph.size() - 1))
+
+
+def _to_metric(graph, values, marginals, cov_a, origin, config: BackendConfig, T_world_camera, T_world_base, T_hand_camera,
+               cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings):
+    """The sensor-world solution back in metres, in place (``depth_scale.py``); returns (report dict, hand-eye cov)."""
+    from posegraph_map.backend import consider
+    from posegraph_map.backend import depth_scale as ds
+
+    x = float(np.asarray(values.atVector(A), float)[-1])
+    lam = 1.0 + x
+    var = float(cov_a[-1, -1])
+    cross = None
+    if marginals is not None and np.isfinite(var):
+        A_, _ = vce.whitened_system(graph, values)
+        columns = consider.key_columns(values)
+        n = A_.shape[1]
+        e = np.zeros(n)
+        e[columns[A].stop - 1] = 1.0
+        N = (A_.T @ A_).tocsc() + 1e-12 * sp.identity(n, format="csc")
+        cross = spla.spsolve(N, e)  # column of N^-1: covariance of every variable with x
+        var = float(cross[columns[A].stop - 1])
+
+    def pose_cov(cov, key, T):
+        if cross is None or not np.all(np.isfinite(cov)):
+            return cov
+        return ds.metric_pose_covariance(cov, cross[columns[key]], var, T, lam, origin)
+
+    for cid, T in list(T_world_camera.items()):
+        if cid in cov_world_camera:
+            cov_world_camera[cid] = pose_cov(cov_world_camera[cid], C(cid), T)
+        T_world_camera[cid] = ds.scale_pose(T, 1.0 / lam, origin)
+    for st in stations:
+        if st.fixed:
+            continue
+        T = T_world_base[st.id]
+        if st.id in cov_world_base:
+            cov_world_base[st.id] = pose_cov(cov_world_base[st.id], S(st.id), T)
+        T_world_base[st.id] = ds.scale_pose(T, 1.0 / lam, origin)
+    cov_hand_eye = pose_cov(cov_hand_eye, H, T_hand_camera)
+    T_hand_camera[:] = ds.scale_relative(T_hand_camera, 1.0 / lam)
+    for j, lm in enumerate(landmarks):
+        if cross is not None and values.exists(L(j)) and np.all(np.isfinite(lm.cov_world)):
+            lm.cov_world = ds.metric_point_covariance(lm.cov_world, cross[columns[L(j)]], var, lm.p_world, lam, origin)
+        lm.p_world = ds.scale_point(lm.p_world, 1.0 / lam, origin)
+    sigma = float(np.sqrt(var)) if np.isfinite(var) and var > 0 else float("nan")
+    determined = bool(sigma <= config.observability_ratio * config.depth_scale_sigma)
+    if not determined:
+        warnings.append(
+            f"depth scale hardly determined by the data: {100 * ds.depth_scale_error(lam):+.3f} % +- {100 * sigma:.3f} % "
+            f"(prior {100 * config.depth_scale_sigma:.2f} %); a length reference (calibrated arm, odometry) fixes it"
+        )
+    return {"lambda": lam, "origin_m": origin.tolist(), "depth_scale_error": ds.depth_scale_error(lam),
+            "sigma": sigma, "prior_sigma": float(config.depth_scale_sigma), "determined": determined}, cov_hand_eye
 
 
 @dataclass
@@ -877,14 +1002,22 @@ class _Considered:
         }
 
 
-def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendConfig) -> _Considered | None:
-    """The unestimated sensor errors' response of every variable (``consider.py``), or None when off or nothing is measured."""
+def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendConfig,
+                            depth_scale_estimated: bool = False) -> _Considered | None:
+    """The unestimated sensor errors' response of every variable (``consider.py``), or None when off or nothing is measured.
+
+    What the camera model or the depth-scale variable estimates is not considered again. A
+    station-pair registration is a rigid fit between two stations' clouds: the depth scale and the
+    registration move it as they move a capture ICP edge (``consider.icp_columns``).
+    """
     from posegraph_map.backend import consider
 
     if not config.consider_sensor_errors:
         return None
+    estimated = consider.estimated_by_camera_model(camera_model_names(config, depth_scale_estimated)) if values.exists(K) else set()
     names = tuple(n for n in consider.PARAMETERS
-                  if not (values.exists(K) and n in consider.ESTIMATED_BY_CAMERA_MODEL))
+                  if n not in estimated
+                  and not (depth_scale_estimated and n == "depth_scale_error"))
     rows_qr, rows_icp = [], []
     offsets = vce.factor_row_offsets(graph)
     for rec in records:
@@ -894,6 +1027,8 @@ def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendCo
         elif rec.type == "icp":
             e = edges[rec.ids["edge"]]
             rows_icp.append((int(offsets[rec.index]), C(e.j), np.asarray(e.T_i_j, float)))
+        elif rec.type == "station_pair" and "T_a_b" in rec.ids:
+            rows_icp.append((int(offsets[rec.index]), S(rec.ids["station_b"]), np.asarray(rec.ids["T_a_b"], float)))
     if not rows_qr and not rows_icp:
         return None
     sig = consider.ConsiderSigmas(config.consider_sigma_depth_scale, config.consider_sigma_focal_scale,

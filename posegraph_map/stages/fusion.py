@@ -44,6 +44,7 @@ def fuse_captures(
     executor: Executor | None = None,
 ) -> FusedMap:
     """TSDF-fuse every capture at its refined pose (``backend.fusion.fuse``); images read on ``executor``."""
+    from posegraph_map.backend.depth_scale import corrected_camera
     from posegraph_map.backend.fusion import fuse
 
     recorder.log_setup(session.name, session.camera, graph.T_world_base)
@@ -59,7 +60,7 @@ def fuse_captures(
             advance(1)
 
     with progress.stage("fusion (TSDF)", total=len(session.captures)) as advance:
-        fused = fuse(frames(advance), session.camera, config.fusion)
+        fused = fuse(frames(advance), corrected_camera(session.camera, getattr(graph, "depth_scale", None)), config.fusion)
     points, colors = np.asarray(fused.points, dtype=np.float64), _as_uint8(fused.colors)
     # The voxel hash map hands its surface points out in an order that changes from run to run;
     # sorted, the map (and every sum over it downstream) is the same bytes for the same input.

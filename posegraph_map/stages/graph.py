@@ -65,8 +65,12 @@ def solve_graph(
             # submaps from the self-calibrated within-station poses (an uncalibrated arm bends them by mm)
             from posegraph_map.backend.stations import determine_pairs, link_stations
 
+            from posegraph_map.backend.depth_scale import sensor_world_poses
+
             clouds = {cid: fe.cloud for cid, fe in front.items() if fe.cloud is not None}
-            links = link_stations(clouds, graph.T_world_camera, graph.T_world_base, station_of, config.stations)
+            # the raw clouds fit the poses of the world the depth camera sees (depth_scale.py; metric when not estimated)
+            links = link_stations(clouds, sensor_world_poses(graph.T_world_camera, graph.depth_scale),
+                                  sensor_world_poses(graph.T_world_base, graph.depth_scale), station_of, config.stations)
             station_edges.extend(links.edges)
             if station_edges:
                 graph = solve(**last_call)

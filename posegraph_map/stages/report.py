@@ -36,6 +36,7 @@ def build_report(result, truth: Truth | None) -> dict:
         "hand_pose_source": result.arm_priors.source,
         "arm_calibration": result.arm_calibration,
         "camera_model": _camera_model(g.camera_model),
+        "depth_scale": _depth_scale(getattr(g, "depth_scale", None), s.camera.depth_scale),
         "sensor_consider": g.sensor_consider or None,
         "identifiable_frame": identifiable_summary(g.identifiable),
         "codes_relocated_from_other_views": result.relocated_codes,
@@ -198,10 +199,19 @@ def _stats(values) -> dict:
     return {"count": int(v.size), "median": float(np.median(v)), "max": float(np.max(v))}
 
 
+def _depth_scale(ds: dict | None, stated_m: float) -> dict | None:
+    """The estimated depth scale (backend/depth_scale.py): error, sigma, prior sigma, corrected metres per unit."""
+    if not ds:
+        return None
+    return {"depth_scale_error": ds["depth_scale_error"], "sigma": ds["sigma"], "prior_sigma": ds["prior_sigma"],
+            "determined_by_data": ds["determined"], "stated_m_per_unit": stated_m,
+            "estimated_m_per_unit": stated_m / ds["lambda"], "scaled_about_m": ds["origin_m"]}
+
+
 def _camera_model(cm: dict) -> dict | None:
     """The QR points' camera-model correction: value, posterior and prior sigma of each parameter."""
     if not cm:
         return None
     sig = np.sqrt(np.clip(np.diag(cm["cov"]), 0, None))
-    return {n: {"value": float(v), "sigma": float(s_), "prior_sigma": float(p)}
+    return {n: {"value": float(v), "sigma": float(s_), "prior_sigma": float(p), "determined_by_data": bool(s_ <= 0.5 * p)}
             for n, v, s_, p in zip(cm["names"], cm["values"], sig, cm["prior_sigma"])}
