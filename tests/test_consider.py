@@ -14,7 +14,7 @@ from posegraph_map.backend.graph import refine_graph
 from posegraph_map.geometry import make_T
 from posegraph_map.testing.graph_scene import make_scene
 
-FAST = dict(variance_components=False, outlier_refit_rounds=0)
+FAST = dict(variance_components=False, outlier_refit_rounds=0, camera_model=False)  # the considered errors, none estimated
 
 
 def _scene():

@@ -13,7 +13,7 @@ from posegraph_map.evaluation import MappedCode, _Estimate, _held_fixed, _z2_axe
 from posegraph_map.geometry import invert, make_T, se3_exp, se3_log
 from posegraph_map.testing.graph_scene import make_scene
 
-FAST = dict(variance_components=False, outlier_refit_rounds=0)
+FAST = dict(variance_components=False, outlier_refit_rounds=0, camera_model=False)  # every sensor error considered
 
 
 def _solve(scene, qr=None, edges=None, **kw):
