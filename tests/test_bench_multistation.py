@@ -32,6 +32,13 @@ def test_table_gives_every_method_and_the_verdicts():
     assert "1 pair(s) named, 1 advice" in flat and "3.60 vs 27.00 mm: not worse" in flat
 
 
+def test_table_names_the_command_that_reproduces_it():
+    runs = [dict(_result("large"), folder="/tmp/a"), dict(_result("large_flat"), folder="/tmp/b")]
+    text = table(runs)
+    assert "`python -m benchmarks.multistation --keep --runs large@0=/tmp/a,large_flat@0=/tmp/b`" in text
+    assert "--runs" not in table([_result("large")])  # older results without their folder: no command claimed
+
+
 def test_write_section_replaces_only_its_part(tmp_path):
     md = tmp_path / "B.md"
     md.write_text(f"# Benchmarks\n\nbefore\n\n{BEGIN}\nold\n{END}\n\nafter\n")
