@@ -60,7 +60,7 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
         {sid: st.T_world_base for sid, st in truth.stations.items()}, fixed.T_world_base,
         gauge.get("removed_rotation_about_base_z_deg", 0.0), gauge.get("removed_shift_along_base_z_mm", 0.0))
     return {
-        "scenario": scenario, "seed": seed, "folder": str(folder), "resolution": f"{session.camera.width}x{session.camera.height}", "captures": capture_count(folder),
+        "scenario": scenario, "seed": seed, "folder": str(folder), "commit": code_commit(), "resolution": f"{session.camera.width}x{session.camera.height}", "captures": capture_count(folder),
         "stations": len(session.stations), "codes_true": len(truth.qr_codes), "seconds": total_s, "cpu_seconds_main": cpu_s,
         "timings_s": {k: float(v) for k, v in full.timings.items()},
         "load_average": [load_before, os.getloadavg()[0]], "rows": rows, "station_links": links,
@@ -68,6 +68,20 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
         "station_nees": acc["posegraph_map"].get("stations", {}), "pair_factor_errors": factor_errors,
         "undetermined_warnings": [w for w in full.warnings if "not determined by the data" in w],
     }
+
+
+def code_commit() -> str:
+    """The commit of the code measured (short hash, ``+dirty`` with uncommitted changes), or '?' outside git."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+    return head + ("+dirty" if dirty else "")
 
 
 def pair_factor_errors(edges, T_world_base_true: dict, T_world_base_fixed: np.ndarray, rotation_about_base_z_deg: float,
@@ -122,10 +136,10 @@ def table(results: list[dict]) -> str:
                 f"{_f(100 * row.get('gauge_free_wall_within_10mm', float('nan')), 0)} % | {row['codes_found']}/{row['codes_true']} |"
             )
             name = ""
-    lines += ["", "| session | refine s (load) | station pairs registered | pairs with undetermined directions | "
+    lines += ["", "| session | code | refine s (load) | station pairs registered | pairs with undetermined directions | "
               "stations not determined beyond their prior | station NEES mean (6 = honest) | pair factors: chi2 / rank "
               "against the truth (1 = honest) | station errors mm (translation, identifiable) | advice |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         links = r.get("station_links") or {}
         free = [f"{p['stations'][0]}-{p['stations'][1]}: {', '.join(p['undetermined'])}" for p in links.get("pairs", []) if p["undetermined"]]
@@ -136,7 +150,7 @@ def table(results: list[dict]) -> str:
         per = (r.get("station_nees") or {}).get("per_station") or {}
         st_err = ", ".join(f"{k}: {v['translation_mm']:.0f}" for k, v in per.items()) or "–"
         lines.append(
-            f"| `{r['scenario']}` seed {r['seed']} | {r['seconds']:.0f} ({r['load_average'][0]:.0f}-{r['load_average'][1]:.0f}) | "
+            f"| `{r['scenario']}` seed {r['seed']} | {r.get('commit', '?')} | {r['seconds']:.0f} ({r['load_average'][0]:.0f}-{r['load_average'][1]:.0f}) | "
             f"{len(links.get('factors', []))} | {'<br>'.join(free) or 'none'} | {len(r['undetermined_warnings'])} | {_f(nees, 2)} | "
             f"{chi} | {st_err} | {advice} |"
         )

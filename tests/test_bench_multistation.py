@@ -37,6 +37,14 @@ def test_table_names_the_command_that_reproduces_it():
     text = table(runs)
     assert "`python -m benchmarks.multistation --keep --runs large@0=/tmp/a,large_flat@0=/tmp/b`" in text
     assert "--runs" not in table([_result("large")])  # older results without their folder: no command claimed
+    assert "| `large` seed 0 | abc1234 |" in table([dict(_result("large"), commit="abc1234")])
+
+
+def test_code_commit_names_this_checkout():
+    from benchmarks.multistation import code_commit
+
+    c = code_commit()
+    assert c == "?" or len(c.split("+")[0]) >= 7
 
 
 def test_write_section_replaces_only_its_part(tmp_path):
