@@ -46,6 +46,19 @@ def in_range_mask(depth: np.ndarray, depth_scale: float, min_m: float, max_m: fl
     return cv2.inRange(as_depth_codes(depth), lo, hi) > 0
 
 
+def valid_depth_quantile(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float, q: float) -> float:
+    """The in-range depth (metres) at quantile ``q`` in [0, 1], the lower of two codes (nan when none), from a histogram."""
+    lo, hi = depth_code_range(depth_scale, min_m, max_m)
+    if hi < lo:
+        return float("nan")
+    hist = np.bincount(as_depth_codes(depth).ravel(), minlength=MAX_CODE + 1)[lo : hi + 1]
+    n = int(hist.sum())
+    if n == 0:
+        return float("nan")
+    rank = int(np.floor(float(np.clip(q, 0.0, 1.0)) * (n - 1)))  # the sorted values' rank-th
+    return float((lo + int(np.searchsorted(np.cumsum(hist), rank + 1))) * depth_scale)
+
+
 def valid_depth_median(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float) -> float:
     """``np.median`` of the in-range depths in metres (nan when none), from a histogram of the codes."""
     lo, hi = depth_code_range(depth_scale, min_m, max_m)

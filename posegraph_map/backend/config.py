@@ -244,3 +244,10 @@ class FusionConfig(_Section):
         "allocated and a warning is given."
     )
     extract_mesh: bool = Field(False, description="Also extract a triangle mesh (marching cubes).")
+    max_pixel_footprint_voxels: float = Field(
+        1.0, ge=0, description="Fusion integrates each image reduced to the means of s x s pixel blocks, the largest s "
+        "whose block footprint s * z / f at the frame's 90th-percentile depth z is at most this many voxels (count); "
+        "0 = every pixel (backend/fusion_frame.py). Open3D's integrate reads one depth pixel per voxel, so finer pixels "
+        "add little: on the simulated 'paper' session the map's median / p95 distance to the wall is 2.02 / 4.47 mm at "
+        "0 (every pixel), 1.96 / 4.31 mm at 0.5, 2.01 / 4.45 mm at 1."
+    )

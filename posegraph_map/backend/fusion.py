@@ -27,6 +27,7 @@ import open3d.core as o3c
 
 from posegraph_map.backend.config import FusionConfig
 from posegraph_map.datatypes import CameraIntrinsics
+from posegraph_map.backend.fusion_frame import strided_K
 from posegraph_map.depth_codes import as_depth_codes, in_range_mask, valid_depth_median
 from posegraph_map.geometry import invert, transform_points
 
@@ -34,6 +35,9 @@ log = logging.getLogger(__name__)
 
 # (colour RGB uint8 HxWx3 or None, depth uint16 HxW, T_world_camera 4x4)
 Frame = tuple[np.ndarray | None, np.ndarray, np.ndarray]
+# the same images reduced to stride x stride block means, and the full image's median in-range depth (metres, nan
+# when none; None: from the reduced depth): ``backend.fusion_frame``
+StridedFrame = tuple[np.ndarray | None, np.ndarray, np.ndarray, int, float | None]
 
 
 @dataclass
@@ -70,12 +74,15 @@ def repeats_for_depth(median_depth_m: float, config: FusionConfig) -> int:
 
 
 def fuse(
-    frames: Iterable[Frame],
+    frames: Iterable[Frame | StridedFrame],
     intrinsics: CameraIntrinsics,
     config: FusionConfig | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> FusionResult:
-    """Integrate frames into a TSDF and extract the surface; see the module docstring."""
+    """Integrate frames into a TSDF and extract the surface; see the module docstring.
+
+    A ``StridedFrame`` (5 items) is integrated with the camera of its stride (``fusion_frame.strided_K``).
+    """
     config = config or FusionConfig()
     t_start, c_start = time.perf_counter(), time.process_time()
     if intrinsics.has_distortion:
@@ -84,21 +91,31 @@ def fuse(
     first = next(iterator, None)
     if first is None:
         return FusionResult(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), stats={"frames": 0})
-    K = o3c.Tensor(intrinsics.K, o3c.float64)
+    Ks: dict[int, o3c.Tensor] = {}
     depth_scale = 1.0 / intrinsics.depth_scale
     trunc = float(config.trunc_voxels)
 
-    def images(frame: Frame):
-        color, depth, T_world_camera = frame
+    def camera(stride: int) -> o3c.Tensor:
+        if stride not in Ks:
+            Ks[stride] = o3c.Tensor(nearest_pixel_K(strided_K(intrinsics.K, stride)), o3c.float64)
+        return Ks[stride]
+
+    def images(frame: Frame | StridedFrame):
+        color, depth, T_world_camera = frame[:3]
+        stride, full_median = (int(frame[3]), frame[4]) if len(frame) > 3 else (1, None)
         depth_masked, median_z = _masked_depth(np.asarray(depth), intrinsics, config)
+        depth_masked = _pad_top_left(depth_masked)  # see nearest_pixel_K
+        color = None if color is None else _pad_top_left(np.asarray(color, np.uint8))
+        if full_median is not None:
+            median_z = float(full_median)
         depth_img = o3d.t.geometry.Image(np.ascontiguousarray(depth_masked.astype(np.uint16)))
         color_img = None if color is None else o3d.t.geometry.Image(np.ascontiguousarray(np.asarray(color, np.uint8)))
         extrinsic = o3c.Tensor(invert(np.asarray(T_world_camera, float)), o3c.float64)  # world -> camera
-        return depth_img, color_img, extrinsic, median_z
+        return depth_img, color_img, extrinsic, median_z, camera(stride)
 
-    depth0, color0, ext0, median0 = images(first)
+    depth0, color0, ext0, median0, K0 = images(first)
     with_color = color0 is not None
-    probe_blocks = vbg_probe_blocks(depth0, K, ext0, depth_scale, config, trunc) if np.isfinite(median0) else 0
+    probe_blocks = vbg_probe_blocks(depth0, K0, ext0, depth_scale, config, trunc) if np.isfinite(median0) else 0
     vbg = o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight", "color") if with_color else ("tsdf", "weight"),
         (o3c.float32, o3c.float32, o3c.float32) if with_color else (o3c.float32, o3c.float32),
@@ -112,7 +129,7 @@ def fuse(
     n_frames = n_integrations = 0
     capped = False
     for frame in itertools.chain([first], iterator):
-        depth_img, color_img, extrinsic, median_z = images(frame)
+        depth_img, color_img, extrinsic, median_z, K = images(frame)
         n_frames += 1
         if not np.isfinite(median_z):
             continue
@@ -169,6 +186,31 @@ def fuse(
     }
     log.info("TSDF: %d frames, %d blocks, %d points", n_frames, blocks, len(points))
     return result
+
+
+def nearest_pixel_K(K: np.ndarray) -> np.ndarray:
+    """The camera matrix to hand Open3D so that each voxel reads the depth pixel nearest to its projection.
+
+    Open3D's integrate kernel projects a voxel to (u, v) and reads pixel (int(u), int(v)), a
+    truncation: with the pixel-centre convention that is the pixel up to one pixel left of and
+    above the projection (half a pixel on average, which on a tilted wall is a depth bias).
+    With cx + 0.5 and cy + 0.5 it reads pixel (round(u), round(v)), the nearest one. The voxels
+    whose pixel is in column or row 0 would then include some projecting to u or v in [-0.5, 0),
+    and those get weight but no colour in Open3D 0.20 (black points in the map, measured): so
+    ``fuse`` hands Open3D its images with one empty column and row in front (``_pad_top_left``),
+    which this camera matrix accounts for (cx + 1.5, cy + 1.5).
+    """
+    K = np.asarray(K, dtype=np.float64).copy()
+    K[0, 2] += 1.5
+    K[1, 2] += 1.5
+    return K
+
+
+def _pad_top_left(image: np.ndarray) -> np.ndarray:
+    """The image with one row of zeros above it and one column of zeros left of it."""
+    out = np.zeros((image.shape[0] + 1, image.shape[1] + 1, *image.shape[2:]), image.dtype)
+    out[1:, 1:] = image
+    return out
 
 
 def _integrate_with_weight(vbg, coords, weight: int, integrate_once: Callable[[], None]) -> None:

@@ -1,7 +1,9 @@
 """Stage 1, the front-end: per capture, decode and locate QR codes and prepare a small cloud.
 
 Runs on an executor (``config.workers`` local processes, or Ray tasks); the full-resolution
-images are not kept. The state a worker needs (session, config, the cache context) lives in a
+images are not kept: what fusion needs of them (means of s x s pixel blocks:
+``backend.fusion_frame``) is, so fusion does not read and decode them again. The state a
+worker needs (session, config, the cache context) lives in a
 ``FrontEndWorker`` object, handed to each process. Each capture's result is kept in the
 front-end cache (``front_end_cache``) as soon as it is done, keyed by its image bytes, the
 camera, the front-end configuration and the code version, so a rerun reads it back instead.
@@ -45,6 +47,7 @@ class CaptureFrontEnd:
     timings: dict[str, float]
     qr_rejected: list[str] = field(default_factory=list)
     from_cache: bool = False  # read back from the front-end cache (timings: reading and hashing only)
+    fusion_frame: object | None = None  # backend.fusion_frame.FusionFrame: the images fusion integrates (None: read them again)
 
 
 FrontEnd = dict[int, CaptureFrontEnd]
@@ -55,7 +58,8 @@ def cache_context(session: Session, config: PipelineConfig) -> str:
     """Everything besides the images that decides a front-end result: camera, QR and cloud settings, code version."""
     return json.dumps(
         {"camera": dataclasses.asdict(session.camera), "qr": config.qr.model_dump(mode="json"),
-         "clouds": config.clouds.model_dump(mode="json"), "code": code_version(("stages/front_end.py",))},
+         "clouds": config.clouds.model_dump(mode="json"), "fusion": config.fusion.model_dump(mode="json"),
+         "code": code_version(("stages/front_end.py", "backend/fusion_frame.py", "depth_codes.py"))},
         sort_keys=True, default=str,
     )
 
@@ -85,7 +89,7 @@ class FrontEndWorker:
             key = cache.key(capture.id, color_bytes, depth_bytes, self.cache_context)
             cached = cache.load(key)
             if cached is not None:
-                timings = {"read_s": time.perf_counter() - t0, "qr_s": 0.0, "cloud_s": 0.0}
+                timings = {"read_s": time.perf_counter() - t0, "qr_s": 0.0, "cloud_s": 0.0, "fusion_frame_s": 0.0}
                 return dataclasses.replace(cached, timings=timings, from_cache=True)
         result = self._compute(capture, color_bytes, depth_bytes, t0)
         if cache is not None:
@@ -93,6 +97,7 @@ class FrontEndWorker:
         return result
 
     def _compute(self, capture, color_bytes: bytes, depth_bytes: bytes, t0: float) -> CaptureFrontEnd:
+        from posegraph_map.backend.fusion_frame import fusion_frame
         from posegraph_map.clouds.prepare import prepare_cloud
         from posegraph_map.qr.detect import detect_codes
 
@@ -107,9 +112,12 @@ class FrontEndWorker:
             cloud = prepare_cloud(depth, session.camera, color, cfg.clouds)
             if len(cloud) == 0:
                 cloud = None
-        timings = {"read_s": t_read, "qr_s": detection.timings.get("total", 0.0), "cloud_s": time.perf_counter() - t1}
+        t2 = time.perf_counter()
+        frame = fusion_frame(color, depth, session.camera, cfg.fusion)  # fusion integrates it: no second decode
+        timings = {"read_s": t_read, "qr_s": detection.timings.get("total", 0.0), "cloud_s": t2 - t1,
+                   "fusion_frame_s": time.perf_counter() - t2}
         rejected = [f"{r.text!r} ({r.reason})" for r in detection.rejected]
-        return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected)
+        return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected, fusion_frame=frame)
 
 
 def run_front_end(session: Session, config: PipelineConfig, progress: Progress, executor: Executor | None = None) -> FrontEnd:
