@@ -88,25 +88,42 @@ def camera_accuracy(T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray])
     }
 
 
-def map_accuracy(points_world: np.ndarray, wall_ply: Path, max_points: int = 200_000, seed: int = 0) -> dict:
-    """Distance (mm) from the fused points to the true wall mesh: median and 95th percentile."""
+@dataclass
+class WallTruth:
+    """The true wall mesh, loaded once for every map scored against it: its ray-casting scene and its area samples."""
+
+    mesh: object  # open3d.geometry.TriangleMesh
+    scene: object  # open3d.t.geometry.RaycastingScene of the mesh
+    samples: np.ndarray  # Nx3 metres, uniform by area (seeded): what wall_coverage looks for
+    within_m: float = 0.01
+
+    @classmethod
+    def load(cls, wall_ply: str | Path, samples: int = 100_000, seed: int = 0) -> "WallTruth":
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(wall_ply))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+        return cls(mesh, scene, _wall_samples(mesh, samples, seed))
+
+
+def map_accuracy(points_world: np.ndarray, wall_ply: "Path | WallTruth", max_points: int = 200_000, seed: int = 0) -> dict:
+    """Distance (mm) from the fused points to the true wall mesh (a path, or a ``WallTruth`` loaded once): median and 95th percentile."""
     import open3d as o3d
 
     if len(points_world) == 0:
         return {"points": 0}
-    mesh = o3d.io.read_triangle_mesh(str(wall_ply))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    wall = wall_ply if isinstance(wall_ply, WallTruth) else WallTruth.load(wall_ply)
     pts = np.asarray(points_world, dtype=np.float32)
     if len(pts) > max_points:
         pts = pts[np.random.default_rng(seed).choice(len(pts), max_points, replace=False)]
-    d = scene.compute_distance(o3d.core.Tensor(pts)).numpy() * 1e3
+    d = wall.scene.compute_distance(o3d.core.Tensor(pts)).numpy() * 1e3
     return {
         "points": int(len(points_world)),
         "median_mm": float(np.median(d)),
         "p95_mm": float(np.percentile(d, 95)),
         "max_mm": float(np.max(d)),
-        "wall_within_10mm_fraction": wall_coverage(points_world, mesh),
+        "wall_within_10mm_fraction": _coverage(points_world, wall.samples, wall.within_m),
     }
 
 
@@ -118,24 +135,35 @@ def wall_coverage(points_world: np.ndarray, mesh, within_m: float = 0.01, sample
     stations fell apart covers little of the wall even where each piece is sharp.
     """
     import open3d as o3d
-    from scipy.spatial import cKDTree
 
     if isinstance(mesh, (str, Path)):
         mesh = o3d.io.read_triangle_mesh(str(mesh))
     if len(points_world) == 0:
         return 0.0
+    return _coverage(points_world, _wall_samples(mesh, samples, seed), within_m)
+
+
+def _wall_samples(mesh, samples: int, seed: int) -> np.ndarray:
+    import open3d as o3d
+
     o3d.utility.random.seed(seed)
-    wall = np.asarray(mesh.sample_points_uniformly(samples).points)
+    return np.asarray(mesh.sample_points_uniformly(samples).points)
+
+
+def _coverage(points_world: np.ndarray, wall_samples: np.ndarray, within_m: float) -> float:
+    from scipy.spatial import cKDTree
+
+    if len(points_world) == 0:
+        return 0.0
     # an unbalanced, non-compact tree builds 2-3x faster on a million map points; the query answers the same
     tree = cKDTree(np.asarray(points_world, float), balanced_tree=False, compact_nodes=False)
-    d, _ = tree.query(wall, k=1, distance_upper_bound=within_m)
+    d, _ = tree.query(wall_samples, k=1, distance_upper_bound=within_m, workers=-1)
     return float(np.mean(np.isfinite(d)))
-
 
 
 def without_base_z_gauge(
     estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
-    T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: Path | None = None,
+    T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: "Path | WallTruth | None" = None,
 ) -> dict:
     """QR RMSE, camera median and map distances (mm) after removing the two degrees of freedom no scan can observe.
 
@@ -165,9 +193,10 @@ def without_base_z_gauge(
     qr = np.linalg.norm(moved(x, P) - Pt, axis=1) * 1e3
     cam = np.linalg.norm(moved(x, C) - Ct, axis=1) * 1e3
     extra = {}
-    if map_points_world is not None and len(map_points_world) and wall_ply is not None and Path(wall_ply).is_file():
+    wall_given = isinstance(wall_ply, WallTruth) or (wall_ply is not None and Path(wall_ply).is_file())
+    if map_points_world is not None and len(map_points_world) and wall_given:
         M = transform_points(T_world_base_fixed, moved(x, transform_points(to_base, map_points_world)))
-        m = map_accuracy(M, Path(wall_ply))
+        m = map_accuracy(M, wall_ply if isinstance(wall_ply, WallTruth) else Path(wall_ply))
         extra = {"map_median_mm": m["median_mm"], "map_p95_mm": m["p95_mm"],
                  "map_wall_within_10mm_fraction": m["wall_within_10mm_fraction"]}
     return {
@@ -196,7 +225,7 @@ def identifiable_hand_eye(T_hand_camera_true: np.ndarray, arm_nominal, arm_true)
 
 def identifiable_accuracy(
     session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], T_hand_camera: np.ndarray,
-    map_points_world: np.ndarray | None = None,
+    map_points_world: np.ndarray | None = None, wall: "WallTruth | None" = None,
 ) -> dict:
     """The figures a method could have reached: ``without_unobservable_base_z`` and ``hand_eye_identifiable``.
 
@@ -206,7 +235,7 @@ def identifiable_accuracy(
     out: dict = {}
     fixed = next((st for st in session.stations.values() if st.fixed), None)
     if fixed is not None and T_world_camera:
-        wall = truth.wall_ply if truth.wall_ply.is_file() else None
+        wall = wall if wall is not None else truth.wall_ply if truth.wall_ply.is_file() else None
         out["without_unobservable_base_z"] = without_base_z_gauge(
             codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall
         )

@@ -108,6 +108,7 @@ def accuracy(result, truth: Truth) -> dict:
     ours_codes = [ev.MappedCode(l.text, l.p_world, l.cov_world, l.key) for l in g.landmarks]
     paper_codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
     paper_pts, _ = merged_cloud(result.front_end, paper.T_world_camera, 200_000)
+    wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the four maps scored
     out = {}
     for key, codes, T, X, pts in (("posegraph_map", ours_codes, g.T_world_camera, g.T_hand_camera, result.map_points),
                                   ("paper_method", paper_codes, paper.T_world_camera, s.T_hand_camera, paper_pts)):
@@ -115,8 +116,8 @@ def accuracy(result, truth: Truth) -> dict:
             "qr": ev.qr_accuracy(codes, truth.qr_codes),
             "hand_eye": ev.pose_accuracy(X, truth.T_hand_camera),
             "cameras": ev.camera_accuracy(T, truth.T_world_camera),
-            "map": ev.map_accuracy(pts, truth.wall_ply) if truth.wall_ply.is_file() else {},
-            **ev.identifiable_accuracy(s, truth, codes, T, X, pts),
+            "map": ev.map_accuracy(pts, wall) if wall is not None else {},
+            **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall),
         }
     out["posegraph_map"]["sigma_consistency"] = ev.sigma_consistency(
         s, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base, g.cov_world_base,
