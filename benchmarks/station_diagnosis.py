@@ -4,6 +4,7 @@
     python -m benchmarks.station_diagnosis /tmp/three                      # as run does
     python -m benchmarks.station_diagnosis /tmp/three --no-icp-edges       # without the capture ICP edges
     python -m benchmarks.station_diagnosis /tmp/three --no-stations        # capture edges across stations instead
+    python -m benchmarks.station_diagnosis /tmp/three --true-depth-scale   # the camera's true depth scale (truth/)
 
 Prints, in the identifiable frame (the fixed base's unobservable z rotation / shift removed):
 every station's pose error in its own base axes (x along the wall, y into it, z up) beside its
@@ -11,7 +12,10 @@ reported sigma, and the median camera error within the station (camera in base) 
 world; every pair factor's error along each of its eigen-directions beside the sigma it
 claims, and its chi2 against its rank; the codes decoded from several stations with their
 error and sigma; the QR RMSE of the codes of each set of stations. The front-end and the ICP
-edges are cached in ``--cache`` (reruns solve only the graph).
+edges are cached in ``--cache`` (reruns solve only the graph). ``--true-depth-scale`` replaces
+session.yaml's depth scale by the simulated camera's (``truth/sensor_errors.yaml``): a diagnosis
+of what that common-mode error (which a scan cannot determine) costs the pair factors, never a
+result of the method.
 """
 
 from __future__ import annotations
@@ -40,14 +44,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-stations", action="store_true", help="stations.enabled = false (capture edges across stations)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/posegraph-map-bench/station-diagnosis"))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--true-depth-scale", action="store_true",
+                    help="diagnosis: use the simulated camera's true depth scale (truth/sensor_errors.yaml)")
     args = ap.parse_args(argv)
 
     session, truth = load_session(args.session), load_truth(args.session)
+    cache_name = args.session.resolve().name
+    if args.true_depth_scale:
+        session = with_true_depth_scale(session, args.session)
+        cache_name += "-true-depth-scale"
+        print(f"diagnosis: depth scale {session.camera.depth_scale:.7g} m per unit (truth/sensor_errors.yaml)")
     data = PipelineConfig(workers=args.workers).model_dump()
     data["stations"]["enabled"] = not args.no_stations
     cfg = PipelineConfig.model_validate(data)
     progress = Progress()
-    cache = args.cache / f"{args.session.resolve().name}.pkl"
+    cache = args.cache / f"{cache_name}.pkl"
     priors = arm_priors(session, cfg)
     if cache.is_file():
         front, edges = pickle.loads(cache.read_bytes())
@@ -112,6 +123,17 @@ def main(argv: list[str] | None = None) -> int:
     for st, errs in sorted(by_stations.items()):
         print(f"codes of stations {list(st)}: {len(errs)}, RMSE {np.sqrt(np.mean(np.square(errs))) * 1e3:.1f} mm")
     return 0
+
+
+def with_true_depth_scale(session, folder: Path):
+    """The session with its camera's depth scale replaced by the simulated one (``as_built.depth_scale``)."""
+    import dataclasses
+
+    import yaml
+
+    errors = yaml.safe_load((folder / "truth" / "sensor_errors.yaml").read_text())
+    camera = dataclasses.replace(session.camera, depth_scale=float(errors["as_built"]["depth_scale"]))
+    return dataclasses.replace(session, camera=camera)
 
 
 if __name__ == "__main__":

@@ -83,3 +83,18 @@ def test_pair_factor_errors_whiten_the_error_in_the_factor_directions():
     assert g["chi2"] < 1e-9
     (wrong,) = pair_factor_errors([Edge(gauged, H)], T_true, np.eye(4), 0.0, 0.0)
     assert wrong["chi2"] > 1.0
+
+
+def test_station_diagnosis_can_take_the_true_depth_scale(tiny_session):
+    import yaml
+
+    from benchmarks.station_diagnosis import with_true_depth_scale
+    from posegraph_map.session import load_session
+
+    folder = tiny_session()
+    (folder / "truth").mkdir(exist_ok=True)
+    (folder / "truth" / "sensor_errors.yaml").write_text(yaml.safe_dump({"as_built": {"depth_scale": 0.0010031}}))
+    session = load_session(folder)
+    true = with_true_depth_scale(session, folder)
+    assert true.camera.depth_scale == 0.0010031 and session.camera.depth_scale != 0.0010031
+    assert true.camera.fx == session.camera.fx and true.captures == session.captures
