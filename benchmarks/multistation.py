@@ -170,7 +170,7 @@ def table(results: list[dict]) -> str:
                  (p95 <= 8, f"{p95:.2f} mm"), (cov >= 0.9, f"{100 * cov:.0f} %"),
                  (secs <= 90, f"{secs:.0f} s (load {r['load_average'][0]:.0f})")]
         lines.append(f"| `large` seed {r['seed']} | " + " | ".join(f"{t} {'met' if ok else '**not met**'}" for ok, t in cells) + " |")
-    lines += ["", "The other targets of issue 14 (five_station is the held-out check, nothing was tuned on it):", "",
+    lines += ["", "The other targets of issue 14 (five_station was the held-out check; the pair-registration changes of 2026-12-18 were diagnosed on it too, see README):", "",
               "| session | every moving station determined beyond its prior | undetermined directions named, with advice "
               "| QR RMSE identifiable vs the paper's method |", "|---|---|---|---|"]
     for r in results:
