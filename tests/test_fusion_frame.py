@@ -147,3 +147,13 @@ def test_fusion_from_the_front_end_frames_equals_reading_the_images_again(tiny_s
     assert len(kept.points) > 100
     np.testing.assert_array_equal(kept.points, again.points)
     np.testing.assert_array_equal(kept.colors, again.colors)
+
+
+def test_a_reduced_frame_with_no_depth_left_is_skipped_not_integrated():
+    """Its full image had depth (finite median), its reduced blocks none: Open3D must not be asked to integrate it."""
+    cfg = FusionConfig(weighting="none", max_pixel_footprint_voxels=1.0)
+    color, depth, T = _plane_frame(0.3, 0.35)
+    good = fusion_frame(color, depth, CAM, cfg)
+    empty = (good.color, np.zeros_like(good.depth), T, good.stride, good.median_depth_m)
+    result = fuse([empty, (good.color, good.depth, T, good.stride, good.median_depth_m)], CAM, cfg)
+    assert len(result.points) > 0

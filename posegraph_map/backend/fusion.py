@@ -106,7 +106,7 @@ def fuse(
         depth_masked, median_z = _masked_depth(np.asarray(depth), intrinsics, config)
         depth_masked = _pad_top_left(depth_masked)  # see nearest_pixel_K
         color = None if color is None else _pad_top_left(np.asarray(color, np.uint8))
-        if full_median is not None:
+        if full_median is not None and np.isfinite(median_z):  # no reduced pixel left: skipped (Open3D would abort)
             median_z = float(full_median)
         depth_img = o3d.t.geometry.Image(np.ascontiguousarray(depth_masked.astype(np.uint16)))
         color_img = None if color is None else o3d.t.geometry.Image(np.ascontiguousarray(np.asarray(color, np.uint8)))
