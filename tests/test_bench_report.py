@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -155,3 +156,21 @@ def test_a_per_seed_run_of_the_base_seed_replaces_its_row_and_the_sections_hones
     assert "--seeds 0,1 --seeds-only" in seeds
     rp.write_accuracy_sections(per_seed, out, tmp_path / "docs")  # idempotent
     assert out.read_text() == text
+
+
+def test_seeds_only_runs_the_base_seed_too_when_it_is_listed(tmp_path, monkeypatch):
+    from benchmarks import harness
+
+    ran = []
+    monkeypatch.setattr(harness, "ensure_session", lambda scenario, cache, seed, *a: tmp_path / f"{scenario}-{seed}")
+    monkeypatch.setattr(harness, "capture_count", lambda folder: 1)
+    monkeypatch.setattr(harness, "accuracy_point", lambda folder, json_path, opts, scenario="": ran.append(folder.name) or {})
+    monkeypatch.setattr(rp, "write_accuracy_sections", lambda results, out, plots: None)
+    monkeypatch.setattr(harness, "_meta", lambda opts: {"options": {}})
+    opts = harness.BenchOptions(cache=tmp_path, accuracy_only=True, accuracy_scenarios=("paper",), extra_seeds=(0, 1),
+                                seeds_only=True)
+    results = harness.run_benchmark(opts)
+    assert ran == ["paper-0", "paper-1"] and sorted(results["accuracy_seeds"]["paper"]) == ["0", "1"]
+    ran.clear()
+    results = harness.run_benchmark(dataclasses.replace(opts, seeds_only=False))  # the base seed once, with every method
+    assert ran == ["paper-0", "paper-1"] and sorted(results["accuracy_seeds"]["paper"]) == ["1"]
