@@ -337,8 +337,9 @@ def sigma_consistency(
     separate removed. When the graph held unobservable hand-eye directions at the nominal
     (``identifiable``: its ``backend.identifiable.IdentifiableFrame``), the estimate is first moved
     by its response to the true value of those directions and compared with the covariances
-    conditioned on them (an axis held fixed reports None); then the base-z gauge is fitted to
-    the cameras (as ``without_base_z_gauge``), and the hand-eye is compared with the
+    conditioned on them (an axis held fixed reports None); the base-z gauge is the planted one
+    (``planted_base_gauge``), or without the true arm fitted to the cameras (as
+    ``without_base_z_gauge``; ``gauge`` says which), and the hand-eye is compared with the
     identifiable one. ``truth``: against ``truth/`` as it is, with the covariances as reported
     (the gauge's error has no sigma, since the fixed station defines the map frame).
     """
@@ -359,10 +360,16 @@ def sigma_consistency(
                       se3_log(invert(T_hand_camera) @ X_id), cov_hand_eye)
     else:
         ident = _Estimate(codes, T_world_camera, cov_world_camera, T_world_base, cov_world_base, None, cov_hand_eye)
+    gauge = None
     if fixed is not None:
-        g = without_base_z_gauge(ident.codes, truth.qr_codes, ident.T_world_camera, truth.T_world_camera, fixed.T_world_base)
-        if g:
-            G_base = make_T(Rz(np.radians(g["removed_rotation_about_base_z_deg"])), [0.0, 0.0, g["removed_shift_along_base_z_mm"] * 1e-3])
+        gauge = planted_base_gauge(session, truth)
+        if gauge is None:
+            g = without_base_z_gauge(ident.codes, truth.qr_codes, ident.T_world_camera, truth.T_world_camera, fixed.T_world_base)
+            if g:
+                gauge = {"rotation_about_base_z_deg": g["removed_rotation_about_base_z_deg"],
+                         "shift_along_base_z_mm": g["removed_shift_along_base_z_mm"], "from": "fitted to the cameras"}
+        if gauge:
+            G_base = make_T(Rz(np.radians(gauge["rotation_about_base_z_deg"])), [0.0, 0.0, gauge["shift_along_base_z_mm"] * 1e-3])
             frames["identifiable"] = (ident, fixed.T_world_base @ G_base @ invert(fixed.T_world_base))
     true_stations = {k: st.T_world_base for k, st in truth.stations.items()}
     out: dict = {}
@@ -384,9 +391,37 @@ def sigma_consistency(
             z2 = _z2_axes(est.xi_hand_eye[None, :], np.diag(est.cov_hand_eye)[None, :], before)
             entry["hand_eye"] = {"rotation_xyz": z2[:3], "translation_xyz": z2[3:]}
         out[name] = entry
+    if gauge:
+        out["gauge"] = gauge
     if identifiable is not None:
         out["held_fixed"] = list(identifiable.directions)
     return out
+
+
+def planted_base_gauge(session, truth) -> dict | None:
+    """The base-z gauge as the simulator planted it: the true arm's joint-1 offset and d1 against the nominal's.
+
+    In DH form the first joint is ``Rz(theta_1 + offset_1) Tz(d_1) ...``, so an error of its offset
+    and d is ``Rz(delta_offset) Tz(delta_d)`` in front of everything: the estimate (which keeps the
+    nominal there) is the truth seen from a map frame moved by it, exactly. Unlike a fit to the
+    cameras it takes nothing out of the errors being judged (a fit removes two degrees of freedom
+    of them, and on several stations it absorbs the stations' own errors). None without
+    joints or ``truth/arm_true.yaml``.
+    """
+    if truth.arm_yaml is None or not session.has_joints:
+        return None
+    from posegraph_map.kinematics import load_arm
+
+    rotation_rad, shift_m = base_gauge(session.load_arm(), load_arm(truth.arm_yaml))
+    return {"rotation_about_base_z_deg": float(np.degrees(rotation_rad)), "shift_along_base_z_mm": float(shift_m * 1e3),
+            "from": "planted (truth/arm_true.yaml)"}
+
+
+def base_gauge(arm_nominal, arm_true) -> tuple[float, float]:
+    """(radians, metres): the true arm's joint-1 offset and d1 minus the nominal's; ``Rz Tz`` of them maps the
+    nominal arm's base frame to the true one's."""
+    nominal, true = arm_nominal.joints[0], arm_true.joints[0]
+    return float(true.theta_offset_rad - nominal.theta_offset_rad), float(true.d_m - nominal.d_m)
 
 
 def station_accuracy(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from posegraph_map.evaluation import MappedCode, qr_accuracy, without_base_z_gauge
-from posegraph_map.geometry import Rz, make_T, transform_points
+from posegraph_map.geometry import Rz, invert, make_T, transform_points
 from posegraph_map.session import QRTruth
 
 
@@ -95,3 +95,22 @@ def test_map_distances_follow_the_removed_gauge(tmp_path):
 
     assert map_accuracy(transform_points(G, pts), wall)["p95_mm"] > 2.0  # the turned map is off the wall ...
     assert out["map_p95_mm"] < 0.05  # ... and back on it once the gauge is removed
+
+
+def test_the_planted_base_gauge_is_exactly_the_frame_change_of_a_joint_1_offset_and_d1_error():
+    from posegraph_map.evaluation import base_gauge
+    from posegraph_map.kinematics import load_arm
+
+    arm = load_arm("kinova-j2n6s300")
+    gauge_only = arm.with_errors(d_d_m=[0.0021, 0, 0, 0, 0, 0], d_offset_rad=[np.radians(0.15), 0, 0, 0, 0, 0])
+    rot, shift = base_gauge(arm, gauge_only)
+    assert abs(rot - np.radians(0.15)) < 1e-12 and abs(shift - 0.0021) < 1e-12
+    G = make_T(Rz(rot), [0.0, 0.0, shift])
+    for q in np.random.default_rng(5).uniform(-np.pi, np.pi, (4, 6)):
+        np.testing.assert_allclose(G @ arm.forward(q), gauge_only.forward(q), atol=1e-12)  # the whole arm, any joints
+    # other joint-1 errors are not the gauge: a1 bends the arm differently at each joint angle
+    bent = gauge_only.with_errors(d_a_m=[0.002, 0, 0, 0, 0, 0])
+    assert base_gauge(arm, bent) == (rot, shift)
+    q0, q1 = np.zeros(6), np.full(6, 1.0)
+    assert not np.allclose(invert(G) @ bent.forward(q0) @ invert(arm.forward(q0)),
+                           invert(G) @ bent.forward(q1) @ invert(arm.forward(q1)), atol=1e-6)
