@@ -523,7 +523,8 @@ def honesty_lines(acc: dict) -> list[str]:
     if not sc:
         return []
     out = ["Sigma consistency of posegraph-map (mean (error / reported sigma)² per axis, x / y / z; 1 = honest, "
-           "target 0.5-2; `identifiable` = after the unobservable base-z gauge, against the identifiable hand-eye, and "
+           "target 0.5-2; `identifiable` = after the unobservable base-z gauge as planted (the true joint-1 offset and d1), "
+           "against the identifiable hand-eye, and "
            "with the hand-eye directions the motion leaves unobservable held (their share removed from errors and "
            "covariances; `held` = an axis held fixed):", ""]
     held = sc.get("held_fixed")
@@ -566,7 +567,8 @@ def per_seed_section(results: dict) -> list[str]:
           "posegraph-map on each simulator seed of the accuracy scenarios (new simulator: the arm and camera as built, "
           "truth/arm_errors.yaml and truth/sensor_errors.yaml). Gauge-free = after removing the unobservable rotation "
           "about and shift along the fixed base's z axis (fitted to the cameras); hand-eye against the identifiable "
-          "hand-eye. Sigma consistency: mean (error / sigma)² per axis x / y / z in the identifiable frame (where the "
+          "hand-eye. Sigma consistency: mean (error / sigma)² per axis x / y / z in the identifiable frame (the base-z "
+          "gauge as planted, i.e. the true joint-1 offset and d1, not fitted to the errors being judged; where the "
           "motion leaves hand-eye directions unobservable, `degenerate`, with them held: `held` = an axis held fixed, "
           "left out of the mean). Targets "
           "(issue 15, `paper`, mean over seeds): QR ≤ 2 mm, camera ≤ 2 mm, hand-eye ≤ 1 mm / 0.1°, map p95 ≤ 4 mm, "
