@@ -46,12 +46,18 @@ def in_range_mask(depth: np.ndarray, depth_scale: float, min_m: float, max_m: fl
     return cv2.inRange(as_depth_codes(depth), lo, hi) > 0
 
 
-def valid_depth_quantile(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float, q: float) -> float:
+def depth_code_histogram(depth: np.ndarray) -> np.ndarray:
+    """How many pixels hold each code 0..65535 (to share between the medians and quantiles of one image)."""
+    return np.bincount(as_depth_codes(depth).ravel(), minlength=MAX_CODE + 1)
+
+
+def valid_depth_quantile(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float, q: float,
+                         histogram: np.ndarray | None = None) -> float:
     """The in-range depth (metres) at quantile ``q`` in [0, 1], the lower of two codes (nan when none), from a histogram."""
     lo, hi = depth_code_range(depth_scale, min_m, max_m)
     if hi < lo:
         return float("nan")
-    hist = np.bincount(as_depth_codes(depth).ravel(), minlength=MAX_CODE + 1)[lo : hi + 1]
+    hist = (depth_code_histogram(depth) if histogram is None else histogram)[lo : hi + 1]
     n = int(hist.sum())
     if n == 0:
         return float("nan")
@@ -59,12 +65,13 @@ def valid_depth_quantile(depth: np.ndarray, depth_scale: float, min_m: float, ma
     return float((lo + int(np.searchsorted(np.cumsum(hist), rank + 1))) * depth_scale)
 
 
-def valid_depth_median(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float) -> float:
-    """``np.median`` of the in-range depths in metres (nan when none), from a histogram of the codes."""
+def valid_depth_median(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float,
+                       histogram: np.ndarray | None = None) -> float:
+    """``np.median`` of the in-range depths in metres (nan when none), from a histogram of the codes (``histogram``: given)."""
     lo, hi = depth_code_range(depth_scale, min_m, max_m)
     if hi < lo:
         return float("nan")
-    hist = np.bincount(as_depth_codes(depth).ravel(), minlength=MAX_CODE + 1)[lo : hi + 1]
+    hist = (depth_code_histogram(depth) if histogram is None else histogram)[lo : hi + 1]
     n = int(hist.sum())
     if n == 0:
         return float("nan")

@@ -27,7 +27,7 @@ import numpy as np
 
 from posegraph_map.backend.config import FusionConfig
 from posegraph_map.datatypes import CameraIntrinsics
-from posegraph_map.depth_codes import as_depth_codes, depth_code_range, valid_depth_median, valid_depth_quantile
+from posegraph_map.depth_codes import as_depth_codes, depth_code_histogram, depth_code_range, valid_depth_median, valid_depth_quantile
 
 FOOTPRINT_QUANTILE = 0.9  # the depth (quantile of the in-range depths) whose pixel footprint sets the stride
 
@@ -46,11 +46,12 @@ class FusionFrame:
         return int(self.depth.nbytes + (0 if self.color is None else self.color.nbytes))
 
 
-def fusion_stride(depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig) -> int:
-    """The block size fusion needs for this depth image (see the module docstring)."""
+def fusion_stride(depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig, far_m: float | None = None) -> int:
+    """The block size fusion needs for this depth image (see the module docstring); ``far_m``: its far depth, if known."""
     if config.max_pixel_footprint_voxels <= 0:
         return 1
-    z = valid_depth_quantile(depth, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, FOOTPRINT_QUANTILE)
+    z = far_m if far_m is not None else valid_depth_quantile(
+        depth, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, FOOTPRINT_QUANTILE)
     if not np.isfinite(z) or z <= 0:
         return 1
     f = max(intrinsics.fx, intrinsics.fy)
@@ -61,8 +62,10 @@ def fusion_stride(depth: np.ndarray, intrinsics: CameraIntrinsics, config: Fusio
 def fusion_frame(color: np.ndarray | None, depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig) -> FusionFrame:
     """The ``FusionFrame`` of a capture's decoded full-resolution images (colour RGB HxWx3, depth uint16 HxW)."""
     codes = as_depth_codes(depth)
-    s = fusion_stride(codes, intrinsics, config)
-    median = valid_depth_median(codes, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m)
+    hist = depth_code_histogram(codes)  # one pass for both depths below
+    median = valid_depth_median(codes, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, hist)
+    far = valid_depth_quantile(codes, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, FOOTPRINT_QUANTILE, hist)
+    s = fusion_stride(codes, intrinsics, config, far)
     spread = int(np.floor(config.trunc_voxels * config.voxel_size_m / intrinsics.depth_scale))
     reduced_depth = block_mean_depth(codes, s, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, spread)
     reduced_color = None if color is None else block_mean_color(np.asarray(color, np.uint8), s)
@@ -70,35 +73,47 @@ def fusion_frame(color: np.ndarray | None, depth: np.ndarray, intrinsics: Camera
 
 
 def block_mean_depth(codes: np.ndarray, s: int, depth_scale: float, min_m: float, max_m: float, max_spread_codes: int) -> np.ndarray:
-    """Each s x s block's mean in-range depth code (rounded), 0 where under half the block is in range or it spans more than ``max_spread_codes``."""
+    """Each s x s block's mean in-range depth code (rounded), 0 where under half the block is in range or it spans more than ``max_spread_codes``.
+
+    OpenCV does the block sums (``resize`` with ``INTER_AREA`` averages whole blocks) and the
+    block extremes (``dilate`` / ``erode`` with an s x s kernel anchored at its corner), a few
+    milliseconds for a 1280x720 image.
+    """
+    import cv2
+
     codes = as_depth_codes(codes)
     lo, hi = depth_code_range(depth_scale, min_m, max_m)
     h, w = codes.shape[0] // s, codes.shape[1] // s
-    d = codes[: h * s, : w * s]
+    d = np.ascontiguousarray(codes[: h * s, : w * s])
     if hi < lo:
         return np.zeros((h, w), np.uint16)
+    mask = cv2.inRange(d, lo, hi)  # 255 where in range
     if s == 1:
-        return np.where((d >= lo) & (d <= hi), d, np.uint16(0))
-    ok = (d >= lo) & (d <= hi)
-    blocks = d.reshape(h, s, w, s)
-    ok4 = ok.reshape(h, s, w, s)
-    n = ok4.sum(axis=(1, 3), dtype=np.int64)
-    total = np.where(ok4, blocks, 0).sum(axis=(1, 3), dtype=np.int64)
-    dmax = np.where(ok4, blocks, 0).max(axis=(1, 3))
-    dmin = np.where(ok4, blocks, np.uint16(65535)).min(axis=(1, 3))
-    keep = (2 * n >= s * s) & (dmax.astype(np.int64) - dmin.astype(np.int64) <= max_spread_codes)
-    mean = np.floor(total / np.maximum(n, 1) + 0.5).astype(np.int64)
+        return cv2.bitwise_and(d, d, mask=mask)
+    valid = cv2.bitwise_and(d, d, mask=mask)
+    mean_all = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)  # sum / s^2
+    frac = cv2.resize((mask > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)  # n / s^2
+    kernel = np.ones((s, s), np.uint8)
+    dmax = cv2.dilate(valid, kernel, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)[::s, ::s]
+    filled = valid.copy()
+    filled[mask == 0] = 65535
+    dmin = cv2.erode(filled, kernel, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=65535)[::s, ::s]
+    n = np.rint(frac * (s * s))
+    keep = (2 * n >= s * s) & (dmax.astype(np.int32) - dmin.astype(np.int32) <= max_spread_codes)
+    total = np.rint(mean_all.astype(np.float64) * (s * s))  # the exact integer sum (float32 is exact to far beyond it)
+    mean = np.floor(total / np.maximum(n, 1.0) + 0.5)
     return np.where(keep, mean, 0).astype(np.uint16)
 
 
 def block_mean_color(color: np.ndarray, s: int) -> np.ndarray:
-    """Each s x s block's mean colour (rounded, uint8)."""
+    """Each s x s block's mean colour (uint8; OpenCV's ``INTER_AREA`` resize, rounded)."""
+    import cv2
+
     h, w = color.shape[0] // s, color.shape[1] // s
-    c = color[: h * s, : w * s]
+    c = np.ascontiguousarray(color[: h * s, : w * s])
     if s == 1:
-        return np.ascontiguousarray(c)
-    sums = c.reshape(h, s, w, s, -1).sum(axis=(1, 3), dtype=np.int64)
-    return ((sums + (s * s) // 2) // (s * s)).astype(np.uint8)
+        return c
+    return cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA)
 
 
 def strided_K(K: np.ndarray, stride: int) -> np.ndarray:
