@@ -158,3 +158,15 @@ def test_a_reduced_frame_with_no_depth_left_is_skipped_not_integrated():
     empty = (good.color, np.zeros_like(good.depth), T, good.stride, good.median_depth_m)
     result = fuse([empty, (good.color, good.depth, T, good.stride, good.median_depth_m)], CAM, cfg)
     assert len(result.points) > 0
+
+
+def test_a_frame_whose_reduced_depth_kept_nothing_is_skipped():
+    cfg = FusionConfig(weighting="none", max_pixel_footprint_voxels=1.0)
+    color, depth, T = _plane_frame(0.3, 0.35)
+    f = fusion_frame(color, depth, CAM, cfg)
+    sparse = np.zeros_like(depth)
+    sparse[::7, ::7] = depth[::7, ::7]  # valid pixels, but under half of every block
+    g = fusion_frame(color, sparse, CAM, cfg)
+    assert np.isfinite(g.median_depth_m) and g.stride > 1 and not g.depth.any()
+    result = fuse([(g.color, g.depth, T, g.stride, g.median_depth_m), (f.color, f.depth, T, f.stride, f.median_depth_m)], CAM, cfg)
+    assert result.stats["frames"] == 2 and result.stats["integrations"] == 1 and len(result.points) > 100
