@@ -170,3 +170,12 @@ def test_a_frame_whose_reduced_depth_kept_nothing_is_skipped():
     assert np.isfinite(g.median_depth_m) and g.stride > 1 and not g.depth.any()
     result = fuse([(g.color, g.depth, T, g.stride, g.median_depth_m), (f.color, f.depth, T, f.stride, f.median_depth_m)], CAM, cfg)
     assert result.stats["frames"] == 2 and result.stats["integrations"] == 1 and len(result.points) > 100
+
+
+def test_a_frame_touching_no_block_in_open3ds_sample_is_skipped():
+    cfg = FusionConfig(weighting="none", max_pixel_footprint_voxels=0.0)
+    color, depth, T = _plane_frame(0.3, 0.35)
+    lonely = np.zeros_like(depth)
+    lonely[101, 103] = depth[101, 103]  # one valid pixel, off Open3D's sampling grid
+    result = fuse([(color, lonely, T), (color, depth, T)], CAM, cfg)
+    assert result.stats["frames"] == 2 and len(result.points) > 100

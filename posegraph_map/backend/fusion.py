@@ -133,7 +133,9 @@ def fuse(
         n_frames += 1
         if not np.isfinite(median_z):
             continue
-        coords = vbg.compute_unique_block_coordinates(depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc)
+        coords = touched_blocks(vbg, depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc)
+        if coords is None:
+            continue
         if vbg.hashmap().size() + coords.shape[0] > config.max_block_count:
             _, found = vbg.hashmap().find(coords)
             coords = coords[found]
@@ -242,13 +244,28 @@ def _integrate_with_weight(vbg, coords, weight: int, integrate_once: Callable[[]
     w[idx] = np.rint(w[idx] * weight)  # weights are whole counts (each integration adds 1): exact again
 
 
+def touched_blocks(vbg, depth_img, K, extrinsic, depth_scale: float, depth_max_m: float, trunc: float):
+    """The blocks a frame touches, or None when it touches none.
+
+    Open3D samples the depth image sparsely for this and raises when no sampled pixel has depth:
+    a reduced frame with only a few valid blocks (very sparse depth) can do that; it adds nothing.
+    """
+    try:
+        return vbg.compute_unique_block_coordinates(depth_img, K, extrinsic, depth_scale, depth_max_m, trunc)
+    except RuntimeError as err:
+        if "No block is touched" in str(err):
+            return None
+        raise
+
+
 def vbg_probe_blocks(depth_img, K, extrinsic, depth_scale: float, config: FusionConfig, trunc: float) -> int:
     """Number of blocks the first frame touches (sizes the initial hash map)."""
     probe = o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1)), config.voxel_size_m, config.block_resolution, 1024,
         o3c.Device("CPU:0"),
     )
-    return int(probe.compute_unique_block_coordinates(depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc).shape[0])
+    coords = touched_blocks(probe, depth_img, K, extrinsic, depth_scale, config.depth_max_m, trunc)
+    return 0 if coords is None else int(coords.shape[0])
 
 
 def _initial_block_count(first_frame_blocks: int, config: FusionConfig) -> int:
