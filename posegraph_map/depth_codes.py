@@ -51,14 +51,19 @@ def depth_code_histogram(depth: np.ndarray) -> np.ndarray:
     return np.bincount(as_depth_codes(depth).ravel(), minlength=MAX_CODE + 1)
 
 
+def _in_range_histogram(depth, depth_scale: float, min_m: float, max_m: float, histogram):
+    """``(lo, hist, n)``: the first in-range code, the histogram of the in-range codes and their count (0: none)."""
+    lo, hi = depth_code_range(depth_scale, min_m, max_m)
+    if hi < lo:
+        return lo, np.zeros(0, dtype=np.int64), 0
+    hist = (depth_code_histogram(depth) if histogram is None else histogram)[lo : hi + 1]
+    return lo, hist, int(hist.sum())
+
+
 def valid_depth_quantile(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float, q: float,
                          histogram: np.ndarray | None = None) -> float:
     """The in-range depth (metres) at quantile ``q`` in [0, 1], the lower of two codes (nan when none), from a histogram."""
-    lo, hi = depth_code_range(depth_scale, min_m, max_m)
-    if hi < lo:
-        return float("nan")
-    hist = (depth_code_histogram(depth) if histogram is None else histogram)[lo : hi + 1]
-    n = int(hist.sum())
+    lo, hist, n = _in_range_histogram(depth, depth_scale, min_m, max_m, histogram)
     if n == 0:
         return float("nan")
     rank = int(np.floor(float(np.clip(q, 0.0, 1.0)) * (n - 1)))  # the sorted values' rank-th
@@ -68,11 +73,7 @@ def valid_depth_quantile(depth: np.ndarray, depth_scale: float, min_m: float, ma
 def valid_depth_median(depth: np.ndarray, depth_scale: float, min_m: float, max_m: float,
                        histogram: np.ndarray | None = None) -> float:
     """``np.median`` of the in-range depths in metres (nan when none), from a histogram of the codes (``histogram``: given)."""
-    lo, hi = depth_code_range(depth_scale, min_m, max_m)
-    if hi < lo:
-        return float("nan")
-    hist = (depth_code_histogram(depth) if histogram is None else histogram)[lo : hi + 1]
-    n = int(hist.sum())
+    lo, hist, n = _in_range_histogram(depth, depth_scale, min_m, max_m, histogram)
     if n == 0:
         return float("nan")
     cum = np.cumsum(hist)

@@ -158,6 +158,26 @@ class EdgeInformation:
     truncated: TruncatedInformation
 
 
+def _residual_statistics(T_i_j, p_j, q_i, n_i, cfg: InformationConfig, voxel_size_m: float, weights):
+    """``(J, w, sigma, factor)`` at the ICP solution: point-to-plane Jacobians, weights, the residual sigma and
+    the effective-sample factor of spatially correlated depth noise."""
+    J = point_to_plane_jacobians(T_i_j, p_j, n_i)
+    r = point_to_plane_residuals(T_i_j, p_j, q_i, n_i)
+    w = np.ones(len(r)) if weights is None else np.asarray(weights, float)
+    mad = float(np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
+    # RMS and MAD both: the larger is honest for light-tailed and for outlier-laden residuals
+    sigma = max(1.4826 * mad, float(np.sqrt(np.average(r**2, weights=w))) if len(r) else 0.0, cfg.min_residual_sigma_m)
+    area = footprint_area_m2(np.asarray(q_i, float), np.asarray(n_i, float), voxel_size_m)
+    factor = effective_sample_factor(len(r), area, cfg.noise_correlation_length_m, voxel_size_m)
+    return J, w, sigma, factor
+
+
+def _characteristic_length(p_j, cfg: InformationConfig) -> float:
+    """Metres that turn rotations into lengths: the configured one, else the points' RMS radius."""
+    p = np.asarray(p_j, float)
+    return cfg.characteristic_length_m or float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) or 1.0
+
+
 def edge_information(
     T_i_j: np.ndarray,
     p_j: np.ndarray,
@@ -176,17 +196,9 @@ def edge_information(
     normal-noise floor (see ``normal_noise_floor``).
     """
     cfg = config or InformationConfig()
-    J = point_to_plane_jacobians(T_i_j, p_j, n_i)
-    r = point_to_plane_residuals(T_i_j, p_j, q_i, n_i)
-    w = np.ones(len(r)) if weights is None else np.asarray(weights, float)
-    mad = float(np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
-    sigma = max(1.4826 * mad, float(np.sqrt(np.average(r**2, weights=w))) if len(r) else 0.0, cfg.min_residual_sigma_m)
-    # RMS and MAD both: the larger is honest for light-tailed and for outlier-laden residuals
-    area = footprint_area_m2(np.asarray(q_i, float), np.asarray(n_i, float), voxel_size_m)
-    factor = effective_sample_factor(len(r), area, cfg.noise_correlation_length_m, voxel_size_m)
+    J, w, sigma, factor = _residual_statistics(T_i_j, p_j, q_i, n_i, cfg, voxel_size_m, weights)
     H = (J * w[:, None]).T @ J / sigma**2 / factor
-    p = np.asarray(p_j, float)
-    length = cfg.characteristic_length_m or float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) or 1.0
+    length = _characteristic_length(p_j, cfg)
     threshold = cfg.rank_threshold
     if n_j is not None:
         threshold = effective_threshold(cfg, normal_noise_floor(n_i, np.asarray(n_j, float) @ T_i_j[:3, :3].T))
@@ -309,18 +321,11 @@ def debiased_edge_information(
     ``calibrated_noise_information``.
     """
     cfg = config or InformationConfig()
-    J = point_to_plane_jacobians(T_i_j, p_j, n_i)
-    r = point_to_plane_residuals(T_i_j, p_j, q_i, n_i)
-    w = np.ones(len(r)) if weights is None else np.asarray(weights, float)
-    mad = float(np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
-    sigma = max(1.4826 * mad, float(np.sqrt(np.average(r**2, weights=w))) if len(r) else 0.0, cfg.min_residual_sigma_m)
-    area = footprint_area_m2(np.asarray(q_i, float), np.asarray(n_i, float), voxel_size_m)
-    factor = effective_sample_factor(len(r), area, cfg.noise_correlation_length_m, voxel_size_m)
+    J, w, sigma, factor = _residual_statistics(T_i_j, p_j, q_i, n_i, cfg, voxel_size_m, weights)
     scale = 1.0 / sigma**2 / factor
     H = (J * w[:, None]).T @ J
     bias = calibrated_noise_information(H, T_i_j, p_j, n_i, np.asarray(n_j, float) @ T_i_j[:3, :3].T, w) * scale
     H = H * scale
-    p = np.asarray(p_j, float)
-    length = cfg.characteristic_length_m or float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) or 1.0
+    length = _characteristic_length(p_j, cfg)
     trunc = debiased_truncation(H, bias, length, cfg.rank_threshold, bias_ratio, free_directions)
     return EdgeInformation(trunc.information, trunc.rank, sigma, factor, trunc)
