@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import gtsam
 import numpy as np
@@ -12,7 +11,7 @@ from posegraph_map.backend import variance as vce
 from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.graph import refine_graph
 from posegraph_map.geometry import make_T
-from posegraph_map.testing.graph_scene import make_scene
+from posegraph_map.testing.graph_scene import make_scene, read_with_depth_scale
 
 FAST = dict(variance_components=False, outlier_refit_rounds=0, camera_model=False)  # the considered errors, none estimated
 
@@ -68,12 +67,7 @@ def test_measurement_columns_are_the_first_order_sensor_models():
 def test_a_planted_depth_scale_error_moves_the_landmarks_as_the_sensitivity_predicts_and_the_sigma_covers_it():
     scene = _scene()
     s = 0.004  # one prior sigma
-    qr_bad = [dataclasses.replace(o, p_camera=(1 - s) * np.asarray(o.p_camera)) for o in scene.qr]
-    edges_bad = []
-    for e in scene.edges:
-        T = np.array(e.T_i_j, float)
-        T[:3, 3] *= 1 - s
-        edges_bad.append(dataclasses.replace(e, T_i_j=T))
+    qr_bad, edges_bad = read_with_depth_scale(scene, s)
     clean = _solve(scene, scene.qr, scene.edges)
     bad = _solve(scene, qr_bad, edges_bad)
     plain = _solve(scene, scene.qr, scene.edges, consider_sensor_errors=False)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 
@@ -11,7 +10,7 @@ from posegraph_map.backend.graph import refine_graph
 from posegraph_map.backend.identifiable import IdentifiableFrame
 from posegraph_map.evaluation import MappedCode, _Estimate, _held_fixed, _z2_axes
 from posegraph_map.geometry import invert, make_T, se3_exp, se3_log
-from posegraph_map.testing.graph_scene import make_scene
+from posegraph_map.testing.graph_scene import make_scene, read_with_depth_scale
 
 FAST = dict(variance_components=False, outlier_refit_rounds=0, camera_model=False)  # every sensor error considered
 
@@ -107,12 +106,7 @@ def test_the_evaluation_moves_the_estimate_by_its_response_to_the_true_hand_eye_
 def test_station_covariances_carry_the_sensor_errors_and_cover_a_planted_one():
     scene = make_scene(seed=4, n_stations=2, captures_per_station=10, n_landmarks=8, icp_neighbours=2)
     s = 0.004  # one prior sigma of the depth scale
-    qr_bad = [dataclasses.replace(o, p_camera=(1 - s) * np.asarray(o.p_camera)) for o in scene.qr]
-    edges_bad = []
-    for e in scene.edges:
-        T = np.array(e.T_i_j, float)
-        T[:3, 3] *= 1 - s
-        edges_bad.append(dataclasses.replace(e, T_i_j=T))
+    qr_bad, edges_bad = read_with_depth_scale(scene, s)
     only_depth = dict(consider_sigma_focal_scale=1e-12, consider_sigma_principal_point_rad=1e-12, consider_sigma_k1=1e-12,
                       consider_sigma_registration_rad=1e-12, consider_sigma_registration_m=1e-12)
     clean = _solve(scene, **only_depth)

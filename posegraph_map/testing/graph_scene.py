@@ -10,6 +10,7 @@ the two tilts and the offset along its normal only) and whose measurement is noi
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +36,18 @@ class SyntheticScene:
     truth_landmarks: dict[str, np.ndarray]  # text (or text#k for planted repeats) -> p_world
     intrinsics: CameraIntrinsics = D435_640
     notes: dict = field(default_factory=dict)
+
+
+def read_with_depth_scale(scene: SyntheticScene, s: float) -> tuple[list[QRObservation], list[IcpEdge]]:
+    """The scene's QR points and ICP edges as a depth camera reading ``1 - s`` of every length would give them:
+    each camera-frame point and each edge's translation shrunk by ``1 - s`` (rotations unchanged)."""
+    qr = [dataclasses.replace(o, p_camera=(1 - s) * np.asarray(o.p_camera)) for o in scene.qr]
+    edges = []
+    for e in scene.edges:
+        T = np.array(e.T_i_j, float)
+        T[:3, 3] *= 1 - s
+        edges.append(dataclasses.replace(e, T_i_j=T))
+    return qr, edges
 
 
 def _camera_rotation(rng: np.random.Generator, max_tilt_rad: float, max_roll_rad: float) -> np.ndarray:
