@@ -276,7 +276,7 @@ def _write_extras(plan: ScanPlan, folder: Path, scale: float) -> None:
         "format": "posegraph-map/arm-dh@1", "model": plan.true_arm.name, "joint_units": "radians",
         "joints": plan.true_arm.as_rows(),
     }
-    head = "# True DH parameters of the simulated arm (load with kinematics.load_arm(path)); joints.csv holds the true link angles.\n"
+    head = "# True DH parameters of the simulated arm (schema posegraph-map/arm-dh@1); joints.csv holds the true link angles.\n"
     (folder / "arm_true.yaml").write_text(head + yaml.safe_dump(arm, sort_keys=False))
     head = ("# What the simulated arm plants between true link angles (joints.csv) and encoder readings (captures.csv q1..q6):\n"
             "# q_enc = q_link - compliance * tau_gravity / sign + backlash / 2 * sign(last move) - periodic(q) + eccentricity(q) + noise.\n")
