@@ -161,6 +161,58 @@ def _coverage(points_world: np.ndarray, wall_samples: np.ndarray, within_m: floa
     return float(np.mean(np.isfinite(d)))
 
 
+@dataclass(frozen=True)
+class BaseSimilarity:
+    """What an identifiable fit removes, in the fixed station's base frame: ``p -> scale Rz(rotation) p + (0, 0, shift)``.
+
+    ``scale`` 1 is the rigid base-z gauge; otherwise the map was ``1 / scale`` times too large
+    about the base's origin.
+    """
+
+    rotation_rad: float
+    shift_m: float
+    scale: float = 1.0
+
+    def in_world(self, T_world_base_fixed: np.ndarray) -> np.ndarray:
+        """4x4 ``T_world_base S T_base_world`` (top-left block ``scale`` times a rotation): the same map in world coordinates."""
+        S = np.eye(4)
+        S[:3, :3] = self.scale * Rz(self.rotation_rad)
+        S[2, 3] = self.shift_m
+        return T_world_base_fixed @ S @ invert(T_world_base_fixed)
+
+    @property
+    def removed_scale_percent(self) -> float:
+        """How much too large the map was (percent; negative: too small)."""
+        return float((1.0 / self.scale - 1.0) * 100.0)
+
+
+def moved_pose(S_world: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """A pose under a similarity ``S_world`` (``BaseSimilarity.in_world``): rotated, its position mapped as a point."""
+    s = float(np.cbrt(np.linalg.det(S_world[:3, :3])))
+    out = np.eye(4)
+    out[:3, :3] = (S_world[:3, :3] / s) @ T[:3, :3]
+    out[:3, 3] = S_world[:3, :3] @ T[:3, 3] + S_world[:3, 3]
+    return out
+
+
+def fit_base_similarity(C_base: np.ndarray, C_true_base: np.ndarray, with_scale: bool) -> BaseSimilarity:
+    """The base-z rotation and shift (and, ``with_scale``, one scale about the base's origin) that best move the
+    estimated camera positions ``C_base`` onto the true ones (Nx3, fixed base frame, metres), least squares."""
+    from scipy.optimize import least_squares
+
+    if not with_scale:
+        x = least_squares(lambda x: (_moved(x, C_base) - C_true_base).ravel(), np.zeros(2)).x
+        return BaseSimilarity(float(x[0]), float(x[1]))
+    x = least_squares(lambda x: (_moved(x, C_base) - C_true_base).ravel(), np.zeros(3)).x
+    return BaseSimilarity(float(x[0]), float(x[1]), float(np.exp(x[2])))
+
+
+def _moved(x: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """``A`` (Nx3, base frame) rotated by x[0] about z, scaled by exp(x[2]) when given, shifted by x[1] along z."""
+    R = A @ Rz(x[0]).T
+    return (np.exp(x[2]) * R if len(x) > 2 else R) + np.array([0.0, 0.0, x[1]])
+
+
 def without_base_z_gauge(
     estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
     T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: "Path | WallTruth | None" = None,
@@ -174,8 +226,27 @@ def without_base_z_gauge(
     mistakes), applies it to cameras and codes, and reports what is left: the part of the
     error the data could have fixed.
     """
-    from scipy.optimize import least_squares
+    return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=False)
 
+
+def without_unobservable_scale(
+    estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
+    T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: "Path | WallTruth | None" = None,
+) -> dict:
+    """As ``without_base_z_gauge``, with one more degree of freedom removed: a common length scale about the fixed base.
+
+    Scaling the world, the arm (every DH length, the hand-eye translation, the stations'
+    positions) by ``s`` and the depth camera's scale by ``1 / s`` changes no measurement: the
+    joint angles are the same, a pinhole projection does not see a scale, and the depth image
+    reads the same numbers. Only the priors (the arm's nominal lengths, the stated depth unit)
+    hold the map's overall scale. This fits the base-z rotation, shift and that scale to the
+    camera positions at once and reports what is left, with ``removed_scale_percent`` (how much
+    too large the map was).
+    """
+    return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=True)
+
+
+def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale: bool) -> dict:
     pairs = match_codes(estimated, truth)
     ids = sorted(set(T_est) & set(T_true))
     if not pairs or not ids:
@@ -185,27 +256,27 @@ def without_base_z_gauge(
     Pt = transform_points(to_base, np.array([t.center_world for _, t in pairs]))
     C = transform_points(to_base, np.array([T_est[i][:3, 3] for i in ids]))
     Ct = transform_points(to_base, np.array([T_true[i][:3, 3] for i in ids]))
-
-    def moved(x, A):
-        return A @ Rz(x[0]).T + np.array([0.0, 0.0, x[1]])
-
-    x = least_squares(lambda x: (moved(x, C) - Ct).ravel(), np.zeros(2)).x
-    qr = np.linalg.norm(moved(x, P) - Pt, axis=1) * 1e3
-    cam = np.linalg.norm(moved(x, C) - Ct, axis=1) * 1e3
+    fit = fit_base_similarity(C, Ct, with_scale)
+    x = np.array([fit.rotation_rad, fit.shift_m] + ([np.log(fit.scale)] if with_scale else []))
+    qr = np.linalg.norm(_moved(x, P) - Pt, axis=1) * 1e3
+    cam = np.linalg.norm(_moved(x, C) - Ct, axis=1) * 1e3
     extra = {}
     wall_given = isinstance(wall_ply, WallTruth) or (wall_ply is not None and Path(wall_ply).is_file())
     if map_points_world is not None and len(map_points_world) and wall_given:
-        M = transform_points(T_world_base_fixed, moved(x, transform_points(to_base, map_points_world)))
+        M = transform_points(T_world_base_fixed, _moved(x, transform_points(to_base, map_points_world)))
         m = map_accuracy(M, wall_ply if isinstance(wall_ply, WallTruth) else Path(wall_ply))
         extra = {"map_median_mm": m["median_mm"], "map_p95_mm": m["p95_mm"],
                  "map_wall_within_10mm_fraction": m["wall_within_10mm_fraction"]}
-    return {
+    out = {
         **extra,
         "qr_rmse_mm": float(np.sqrt(np.mean(qr**2))),
         "camera_position_median_mm": float(np.median(cam)),
         "removed_rotation_about_base_z_deg": float(np.degrees(x[0])),
         "removed_shift_along_base_z_mm": float(x[1] * 1e3),
     }
+    if with_scale:
+        out["removed_scale_percent"] = fit.removed_scale_percent
+    return out
 
 
 def identifiable_hand_eye(T_hand_camera_true: np.ndarray, arm_nominal, arm_true) -> np.ndarray | None:
@@ -227,7 +298,8 @@ def identifiable_accuracy(
     session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], T_hand_camera: np.ndarray,
     map_points_world: np.ndarray | None = None, wall: "WallTruth | None" = None,
 ) -> dict:
-    """The figures a method could have reached: ``without_unobservable_base_z`` and ``hand_eye_identifiable``.
+    """The figures a method could have reached: ``without_unobservable_base_z``, ``without_unobservable_scale``
+    (the common length scale removed as well) and ``hand_eye_identifiable``.
 
     Each key is present only when it can be computed: the gauge needs a fixed station and
     camera poses, the identifiable hand-eye needs joint columns and ``truth/arm_true.yaml``.
@@ -237,6 +309,9 @@ def identifiable_accuracy(
     if fixed is not None and T_world_camera:
         wall = wall if wall is not None else truth.wall_ply if truth.wall_ply.is_file() else None
         out["without_unobservable_base_z"] = without_base_z_gauge(
+            codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall
+        )
+        out["without_unobservable_scale"] = without_unobservable_scale(
             codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall
         )
     if truth.arm_yaml is not None and session.has_joints:
@@ -270,15 +345,18 @@ HELD_FRACTION = 1e-4  # an axis left with less than this share of its variance (
 
 
 def _pose_z2(T_est: dict, cov: dict, T_true: dict, G: np.ndarray) -> dict:
-    """Per-axis (err/sigma)^2 of poses moved by G: position along world axes, rotation about the pose's own axes."""
+    """Per-axis (err/sigma)^2 of poses moved by G (rigid, or a similarity): position along world axes, rotation
+    about the pose's own axes."""
     from posegraph_map.geometry import se3_log
+
+    rigid = _is_rigid(G)
 
     ids = sorted(i for i in set(T_est) & set(T_true) & set(cov) if np.all(np.isfinite(cov[i])) and np.trace(cov[i]) > 0)
     if not ids:
         return {}
     pos_err, pos_var, rot_err, rot_var = [], [], [], []
     for i in ids:
-        T = G @ T_est[i]
+        T = G @ T_est[i] if rigid else moved_pose(G, T_est[i])
         R = T[:3, :3]
         pos_err.append(T[:3, 3] - T_true[i][:3, 3])
         pos_var.append(np.diag(R @ cov[i][3:, 3:] @ R.T))
@@ -286,6 +364,15 @@ def _pose_z2(T_est: dict, cov: dict, T_true: dict, G: np.ndarray) -> dict:
         rot_var.append(np.diag(cov[i][:3, :3]))
     return {"count": len(ids), "position_xyz": _z2_axes(np.array(pos_err), np.array(pos_var)),
             "rotation_xyz": _z2_axes(np.array(rot_err), np.array(rot_var))}
+
+
+def _is_rigid(G: np.ndarray) -> bool:
+    return bool(np.isclose(np.linalg.det(G[:3, :3]), 1.0, rtol=0.0, atol=1e-9))
+
+
+def _rotation_of(G: np.ndarray) -> np.ndarray:
+    """The rotation of a rigid transform or a similarity (its scale divided out)."""
+    return G[:3, :3] if _is_rigid(G) else G[:3, :3] / np.cbrt(np.linalg.det(G[:3, :3]))
 
 
 @dataclass
@@ -329,7 +416,7 @@ def _held_fixed(est: _Estimate, frame, T_hand_camera: np.ndarray, X_identifiable
 def sigma_consistency(
     session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], cov_world_camera: dict[int, np.ndarray],
     T_world_base: dict[int, np.ndarray], cov_world_base: dict[int, np.ndarray], T_hand_camera: np.ndarray,
-    cov_hand_eye: np.ndarray, identifiable=None,
+    cov_hand_eye: np.ndarray, identifiable=None, scale_free=None,
 ) -> dict:
     """Mean (error / reported sigma)^2 per axis of QR centres, cameras, moving stations and the hand-eye (1 = honest).
 
@@ -342,6 +429,10 @@ def sigma_consistency(
     ``without_base_z_gauge``; ``gauge`` says which), and the hand-eye is compared with the
     identifiable one. ``truth``: against ``truth/`` as it is, with the covariances as reported
     (the gauge's error has no sigma, since the fixed station defines the map frame).
+    ``scale_free`` (the graph's ``backend.identifiable.ScaleFreeFrame``): a third frame, the
+    identifiable one with the common length scale removed as well (one scale about the fixed base's
+    origin fitted to the camera positions after the gauge, as ``without_unobservable_scale``;
+    the hand-eye translation scaled with it), against the covariances with that fit removed.
     """
     from posegraph_map.geometry import make_T, se3_log
 
@@ -371,6 +462,9 @@ def sigma_consistency(
         if gauge:
             G_base = make_T(Rz(np.radians(gauge["rotation_about_base_z_deg"])), [0.0, 0.0, gauge["shift_along_base_z_mm"] * 1e-3])
             frames["identifiable"] = (ident, fixed.T_world_base @ G_base @ invert(fixed.T_world_base))
+    if gauge and scale_free is not None:
+        frames["scale_free"] = _scale_free_estimate(ident, scale_free, frames["identifiable"][1], T_hand_camera,
+                                                    truth, fixed.T_world_base)
     true_stations = {k: st.T_world_base for k, st in truth.stations.items()}
     out: dict = {}
     for name, (est, G) in frames.items():
@@ -378,7 +472,7 @@ def sigma_consistency(
         pairs = [(e, t) for e, t in match_codes(est.codes, truth.qr_codes)
                  if e.cov_world is not None and np.all(np.isfinite(e.cov_world))]
         if pairs:
-            R = G[:3, :3]
+            R = _rotation_of(G)
             err = np.array([transform_points(G, e.p_world) - t.center_world for e, t in pairs])
             var = np.array([np.diag(R @ e.cov_world @ R.T) for e, _ in pairs])
             entry["qr_xyz"] = _z2_axes(err, var)
@@ -393,9 +487,36 @@ def sigma_consistency(
         out[name] = entry
     if gauge:
         out["gauge"] = gauge
+    if "scale_free" in frames:
+        s_ = float(np.cbrt(np.linalg.det(frames["scale_free"][1][:3, :3])))
+        out["scale_free"]["removed_scale_percent"] = float((1.0 / s_ - 1.0) * 100.0)
+        out["scale_free"]["scale_sigma_percent"] = float(scale_free.scale_sigma * 100.0)
     if identifiable is not None:
         out["held_fixed"] = list(identifiable.directions)
     return out
+
+
+def _scale_free_estimate(ident: _Estimate, frame, G: np.ndarray, T_hand_camera: np.ndarray, truth,
+                         T_world_base_fixed: np.ndarray) -> tuple[_Estimate, np.ndarray]:
+    """``ident`` with the scale-free covariances (``ScaleFreeFrame``), and ``G`` followed by the common scale about the
+    fixed base's origin that best moves its cameras onto the true ones (least squares, closed form)."""
+    ids = sorted(set(ident.T_world_camera) & set(truth.T_world_camera))
+    o = T_world_base_fixed[:3, 3]
+    C = np.array([transform_points(G, ident.T_world_camera[i][:3, 3]) for i in ids]) - o
+    Ct = np.array([truth.T_world_camera[i][:3, 3] for i in ids]) - o
+    s = float(np.sum(C * Ct) / np.sum(C * C)) if len(ids) else 1.0
+    S = np.eye(4)
+    S[:3, :3] *= s
+    S[:3, 3] = (1.0 - s) * o
+    codes = [MappedCode(e.text, e.p_world, frame.cov_landmarks[e.key], e.key) for e in ident.codes
+             if e.key in frame.cov_landmarks]
+    xi = ident.xi_hand_eye
+    if xi is not None:  # the hand-eye translation is as long as the arm: scaled with the map
+        xi = xi - np.concatenate([np.zeros(3), (s - 1.0) * (T_hand_camera[:3, :3].T @ T_hand_camera[:3, 3])])
+    cams = {i: T for i, T in ident.T_world_camera.items() if i in frame.cov_world_camera}
+    est = _Estimate(codes, cams, frame.cov_world_camera, ident.T_world_base, {**ident.cov_world_base, **frame.cov_world_base},
+                    xi, frame.cov_hand_eye, ident.cov_hand_eye_reported)
+    return est, S @ G
 
 
 def planted_base_gauge(session, truth) -> dict | None:
@@ -427,8 +548,10 @@ def base_gauge(arm_nominal, arm_true) -> tuple[float, float]:
 def station_accuracy(
     T_est: dict[int, np.ndarray], cov_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
     T_world_base_fixed: np.ndarray, rotation_about_base_z_deg: float = 0.0, shift_along_base_z_mm: float = 0.0,
+    removed_scale_percent: float = 0.0,
 ) -> dict:
-    """Station pose errors after the unobservable base-z gauge, and their NEES against the reported covariance.
+    """Station pose errors after the unobservable base-z gauge (and, with ``removed_scale_percent``, the common
+    length scale as ``without_unobservable_scale`` removed it), and their NEES against the reported covariance.
 
     NEES = xi^T Sigma^-1 xi with xi = Log(T_true^-1 T_est) (rotation first, the tangent the
     covariance is given in); its mean over stations is 6 when the covariances are honest.
@@ -438,6 +561,9 @@ def station_accuracy(
 
     G = T_world_base_fixed @ make_T(Rz(np.radians(rotation_about_base_z_deg)), [0.0, 0.0, shift_along_base_z_mm * 1e-3]) \
         @ invert(T_world_base_fixed)
+    S = None if removed_scale_percent == 0.0 else BaseSimilarity(
+        np.radians(rotation_about_base_z_deg), shift_along_base_z_mm * 1e-3,
+        1.0 / (1.0 + removed_scale_percent / 100.0)).in_world(T_world_base_fixed)
     rows = {}
     nees = []
     for sid in sorted(set(T_est) & set(T_true)):
@@ -447,7 +573,8 @@ def station_accuracy(
         # G T_est G^-1: the arm error that is the gauge at the fixed station sits in every station's
         # estimate (T_est = T_true E, the same E = G in base coordinates), so it is removed on both sides
         E = invert(T_world_base_fixed) @ G @ T_world_base_fixed
-        xi = se3_log(invert(T_true[sid]) @ G @ T_est[sid] @ invert(E))
+        T = G @ T_est[sid] if S is None else moved_pose(S, T_est[sid])
+        xi = se3_log(invert(T_true[sid]) @ T @ invert(E))
         try:
             e = float(xi @ np.linalg.solve(cov, xi))
         except np.linalg.LinAlgError:

@@ -121,7 +121,7 @@ def accuracy(result, truth: Truth) -> dict:
         }
     out["posegraph_map"]["sigma_consistency"] = ev.sigma_consistency(
         s, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base, g.cov_world_base,
-        g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable,
+        g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable, scale_free=getattr(g, "scale_free", None),
     )
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
                   "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},
@@ -129,20 +129,31 @@ def accuracy(result, truth: Truth) -> dict:
                                     for sid, st in s.stations.items()})}
     for key, (T_base, cov_base) in stations_T.items():
         out[key].update(station_accuracy(s, truth, out[key], T_base, cov_base))
+    sf = getattr(g, "scale_free", None)
+    stations_T["posegraph_map"] = (g.T_world_base, {**g.cov_world_base, **(sf.cov_world_base if sf is not None else {})})
+    for key, (T_base, cov_base) in stations_T.items():
+        free = station_accuracy(s, truth, out[key], T_base, cov_base, scale_free=True)
+        if free:
+            out[key]["stations_without_unobservable_scale"] = free["stations"]
     return out
 
 
-def station_accuracy(session, truth: Truth, accuracy_of_method: dict, T_world_base: dict, cov_world_base: dict) -> dict:
-    """``{"stations": ...}``: station errors and NEES in the identifiable frame (several stations only), else {}."""
+def station_accuracy(session, truth: Truth, accuracy_of_method: dict, T_world_base: dict, cov_world_base: dict,
+                     scale_free: bool = False) -> dict:
+    """``{"stations": ...}``: station errors and NEES in the identifiable frame (several stations only), else {};
+    ``scale_free``: in the frame of ``without_unobservable_scale`` (the common length scale removed too)."""
     from posegraph_map import evaluation as ev
 
     fixed = next((st for st in session.stations.values() if st.fixed), None)
     if fixed is None or len(session.stations) < 2 or not truth.stations:
         return {}
-    g = accuracy_of_method.get("without_unobservable_base_z") or {}
+    g = accuracy_of_method.get("without_unobservable_scale" if scale_free else "without_unobservable_base_z") or {}
+    if scale_free and not g:
+        return {}
     return {"stations": ev.station_accuracy(
         T_world_base, cov_world_base, {sid: st.T_world_base for sid, st in truth.stations.items()}, fixed.T_world_base,
         g.get("removed_rotation_about_base_z_deg", 0.0), g.get("removed_shift_along_base_z_mm", 0.0),
+        **({"removed_scale_percent": g.get("removed_scale_percent", 0.0)} if scale_free else {}),
     )}
 
 
@@ -168,6 +179,16 @@ def truth_summary(accuracy: dict) -> dict:
             out[f"{prefix}camera_gauge_free_error_mm"] = {"median": g["camera_position_median_mm"]}
         if "map_p95_mm" in g:
             out[f"{prefix}map_gauge_free_error_mm"] = {"p95": g["map_p95_mm"]}
+        sf = a.get("without_unobservable_scale") or {}
+        # the same with the common length scale no scan separates removed (README, "The scale-free frame")
+        if "qr_rmse_mm" in sf:
+            out[f"{prefix}qr_scale_free_error_mm"] = {"rms": sf["qr_rmse_mm"]}
+            out[f"{prefix}camera_scale_free_error_mm"] = {"median": sf["camera_position_median_mm"]}
+        if "map_p95_mm" in sf:
+            out[f"{prefix}map_scale_free_error_mm"] = {"median": sf["map_median_mm"], "p95": sf["map_p95_mm"]}
+            out[f"{prefix}map_scale_free_within_10mm_fraction"] = sf["map_wall_within_10mm_fraction"]
+        if "removed_scale_percent" in sf:
+            out[f"{prefix}scale_removed_percent"] = sf["removed_scale_percent"]
         if hi:
             out[f"{prefix}hand_eye_identifiable_translation_error_mm"] = hi["translation_mm"]
             out[f"{prefix}hand_eye_identifiable_rotation_error_deg"] = hi["rotation_deg"]
