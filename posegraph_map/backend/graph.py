@@ -111,6 +111,7 @@ class GraphResult:
     cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per capture, tangent of W (rotation first)
     sensor_consider: dict = field(default_factory=dict)  # unestimated sensor errors carried into the covariances (consider.py)
     identifiable: object | None = None  # identifiable.IdentifiableFrame when hand-eye directions are unobservable, else None
+    scale_free: object | None = None  # identifiable.ScaleFreeFrame: covariances with the common length scale removed
     depth_scale: dict = field(default_factory=dict)  # the estimated depth scale (depth_scale.py): lambda, origin_m, sigma
 
 
@@ -846,10 +847,15 @@ def refine_graph(
     if considered is not None:
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
         cov_hand_eye = cov_hand_eye + considered.added(H)
-    identifiable = None
+    identifiable = held = None
     if marginals is not None and unobservable:
-        identifiable = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
-                                           observability["unobservable"], landmarks, cov_world_base)
+        identifiable, held = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
+                                                 observability["unobservable"], landmarks, cov_world_base)
+    fixed_station = next((st for st in stations if st.fixed), None)
+    scale_free = None
+    if marginals is not None and fixed_station is not None:
+        scale_free = _scale_free_frame(graph, values, marginals, considered, held, landmarks, cov_world_base,
+                                       fixed_station.T_world_base[:3, 3])
     T_world_camera = {cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures}
     T_world_base = {st.id: (st.T_world_base.copy() if st.fixed else values.atPose3(S(st.id)).matrix()) for st in stations}
     T_hand_camera = values.atPose3(H).matrix()
@@ -891,6 +897,7 @@ def refine_graph(
         cov_world_camera=cov_world_camera,
         sensor_consider=consider_report,
         identifiable=identifiable,
+        scale_free=scale_free,
         depth_scale=depth_scale_result,
     )
 
@@ -1041,9 +1048,10 @@ def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendCo
 
 
 def _identifiable_frame(graph, values, marginals, considered: _Considered | None, cov_prior, unobservable, names,
-                        landmarks, cov_world_base) -> object:
+                        landmarks, cov_world_base) -> tuple[object, tuple]:
     """Covariances (consider share included) with the unobservable hand-eye coordinates held fixed, and every
-    variable's response to them (``identifiable.py``), from the solved graph's own linearisation."""
+    variable's response to them (``identifiable.py``), from the solved graph's own linearisation; and
+    ``(B, M, conditioned consider sensitivities, F)`` for ``_scale_free_frame``."""
     from posegraph_map.backend import consider, identifiable as ident
 
     F = ident.functionals(cov_prior, unobservable)
@@ -1073,6 +1081,61 @@ def _identifiable_frame(graph, values, marginals, considered: _Considered | None
         if values.exists(S(sid)):
             frame.cov_world_base[sid] = cov(S(sid))
             frame.response_stations[sid] = B[columns[S(sid)]]
+    return frame, (B, M, S_held, F)
+
+
+def _scale_free_frame(graph, values, marginals, considered: _Considered | None, held, landmarks, cov_world_base,
+                      origin: np.ndarray) -> object:
+    """Covariances (consider share included; with the held hand-eye coordinates held, when there are any) of what is
+    left once the common length scale fitted to the cameras is removed (``identifiable.ScaleFreeFrame``)."""
+    from posegraph_map.backend import consider, identifiable as ident
+
+    A_, _ = vce.whitened_system(graph, values)
+    columns = consider.key_columns(values)
+    n = A_.shape[1]
+    cameras = {int(gtsam.Symbol(k).index()): k for k in values.keys() if gtsam.Symbol(k).chr() == ord("c")}
+    T_cam = {cid: values.atPose3(k).matrix() for cid, k in cameras.items()}
+    f = ident.scale_functional(n, {cid: columns[k] for cid, k in cameras.items()}, T_cam, origin)
+    g = np.zeros(n)
+    for cid, k in cameras.items():
+        g[columns[k]] = ident.scale_generator_pose(T_cam[cid], origin)
+    for sid in cov_world_base:
+        if values.exists(S(sid)):
+            g[columns[S(sid)]] = ident.scale_generator_pose(values.atPose3(S(sid)).matrix(), origin)
+    for j, lm in enumerate(landmarks):
+        if values.exists(L(j)):
+            g[columns[L(j)]] = np.asarray(lm.p_world, float) - origin
+    g[columns[H]] = ident.scale_generator_hand_eye(values.atPose3(H).matrix())
+    u = consider.solve_normal(A_, f[:, None])[:, 0]  # Sigma f
+    S_ = None if considered is None else considered.S
+    if held is not None:
+        B, M, S_held, _ = held
+        u = u - B @ (M @ (B.T @ f))  # Sigma f with the held coordinates held
+        S_ = S_held
+    v = float(f @ u)
+    S_free = None if S_ is None else ident.sensitivities_without_scale(S_, f, g)
+
+    def cov(key: int) -> np.ndarray:
+        c = marginals.marginalCovariance(key)
+        if held is not None:
+            c = ident.conditioned(c, held[0][columns[key]], held[1])
+        c = ident.without_scale(c, g[columns[key]], u[columns[key]], v)
+        return c if S_free is None else c + consider.added_covariance(S_free, columns, key, considered.sigmas)
+
+    c_he = cov(H)
+    if held is not None:
+        P = np.eye(6) - held[0][columns[H]] @ held[3].T  # as the identifiable frame: none along the held coordinates
+        c_he = P @ c_he @ P.T
+    frame = ident.ScaleFreeFrame(np.asarray(origin, float).copy(), float(np.sqrt(max(v, 0.0))), c_he)
+    for j, lm in enumerate(landmarks):
+        if values.exists(L(j)):
+            frame.cov_landmarks[lm.key] = cov(L(j))
+            frame.p_landmarks[lm.key] = np.asarray(lm.p_world, float).copy()
+    for cid, k in cameras.items():
+        frame.cov_world_camera[cid] = cov(k)
+    for sid in cov_world_base:
+        if values.exists(S(sid)):
+            frame.cov_world_base[sid] = cov(S(sid))
     return frame
 
 

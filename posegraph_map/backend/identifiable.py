@@ -84,3 +84,69 @@ def conditioned_sensitivities(S: np.ndarray, B: np.ndarray, F: np.ndarray, hand_
     holding them, the rest moves by ``s - B F^T s_h`` (exact for the linearised system).
     """
     return S - B @ (F.T @ S[hand_eye])
+
+
+# --------------------------------------------------------------------------- the common length scale
+
+
+@dataclass
+class ScaleFreeFrame:
+    """Covariances of what is left of each variable once one common length scale is removed from the map.
+
+    Scaling the world, the arm and the hand-eye translation by ``s`` and the depth camera by
+    ``1 / s`` changes no measurement, so only the priors hold the map's scale, and the
+    identifiable figures (``evaluation.without_unobservable_scale``) remove it: they fit a scale
+    about the fixed base's origin to the camera positions. To first order that fit is
+    ``k = f^T x`` (``f``: ``scale_functional``) and it moves every variable by ``-g_x k``
+    (``g``: ``scale_generator``, the variable's change per unit of log scale), so the error
+    left is ``(I - g f^T) e`` and its covariance
+
+        Sigma_xx - g_x u_x^T - u_x g_x^T + (f^T u) g_x g_x^T,   u = Sigma f
+
+    (a projection; where the graph's response to the scale is itself a pure scale, ``u = (f^T u) g``,
+    it is the conditioning ``Sigma_xx - u_x u_x^T / (f^T u)``). The consider share is carried
+    with the same fit removed, ``S - g (f^T S)``: a depth-scale error's response that is a
+    scale of the map no longer counts, its distortion of the map does.
+    """
+
+    origin_m: np.ndarray  # the fixed base's origin (world, m): the scale's centre
+    scale_sigma: float  # sigma of the fitted scale (fraction) as the graph sees it
+    cov_hand_eye: np.ndarray  # 6x6 (rotation first)
+    cov_landmarks: dict[str, np.ndarray] = field(default_factory=dict)  # landmark key -> 3x3 (world, m^2)
+    p_landmarks: dict[str, np.ndarray] = field(default_factory=dict)  # key -> the estimate these belong to
+    cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # capture -> 6x6 (right tangent)
+    cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # moving station -> 6x6
+
+
+def scale_generator_pose(T_world_x: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """6-vector (rotation first, right tangent): a world pose's change per unit of log scale about ``origin``."""
+    return np.concatenate([np.zeros(3), T_world_x[:3, :3].T @ (T_world_x[:3, 3] - origin)])
+
+
+def scale_generator_hand_eye(T_hand_camera: np.ndarray) -> np.ndarray:
+    """6-vector: the hand-eye's change per unit of log scale (its translation scales with the arm)."""
+    return np.concatenate([np.zeros(3), T_hand_camera[:3, :3].T @ T_hand_camera[:3, 3]])
+
+
+def scale_functional(n: int, camera_columns: dict[int, slice], T_world_camera: dict[int, np.ndarray],
+                     origin: np.ndarray) -> np.ndarray:
+    """n-vector ``f``: the least-squares log scale of the camera positions about ``origin``, to first order ``f^T x``."""
+    f = np.zeros(n)
+    total = 0.0
+    for cid, cols in camera_columns.items():
+        g = scale_generator_pose(T_world_camera[cid], origin)
+        f[cols] = g
+        total += float(g @ g)
+    return f / total if total > 0 else f
+
+
+def without_scale(cov: np.ndarray, g_x: np.ndarray, u_x: np.ndarray, v: float) -> np.ndarray:
+    """A variable's covariance with the fitted common scale removed: ``Sigma - g u^T - u g^T + v g g^T``."""
+    g_x, u_x = np.asarray(g_x, float)[:, None], np.asarray(u_x, float)[:, None]
+    out = cov - g_x @ u_x.T - u_x @ g_x.T + v * (g_x @ g_x.T)
+    return 0.5 * (out + out.T)
+
+
+def sensitivities_without_scale(S: np.ndarray, f: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Consider sensitivities (n x m) with the fitted scale removed: ``S - g (f^T S)``."""
+    return S - np.outer(g, f @ S)
