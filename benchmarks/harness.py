@@ -109,7 +109,8 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     g = full.graph
     ours_codes = outcomes[0].codes
     honesty = ev.sigma_consistency(session, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base,
-                                   g.cov_world_base, g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable)
+                                   g.cov_world_base, g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable,
+                                   scale_free=g.scale_free)
     calib = full.arm_calibration or {}
     return {
         "sigma_consistency": honesty,

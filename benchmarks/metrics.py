@@ -15,7 +15,8 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
 
     With the ``session``, also the figures no method can beat: after removing the fixed base's
     unobservable z rotation and shift (``gauge_free_*``), and the hand-eye error against the
-    identifiable hand-eye (``identifiable_hand_eye_*``); see ``posegraph_map.evaluation``.
+    identifiable hand-eye (``identifiable_hand_eye_*``), and with the common length scale no scan
+    separates removed as well (``scale_free_*``, ``removed_scale_percent``); see ``posegraph_map.evaluation``.
     """
     nan = float("nan")
     row: dict = {"method": outcome.name, "family": outcome.family, "seconds": outcome.seconds, "error": outcome.error}
@@ -54,6 +55,11 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
                gauge_free_wall_within_10mm=g.get("map_wall_within_10mm_fraction", nan),
                gauge_rotation_deg=g.get("removed_rotation_about_base_z_deg", nan),
                gauge_shift_mm=g.get("removed_shift_along_base_z_mm", nan))
+    sf = extra.get("without_unobservable_scale", {})
+    row.update(scale_free_qr_rmse_mm=sf.get("qr_rmse_mm", nan), scale_free_camera_median_mm=sf.get("camera_position_median_mm", nan),
+               scale_free_map_p95_mm=sf.get("map_p95_mm", nan),
+               scale_free_wall_within_10mm=sf.get("map_wall_within_10mm_fraction", nan),
+               removed_scale_percent=sf.get("removed_scale_percent", nan))
     row["detail"] = outcome.detail
     return row
 

@@ -7,8 +7,9 @@ Each run is ``SCENARIO@SEED`` or ``SCENARIO@SEED=FOLDER`` (a session already sim
 ``posegraph-map simulate SCENARIO FOLDER --seed SEED``); other sessions are simulated into
 the cache first (as the main benchmark does), every method is scored by ``benchmarks.metrics.evaluate`` (the project's
 evaluation), and the section between the multi-station markers of BENCHMARKS.md is
-replaced (the rest of the file is left as it is). Figures: truth frame and identifiable
-frame (``without_unobservable_base_z``: the fixed base's z rotation / shift removed).
+replaced (the rest of the file is left as it is). Figures: truth frame, identifiable
+frame (``without_unobservable_base_z``: the fixed base's z rotation / shift removed) and scale-free
+frame (``without_unobservable_scale``: one common length scale about the fixed base removed too).
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
         "load_average": [load_before, os.getloadavg()[0]], "rows": rows, "station_links": links,
         "advice": full.station_links.advice if full.station_links is not None else [],
         "station_nees": acc["posegraph_map"].get("stations", {}), "pair_factor_errors": factor_errors,
+        "station_nees_scale_free": acc["posegraph_map"].get("stations_without_unobservable_scale", {}),
         "undetermined_warnings": [w for w in full.warnings if "not determined by the data" in w],
     }
 
@@ -121,19 +123,28 @@ def table(results: list[dict]) -> str:
            if any(r.get("folder") for r in results) else "")
         + "). Identifiable frame = after removing the fixed base's z rotation / shift that no scan can observe "
         "(`without_unobservable_base_z` in report.json); within 10 mm = share of the true wall's area with a map point "
-        "within 10 mm (identifiable frame). Time: posegraph-map's `refine` wall clock (machine load in brackets).", "",
-        "| session | method | QR RMSE mm | QR RMSE identifiable mm | camera median mm | camera median identifiable mm "
-        "| map p95 mm | map p95 identifiable mm | wall within 10 mm | codes found |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "within 10 mm (identifiable frame). Scale-free = the identifiable frame with one common length scale about "
+        "the fixed base removed as well (`without_unobservable_scale`: no scan separates the map's scale from the "
+        "arm's and the depth camera's together; README, 'The scale-free frame'); scale removed = how much too large "
+        "the map was. Time: posegraph-map's `refine` wall clock (machine load in brackets).", "",
+        "| session | method | QR RMSE mm | QR RMSE identifiable mm | QR RMSE scale-free mm | camera median mm "
+        "| camera median identifiable mm | camera median scale-free mm | map p95 mm | map p95 identifiable mm "
+        "| map p95 scale-free mm | wall within 10 mm | wall within 10 mm scale-free | scale removed % | codes found |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         name = f"`{r['scenario']}` seed {r['seed']} ({r['captures']} captures, {r['stations']} stations, {r['resolution']})"
         for row in r["rows"]:
+            nan = float("nan")
             lines.append(
                 f"| {name} | {METHODS.get(row['method'], row['method'])} | {_f(row['qr_rmse_mm'], 2)} | "
-                f"{_f(row['gauge_free_qr_rmse_mm'], 2)} | {_f(row['camera_position_median_mm'], 2)} | "
-                f"{_f(row['gauge_free_camera_median_mm'], 2)} | {_f(row['map_p95_mm'], 2)} | {_f(row['gauge_free_map_p95_mm'], 2)} | "
-                f"{_f(100 * row.get('gauge_free_wall_within_10mm', float('nan')), 0)} % | {row['codes_found']}/{row['codes_true']} |"
+                f"{_f(row['gauge_free_qr_rmse_mm'], 2)} | {_f(row.get('scale_free_qr_rmse_mm', nan), 2)} | "
+                f"{_f(row['camera_position_median_mm'], 2)} | {_f(row['gauge_free_camera_median_mm'], 2)} | "
+                f"{_f(row.get('scale_free_camera_median_mm', nan), 2)} | {_f(row['map_p95_mm'], 2)} | "
+                f"{_f(row['gauge_free_map_p95_mm'], 2)} | {_f(row.get('scale_free_map_p95_mm', nan), 2)} | "
+                f"{_f(100 * row.get('gauge_free_wall_within_10mm', nan), 0)} % | "
+                f"{_f(100 * row.get('scale_free_wall_within_10mm', nan), 0)} % | {_f(row.get('removed_scale_percent', nan), 3)} | "
+                f"{row['codes_found']}/{row['codes_true']} |"
             )
             name = ""
     lines += ["", "| session | code | refine s (load) | station pairs registered | pairs with undetermined directions | "
@@ -144,6 +155,7 @@ def table(results: list[dict]) -> str:
         links = r.get("station_links") or {}
         free = [f"{p['stations'][0]}-{p['stations'][1]}: {', '.join(p['undetermined'])}" for p in links.get("pairs", []) if p["undetermined"]]
         nees = (r.get("station_nees") or {}).get("nees_mean")
+        nees_sf = (r.get("station_nees_scale_free") or {}).get("nees_mean")
         advice = "<br>".join(r.get("advice") or []) or "none"
         chi = ", ".join(f"{f['stations'][0]}-{f['stations'][1]}: {f['chi2_per_rank']:.1f} (rank {f['rank']})"
                         for f in r.get("pair_factor_errors") or []) or "–"
@@ -151,7 +163,8 @@ def table(results: list[dict]) -> str:
         st_err = ", ".join(f"{k}: {v['translation_mm']:.0f}" for k, v in per.items()) or "–"
         lines.append(
             f"| `{r['scenario']}` seed {r['seed']} | {r.get('commit', '?')} | {r['seconds']:.0f} ({r['load_average'][0]:.0f}-{r['load_average'][1]:.0f}) | "
-            f"{len(links.get('factors', []))} | {'<br>'.join(free) or 'none'} | {len(r['undetermined_warnings'])} | {_f(nees, 2)} | "
+            f"{len(links.get('factors', []))} | {'<br>'.join(free) or 'none'} | {len(r['undetermined_warnings'])} | {_f(nees, 2)}"
+            f"{f' (scale-free {nees_sf:.2f})' if nees_sf is not None else ''} | "
             f"{chi} | {st_err} | {advice} |"
         )
     lines += ["", "Targets of issue 14 on `large` (identifiable frame):", "",

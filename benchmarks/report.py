@@ -531,7 +531,9 @@ def honesty_lines(acc: dict) -> list[str]:
     if held:
         out[0] = out[0][:-1] + f"; held here: {', '.join(held)}:"
     rows = []
-    for frame in ("identifiable", "truth"):
+    for frame in ("identifiable", "scale_free", "truth"):
+        if frame not in sc:
+            continue
         e = sc.get(frame, {})
         rows.append([frame, _z2_cell(_z2(e, "qr_xyz")), _z2_cell(_z2(e, "cameras", "position_xyz")),
                      _z2_cell(_z2(e, "cameras", "rotation_xyz")), _z2_cell(_z2(e, "hand_eye", "translation_xyz")),
@@ -562,52 +564,92 @@ def _seed_rows(results: dict) -> dict[str, list[tuple[str, dict]]]:
 
 
 def per_seed_section(results: dict) -> list[str]:
-    """Per scenario and seed: posegraph-map's identifiable figures, the paper method's, and the sigma consistency."""
+    """Per scenario and seed: posegraph-map's identifiable and scale-free figures, the paper method's, and the sigma
+    consistency in both frames."""
     md = ["## Accuracy per seed (issue 15 targets)", "",
           "posegraph-map on each simulator seed of the accuracy scenarios (new simulator: the arm and camera as built, "
           "truth/arm_errors.yaml and truth/sensor_errors.yaml). Gauge-free = after removing the unobservable rotation "
-          "about and shift along the fixed base's z axis (fitted to the cameras); hand-eye against the identifiable "
-          "hand-eye. Sigma consistency: mean (error / sigma)² per axis x / y / z in the identifiable frame (the base-z "
+          "about and shift along the fixed base's z axis (fitted to the cameras); scale-free = the same fit with one "
+          "common length scale about the fixed base's origin as well (`without_unobservable_scale`: scaling the world, "
+          "the arm and the hand-eye by s and the depth camera by 1/s changes no measurement; README, 'The scale-free "
+          "frame'); scale removed = how much too large the map was. Hand-eye against the identifiable hand-eye. "
+          "Sigma consistency: mean (error / sigma)² per axis x / y / z, in the identifiable frame (the base-z "
           "gauge as planted, i.e. the true joint-1 offset and d1, not fitted to the errors being judged; where the "
           "motion leaves hand-eye directions unobservable, `degenerate`, with them held: `held` = an axis held fixed, "
-          "left out of the mean). Targets "
+          "left out of the mean) and in the scale-free frame (that, then one scale fitted to the cameras, against the "
+          "covariances with that fit removed: `backend.identifiable.ScaleFreeFrame`). Targets "
           "(issue 15, `paper`, mean over seeds): QR ≤ 2 mm, camera ≤ 2 mm, hand-eye ≤ 1 mm / 0.1°, map p95 ≤ 4 mm, "
           "≥ 4× the paper's method in QR RMSE, sigma consistency 0.5-2 on every axis; `faults` and `degenerate` "
           "within 1.5× of that.", ""]
-    header = ["scenario", "seed", "QR RMSE mm", "QR gauge-free mm", "paper method QR gauge-free mm", "× paper",
-              "camera median gauge-free mm", "hand-eye vs identifiable mm / °", "map p95 gauge-free mm",
-              "σ-consistency QR", "σ-consistency camera positions", "σ-consistency camera rotations",
-              "σ-consistency hand-eye translation; rotation"]
+    header = ["scenario", "seed", "QR RMSE mm", "QR gauge-free mm", "QR scale-free mm", "paper method QR gauge-free / "
+              "scale-free mm", "× paper gauge-free / scale-free", "camera median gauge-free / scale-free mm",
+              "hand-eye vs identifiable mm / °", "map p95 gauge-free / scale-free mm", "wall within 10 mm scale-free",
+              "scale removed %"]
+    sigma_header = ["scenario", "seed", "frame", "σ-consistency QR", "σ-consistency camera positions",
+                    "σ-consistency camera rotations", "σ-consistency hand-eye translation; rotation"]
+    frames = (("identifiable", "identifiable"), ("scale_free", "scale-free"))
     for scenario, seeds in _seed_rows(results).items():
-        rows, keep = [], []
+        rows, sigma_rows, keep = [], [], []
         for seed, acc in seeds:
             ours, paper = _row(acc["rows"], "posegraph-map"), _row(acc["rows"], "paper method")
             if ours is None:
                 continue
-            sc = acc.get("sigma_consistency", {}).get("identifiable", {})
             k = ratio(paper["gauge_free_qr_rmse_mm"], ours["gauge_free_qr_rmse_mm"]) if paper else float("nan")
-            z_qr, z_cam = _z2(sc, "qr_xyz"), _z2(sc, "cameras", "position_xyz")
-            z_he = (_z2(sc, "hand_eye", "translation_xyz") or []) + (_z2(sc, "hand_eye", "rotation_xyz") or [])
-            z_rot = _z2(sc, "cameras", "rotation_xyz")
-            keep.append((ours, paper, k, z_qr, z_cam, z_he, z_rot))
-            rows.append([f"`{scenario}`", seed, _f(ours["qr_rmse_mm"], 2), _f(ours["gauge_free_qr_rmse_mm"], 2),
-                         _f(paper["gauge_free_qr_rmse_mm"], 2) if paper else "–", _f(k, 1),
-                         _f(ours["gauge_free_camera_median_mm"], 2),
-                         f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}",
-                         _f(ours["gauge_free_map_p95_mm"], 2), _z2_cell(z_qr), _z2_cell(z_cam), _z2_cell(z_rot),
-                         _z2_cell(z_he[:3]) + "; " + _z2_cell(z_he[3:]) if z_he else "–"])
+            k_sf = ratio(paper.get("scale_free_qr_rmse_mm", float("nan")),
+                         ours.get("scale_free_qr_rmse_mm", float("nan"))) if paper else float("nan")
+            z = {name: _sigma_axes(acc.get("sigma_consistency", {}).get(name, {})) for name, _ in frames}
+            keep.append((ours, paper, k, k_sf, z))
+            rows.append(_seed_row(scenario, seed, ours, paper, k, k_sf))
+            for name, label in frames:
+                if acc.get("sigma_consistency", {}).get(name):
+                    sigma_rows.append([f"`{scenario}`", seed, label, *_sigma_cells(z[name])])
         if len(keep) > 1:
-            mean = lambda key: float(np.nanmean([o[key] for o, *_ in keep]))  # noqa: E731
-            mz = lambda idx: _mean_axes([z[idx] for z in keep]) if all(z[idx] for z in keep) else None  # noqa: E731
-            z_he = mz(5)
-            rows.append([f"`{scenario}`", "**mean**", _f(mean("qr_rmse_mm"), 2), _f(mean("gauge_free_qr_rmse_mm"), 2),
-                         _f(float(np.nanmean([p["gauge_free_qr_rmse_mm"] for _, p, *_ in keep if p])), 2),
-                         _f(float(np.nanmean([k for _, _, k, *_ in keep])), 1), _f(mean("gauge_free_camera_median_mm"), 2),
-                         f"{_f(mean('identifiable_hand_eye_mm'), 2)} / {_f(mean('identifiable_hand_eye_deg'), 3)}",
-                         _f(mean("gauge_free_map_p95_mm"), 2), _z2_cell(mz(3)), _z2_cell(mz(4)), _z2_cell(mz(6)),
-                         _z2_cell(z_he[:3]) + "; " + _z2_cell(z_he[3:]) if z_he else "–"])
+            mean = lambda key: float(np.nanmean([o.get(key, float("nan")) for o, *_ in keep]))  # noqa: E731
+            pmean = lambda key: float(np.nanmean([p.get(key, float("nan")) for _, p, *_ in keep if p]))  # noqa: E731
+            rows.append(_seed_row(scenario, "**mean**", {k_: mean(k_) for k_ in keep[0][0] if _numeric(keep[0][0][k_])},
+                                  {k_: pmean(k_) for k_ in (keep[0][1] or {}) if _numeric(keep[0][1][k_])} if keep[0][1] else None,
+                                  float(np.nanmean([x[2] for x in keep])), float(np.nanmean([x[3] for x in keep]))))
+            for name, label in frames:
+                per = [x[4][name] for x in keep]
+                if all(all(v is not None for v in p) for p in per):
+                    sigma_rows.append([f"`{scenario}`", "**mean**", label,
+                                       *_sigma_cells([_mean_axes([p[i] for p in per]) for i in range(5)])])
         md += [table(header, rows), ""]
+        if sigma_rows:
+            md += [table(sigma_header, sigma_rows), ""]
     return md
+
+
+def _numeric(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _seed_row(scenario: str, seed, ours: dict, paper: dict | None, k: float, k_sf: float) -> list[str]:
+    nan = float("nan")
+    g = lambda d, key: d.get(key, nan) if d else nan  # noqa: E731
+    return [f"`{scenario}`", seed, _f(ours["qr_rmse_mm"], 2), _f(ours["gauge_free_qr_rmse_mm"], 2),
+            _f(g(ours, "scale_free_qr_rmse_mm"), 2),
+            f"{_f(g(paper, 'gauge_free_qr_rmse_mm'), 2)} / {_f(g(paper, 'scale_free_qr_rmse_mm'), 2)}" if paper else "–",
+            f"{_f(k, 1)} / {_f(k_sf, 1)}",
+            f"{_f(ours['gauge_free_camera_median_mm'], 2)} / {_f(g(ours, 'scale_free_camera_median_mm'), 2)}",
+            f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}",
+            f"{_f(ours['gauge_free_map_p95_mm'], 2)} / {_f(g(ours, 'scale_free_map_p95_mm'), 2)}",
+            _percent(g(ours, "scale_free_wall_within_10mm")), _f(g(ours, "removed_scale_percent"), 3)]
+
+
+def _percent(fraction: float) -> str:
+    return f"{100 * fraction:.1f} %" if math.isfinite(fraction) else "–"
+
+
+def _sigma_axes(sc: dict) -> list[list[float | None] | None]:
+    """[QR, camera positions, camera rotations, hand-eye translation, hand-eye rotation] per-axis lists of one frame."""
+    return [_z2(sc, "qr_xyz"), _z2(sc, "cameras", "position_xyz"), _z2(sc, "cameras", "rotation_xyz"),
+            _z2(sc, "hand_eye", "translation_xyz"), _z2(sc, "hand_eye", "rotation_xyz")]
+
+
+def _sigma_cells(z: list) -> list[str]:
+    return [_z2_cell(z[0]), _z2_cell(z[1]), _z2_cell(z[2]),
+            (_z2_cell(z[3]) + "; " + _z2_cell(z[4])) if z[3] or z[4] else "–"]
 
 
 def _replace_section(text: str, head: str, body: str, after: str | None = None) -> str:

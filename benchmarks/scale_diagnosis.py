@@ -19,9 +19,10 @@ For each run folder (``posegraph-map run SESSION --out OUT``) this prints, from 
   origin, and that scale (percent; positive: the map is too large);
 * the planted depth-scale error (``truth/sensor_errors.yaml``, the simulator's) where there is one.
 
-A diagnosis, not a figure of merit: the targets are stated in the identifiable frame, which
-keeps the scale. It separates what joins the stations (left after the scale) from what fixes the
-map's length reference (the scale itself).
+Both fits are the library's (``posegraph_map.evaluation``), the same report.json gives as
+``without_unobservable_base_z`` and ``without_unobservable_scale``: this reads a finished run's CSVs,
+so it needs no re-run. It separates what joins the stations (left after the scale) from what fixes
+the map's length reference (the scale itself).
 """
 
 from __future__ import annotations
@@ -41,52 +42,21 @@ def _read_codes(path: Path):
         return [MappedCode(r["text"], np.array([float(r[c]) for c in "xyz"]), None) for r in csv.DictReader(f)]
 
 
-def gauge_fit(C: np.ndarray, C_true: np.ndarray, P: np.ndarray, P_true: np.ndarray, with_scale: bool) -> dict:
-    """Fit the base-z rotation and shift (and, ``with_scale``, one scale about the base origin) to the cameras.
-
-    ``C``/``P`` (Nx3, base frame, metres): estimated camera positions and code centres; ``*_true``
-    the truth's. Returns the QR RMSE and camera median (mm) after the fit and the map's scale error
-    in percent (positive: the estimated map is too large).
-    """
-    from scipy.optimize import least_squares
-
-    from posegraph_map.evaluation import Rz
-
-    def moved(x, A):
-        return np.exp(x[2]) * (A @ Rz(x[0]).T) + np.array([0.0, 0.0, x[1]])
-
-    def full(x):
-        return x if with_scale else np.array([x[0], x[1], 0.0])
-
-    x = full(least_squares(lambda x: (moved(full(x), C) - C_true).ravel(), np.zeros(3 if with_scale else 2)).x)
-    return {
-        "qr_rmse_mm": float(np.sqrt(np.mean(np.sum((moved(x, P) - P_true) ** 2, axis=1))) * 1e3),
-        "camera_position_median_mm": float(np.median(np.linalg.norm(moved(x, C) - C_true, axis=1)) * 1e3),
-        "scale_error_percent": float(np.expm1(-x[2]) * 100.0),  # the fit shrinks the map by exp(x2): it was exp(-x2) large
-    }
-
-
 def diagnose(session_dir: Path, out_dir: Path) -> dict:
-    """The identifiable QR RMSE and camera median (mm), without and with a common scale, and that scale."""
-    from posegraph_map.evaluation import match_codes
-    from posegraph_map.geometry import invert, transform_points
+    """The identifiable QR RMSE and camera median (mm), without and with a common scale, and that scale
+    (``evaluation.without_base_z_gauge`` and ``evaluation.without_unobservable_scale``, as report.json has them)."""
+    from posegraph_map import evaluation as ev
     from posegraph_map.session import load_session, load_truth, read_cameras_csv
 
     session, truth = load_session(session_dir), load_truth(session_dir)
     if truth is None:
         raise SystemExit(f"{session_dir}: no truth/ folder")
     fixed = next(st for st in session.stations.values() if st.fixed)
-    to_base = invert(fixed.T_world_base)
     T_est = read_cameras_csv(out_dir / "cameras.csv")
-    ids = sorted(set(T_est) & set(truth.T_world_camera))
-    pairs = match_codes(_read_codes(out_dir / "qr_map.csv"), truth.qr_codes)
-    C = transform_points(to_base, np.array([T_est[i][:3, 3] for i in ids]))
-    Ct = transform_points(to_base, np.array([truth.T_world_camera[i][:3, 3] for i in ids]))
-    P = transform_points(to_base, np.array([e.p_world for e, _ in pairs]))
-    Pt = transform_points(to_base, np.array([t.center_world for _, t in pairs]))
-    out = {"codes": len(pairs), "cameras": len(ids)}
-    for name, with_scale in (("identifiable", False), ("identifiable_and_scale", True)):
-        out[name] = gauge_fit(C, Ct, P, Pt, with_scale)
+    codes = _read_codes(out_dir / "qr_map.csv")
+    args = (codes, truth.qr_codes, T_est, truth.T_world_camera, fixed.T_world_base)
+    out = {"codes": len(ev.match_codes(codes, truth.qr_codes)), "cameras": len(set(T_est) & set(truth.T_world_camera)),
+           "identifiable": ev.without_base_z_gauge(*args), "identifiable_and_scale": ev.without_unobservable_scale(*args)}
     planted = session_dir / "truth" / "sensor_errors.yaml"
     if planted.is_file():
         import yaml
@@ -107,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         a, b = d["identifiable"], d["identifiable_and_scale"]
         planted = d.get("planted_depth_scale_error_percent")
         print(f"{out_dir} | {d['codes']} | {a['qr_rmse_mm']:.2f} / {a['camera_position_median_mm']:.2f} | "
-              f"{b['qr_rmse_mm']:.2f} / {b['camera_position_median_mm']:.2f} | {b['scale_error_percent']:+.3f} | "
+              f"{b['qr_rmse_mm']:.2f} / {b['camera_position_median_mm']:.2f} | {b['removed_scale_percent']:+.3f} | "
               f"{'-' if planted is None else f'{planted:+.3f}'}")
     return 0
 

@@ -101,12 +101,14 @@ def test_charts_skip_when_nothing_is_plottable(tmp_path):
 def _seed_point(qr, z2_qr):
     ours = {**_row("posegraph-map", "posegraph-map", qr, 4.0, 1.0, 0.1), "gauge_free_qr_rmse_mm": qr,
             "gauge_free_camera_median_mm": 1.5, "identifiable_hand_eye_mm": 0.5, "identifiable_hand_eye_deg": 0.05,
-            "gauge_free_map_p95_mm": 3.5}
-    paper = {**_row("paper method", "paper", 10.0, 9.0, 7.0, 1.0), "gauge_free_qr_rmse_mm": 10.0}
+            "gauge_free_map_p95_mm": 3.5, "scale_free_qr_rmse_mm": qr / 2, "scale_free_camera_median_mm": 1.0,
+            "scale_free_map_p95_mm": 3.0, "scale_free_wall_within_10mm": 0.95, "removed_scale_percent": 0.2}
+    paper = {**_row("paper method", "paper", 10.0, 9.0, 7.0, 1.0), "gauge_free_qr_rmse_mm": 10.0, "scale_free_qr_rmse_mm": 8.0}
     ident = {"qr_xyz": z2_qr, "cameras": {"position_xyz": [1.0, 1.0, 1.0], "rotation_xyz": [1.0, 1.0, 1.0]},
              "hand_eye": {"translation_xyz": [1.0, 2.0, 3.0], "rotation_xyz": [0.5, 0.5, 0.5]}}
     return {"captures": 25, "stations": 1, "codes_true": 10, "qr_observations": 80, "icp_edges": 40, "rows": [ours, paper],
-            "sigma_consistency": {"identifiable": ident, "truth": ident},
+            "sigma_consistency": {"identifiable": ident, "truth": ident,
+                                  "scale_free": {**ident, "qr_xyz": [2 * v for v in z2_qr]}},
             "sensor_consider": {"parameters": {"depth_scale_error": 0.004}, "landmark_added_sigma_median_m": 0.002}}
 
 
@@ -123,9 +125,12 @@ def test_accuracy_only_rewrites_its_sections_and_keeps_every_other(tmp_path):
     for kept in ("intro", "old targets", "speed owner's text", "stations text"):
         assert text.count(kept) == 1
     assert text.index("## Accuracy: `paper`") < text.index("## Accuracy per seed") < text.index("## End to end")
-    # per seed: both seeds and their mean (QR 3.00, 10 / 2 and 10 / 4 -> 3.8x, z2 2 / 2 / 2)
-    assert "| `paper` | **mean** | 3.00 | 3.00 | 10.00 | 3.8 |" in text
-    assert "2.00 / 2.00 / 2.00" in text
+    # per seed: both seeds and their mean (QR 3.00, 10 / 2 and 10 / 4 -> 3.8x, z2 2 / 2 / 2; scale-free QR 1.00 and
+    # 2.00 -> 1.50, the paper's 8.00, 8 / 1 and 8 / 2 -> 6.0x; its z2 twice the identifiable one: 4 / 4 / 4)
+    assert "| `paper` | **mean** | 3.00 | 3.00 | 1.50 | 10.00 / 8.00 | 3.8 / 6.0 | 1.50 / 1.00 |" in text
+    assert "| `paper` | **mean** | identifiable | 2.00 / 2.00 / 2.00 |" in text
+    assert "| `paper` | **mean** | scale-free | 4.00 / 4.00 / 4.00 |" in text
+    assert "| 95.0 % | 0.200 |" in text
     assert "--accuracy-only --seeds 1" in text
     rp.write_accuracy_sections(results, out, tmp_path / "docs")  # idempotent
     assert out.read_text() == text
@@ -149,7 +154,8 @@ def test_a_per_seed_run_of_the_base_seed_replaces_its_row_and_the_sections_hones
     assert "0.50 / 0.50 / 0.50" in section and "1.00 / 2.00 / 3.00" not in section  # ... its honesty is the new one
     assert section.count("Sigma consistency of posegraph-map") == 1 and "commit `def`" in section
     seeds = text[text.index("## Accuracy per seed"):]
-    assert seeds.count("| `paper` | 0 |") == 1 and "| `paper` | 0 | 6.00 |" in seeds  # seed 0 once, the new point
+    assert seeds.count("| `paper` | 0 |") == 3 and "| `paper` | 0 | 6.00 |" in seeds  # seed 0 once, the new point
+    assert seeds.count("| `paper` | 0 | identifiable |") == 1 and seeds.count("| `paper` | 0 | scale-free |") == 1
     assert "held / held / held; 0.50 / 0.50 / 0.50" in seeds
     # the mean leaves a held axis out of the seeds that held it: translation (held, 1.0 -> 1.0, 2.0, 3.0)
     assert "| `paper` | **mean** | 5.00 |" in seeds and "1.00 / 2.00 / 3.00; 0.50 / 0.50 / 0.50" in seeds
