@@ -9,12 +9,19 @@ in the object store (``ray.put``) and each task fetches it (zero-copy for numpy 
 An error a worker raises on purpose (``InputError``, ``RotationError``: bad user input)
 reaches the caller as itself, with its one-line message, whichever executor ran it.
 
+``map(..., alongside=f)`` also runs ``f()`` in a thread of this process while the items are
+worked on (after the local workers have been forked, so no fork sees that thread) and waits for
+it before returning: the pipeline imports the later stages' heavy modules there while the
+front-end's workers run (``posegraph_map.prefetch``).
+
 ``imap`` is the streaming form (an ordered iterator with at most ``window`` chunks in flight);
 the local executor runs it in this process, as the stages always did.
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol
 
@@ -32,13 +39,30 @@ class Executor(Protocol):
     name: str
     workers: int
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int | None = None, on_done: OnDone = None) -> list: ...
+    def map(
+        self, fn: Callable[[Any], Any], items: Iterable, chunksize: int | None = None, on_done: OnDone = None,
+        alongside: Callable[[], None] | None = None,
+    ) -> list: ...
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int = 1, window: int = 4) -> Iterator: ...
 
 
 def _chunks(items: Sequence, size: int) -> list[list]:
     return [list(items[k : k + size]) for k in range(0, len(items), size)]
+
+
+@contextlib.contextmanager
+def _thread_alongside(alongside: Callable[[], None] | None) -> Iterator[None]:
+    """``alongside()`` in a daemon thread for the duration of the block, joined at its end (errors are its own)."""
+    if alongside is None:
+        yield
+        return
+    thread = threading.Thread(target=alongside, name="posegraph-map-alongside", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        thread.join()
 
 
 def default_chunksize(n: int, workers: int) -> int:
@@ -58,7 +82,12 @@ class LocalExecutor:
         self.workers = max(1, int(workers))
         self.min_parallel = min_parallel
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int | None = None, on_done: OnDone = None) -> list:
+    def map(
+        self, fn: Callable[[Any], Any], items: Iterable, chunksize: int | None = None, on_done: OnDone = None,
+        alongside: Callable[[], None] | None = None,
+    ) -> list:
+        """``fn`` over ``items`` in order; ``alongside`` runs only when there are worker processes (in this
+        process it would just take turns with ``fn``: the caller's later imports do that work anyway)."""
         items = list(items)
         if self.workers <= 1 or len(items) < self.min_parallel:
             out = []
@@ -69,7 +98,7 @@ class LocalExecutor:
             return out
         size = chunksize or default_chunksize(len(items), self.workers)
         # fn is forked into each worker process, which keeps it (workers.WorkerPool); Ctrl-C reaches only this process
-        with WorkerPool(self.workers, args=(fn,)) as pool:
+        with WorkerPool(self.workers, args=(fn,)) as pool, _thread_alongside(alongside):  # started after the fork
             return pool.map(items, size, on_done)
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int = 1, window: int = 4) -> Iterator:
@@ -138,7 +167,10 @@ class RayExecutor:
                 raise cause from None  # the worker's one-line message, not a remote traceback
             raise
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int | None = None, on_done: OnDone = None) -> list:
+    def map(
+        self, fn: Callable[[Any], Any], items: Iterable, chunksize: int | None = None, on_done: OnDone = None,
+        alongside: Callable[[], None] | None = None,
+    ) -> list:
         import ray
 
         items = list(items)
@@ -148,11 +180,12 @@ class RayExecutor:
         fn_ref = ray.put(fn)
         refs = self._submit(fn_ref, _chunks(items, size))
         out = []
-        for ref in refs:  # in order; later chunks keep running meanwhile (on an error they finish unread)
-            chunk = self._get(ref)
-            out.extend(chunk)
-            if on_done is not None:
-                on_done(len(chunk))
+        with _thread_alongside(alongside):
+            for ref in refs:  # in order; later chunks keep running meanwhile (on an error they finish unread)
+                chunk = self._get(ref)
+                out.extend(chunk)
+                if on_done is not None:
+                    on_done(len(chunk))
         return out
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable, chunksize: int = 1, window: int = 4) -> Iterator:

@@ -23,6 +23,9 @@ from posegraph_map.geometry import invert, se3_log
 
 CALIB_DIR = Path(__file__).resolve().parents[1] / "calib"
 ARM_MODELS = {"kinova-j2n6s300": "jaco2_j2n6s300.yaml"}
+# libyaml's parser when PyYAML has it (the same safe constructor, so the same objects): a run reads the arm
+# file about ten times, 0.06 s each with the pure-Python parser
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 @dataclass(frozen=True)
@@ -178,7 +181,7 @@ def load_arm(model: str | Path) -> DHArm:
         known = ", ".join(ARM_MODELS)
         raise InputError(path, f"unknown arm model {str(model)!r} (known: {known}, or a path to a DH YAML file)")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(), Loader=_SAFE_LOADER)
         joints = tuple(_parse_joint(j) for j in data["joints"])
         masses = tuple(
             LumpedMass(int(m["frame"]), float(m["fraction"]), float(m["mass_kg"])) for m in data.get("lumped_masses") or ()

@@ -60,6 +60,7 @@ class RunResult:
 def refine(
     session: Session, config: PipelineConfig | None = None, *, front_end: FrontEnd | None = None,
     progress: Progress | None = None, recorder=None, fuse_map: bool = True, executor=None,
+    prefetch: tuple[str, ...] | None = None,
 ) -> RunResult:
     """Refine a loaded session end to end; returns the result and writes nothing.
 
@@ -68,16 +69,22 @@ def refine(
     fusion; ``fuse_map=False`` stops after the graph (hand-eye calibration only); ``executor``
     (``posegraph_map.executors``: local processes by default, or Ray) runs the per-capture
     front-end, the per-pair ICP and the image reading of fusion; the result does not depend on it.
+    ``prefetch`` names the modules to import while the front-end's workers run (default: those of
+    the graph and fusion, and rerun's when recording: ``posegraph_map.prefetch``; ``()``: none).
     """
+    from posegraph_map.prefetch import import_all, later_stage_modules
     from posegraph_map.viz.recorder import NullRecorder
 
     cfg = config or PipelineConfig()
     progress = progress or Progress()
     recorder = NullRecorder() if recorder is None else recorder
+    if prefetch is None:
+        prefetch = later_stage_modules(recording=not isinstance(recorder, NullRecorder), evaluation=False)
     timings: dict[str, float] = {}
     check_arm_options(session, cfg)  # say so before the long front-end
     with timed(timings, "front_end_s"):
-        front = run_front_end(session, cfg, progress, executor) if front_end is None else front_end
+        alongside = (lambda: import_all(prefetch)) if prefetch else None
+        front = run_front_end(session, cfg, progress, executor, alongside) if front_end is None else front_end
     empty = empty_depth_captures(session, front)
     priors = arm_priors(session, cfg)
     with timed(timings, "icp_s"):
@@ -116,7 +123,8 @@ def run(
     executor=None,
 ) -> RunResult:
     """``posegraph-map run``: refine and write every output of the spec into OUT (``executor``: see ``refine``)."""
-    from posegraph_map.viz.sinks import make_recorder
+    from posegraph_map.prefetch import later_stage_modules
+    from posegraph_map.viz.sinks import DeferredRecorder, make_recorder
     from posegraph_map.viz.summary import summary_markdown
 
     cfg = config or PipelineConfig()
@@ -128,8 +136,13 @@ def run(
         truth = load_truth(session_dir) if cfg.output.evaluate_truth else None
     check_out_dir(out, overwrite)
     with atomic_folder(out, replace=True) as tmp:
-        recorder = make_recorder(recorder_mode if cfg.output.recording else "none", tmp / "recording.rrd", recorder_url)
-        result = refine(session, cfg, progress=progress, recorder=recorder, executor=executor)
+        mode = recorder_mode if cfg.output.recording else "none"
+        if mode == "save":  # made when fusion first logs (rerun's import beside the front-end: posegraph_map.prefetch)
+            recorder = DeferredRecorder(lambda: make_recorder("save", tmp / "recording.rrd"))
+        else:  # a live viewer's errors (a bad --connect URL) before the long front-end
+            recorder = make_recorder(mode, tmp / "recording.rrd", recorder_url)
+        prefetch = later_stage_modules(recording=mode != "none", evaluation=truth is not None)
+        result = refine(session, cfg, progress=progress, recorder=recorder, executor=executor, prefetch=prefetch)
         timings = result.timings
         timings.update(load)
         with timed(timings, "write_s"):

@@ -120,15 +120,18 @@ class FrontEndWorker:
         return CaptureFrontEnd(capture.id, detection.observations, cloud, valid, timings, rejected, fusion_frame=frame)
 
 
-def run_front_end(session: Session, config: PipelineConfig, progress: Progress, executor: Executor | None = None) -> FrontEnd:
-    """Every capture through a ``FrontEndWorker``, on ``executor`` (default: ``config.workers`` forked processes)."""
+def run_front_end(
+    session: Session, config: PipelineConfig, progress: Progress, executor: Executor | None = None, alongside=None,
+) -> FrontEnd:
+    """Every capture through a ``FrontEndWorker``, on ``executor`` (default: ``config.workers`` forked processes);
+    ``alongside()`` runs in this process meanwhile (``Executor.map``: the later stages' imports)."""
     n = len(session.captures)
     executor = executor or LocalExecutor(config.workers)
     cache = front_end_cache(config)
     worker = FrontEndWorker(session, config, cache_context(session, config) if cache is not None else None)
     with progress.stage("front-end: QR codes and clouds", total=n) as advance:
         try:
-            results = executor.map(worker, range(n), on_done=advance)
+            results = executor.map(worker, range(n), on_done=advance, alongside=alongside)
         except BrokenProcessPool:
             log.warning("a front-end worker process died; finishing the captures in this process")
             results = [worker(k) for k in range(n)]

@@ -6,6 +6,7 @@ The one place that picks between ``NullRecorder`` (``recorder``) and ``RerunReco
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from posegraph_map.viz.recorder import NullRecorder, Recorder, RecorderMode
@@ -37,3 +38,27 @@ def make_recorder(
     return RerunRecorder(
         mode=mode, path=None if path is None else Path(path), url=url, application_id=application_id, **options
     )
+
+
+class DeferredRecorder:
+    """A ``Recorder`` made by ``factory()`` on its first call, not before.
+
+    ``run`` saves its recording through one: rerun is then imported (~2 s) when fusion logs the
+    first capture (by then ``posegraph_map.prefetch`` has imported it beside the front-end's
+    workers), not at start-up, and no rerun thread exists while the front-end and ICP workers
+    are forked. Closing one that never logged makes the recorder and closes it (the file exists).
+    """
+
+    def __init__(self, factory: Callable[[], Recorder]):
+        self._factory = factory
+        self._recorder: Recorder | None = None
+
+    def _get(self) -> Recorder:
+        if self._recorder is None:
+            self._recorder = self._factory()
+        return self._recorder
+
+    def __getattr__(self, name: str):
+        if name.startswith("log_") or name == "close":
+            return getattr(self._get(), name)
+        raise AttributeError(name)
