@@ -46,9 +46,14 @@ def maxrss_mb() -> dict[str, float]:
 class MemorySampler:
     """Samples RSS (this process + its live children) in a daemon thread."""
 
-    def __init__(self, interval_s: float = 0.05):
+    def __init__(self, interval_s: float = 0.05, pss_interval_s: float | None = None):
         self.interval_s = interval_s
         self.samples: list[tuple[float, float]] = []  # (perf_counter time, MB)
+        # PSS (proportional set size: a page shared by k processes counts 1/k in each) every pss_interval_s:
+        # forked workers share the parent's pages, which the RSS sum counts once per process. Reading
+        # /proc/PID/smaps_rollup costs ~15 ms a process, so it is sampled more rarely than the RSS (None: not at all).
+        self.pss_interval_s = pss_interval_s
+        self.pss_samples: list[tuple[float, float]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._proc = psutil.Process() if psutil is not None else None
@@ -68,9 +73,35 @@ class MemorySampler:
             return float("nan")
         return total / 2**20
 
+    def pss_mb(self) -> float:
+        """PSS (MB) of this process and its live children, from /proc/PID/smaps_rollup (Linux; NaN elsewhere)."""
+        if self._proc is None:
+            return float("nan")
+        try:
+            pids = [self._proc.pid] + [c.pid for c in self._proc.children(recursive=True)]
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            return float("nan")
+        total_kb, seen = 0, False
+        for pid in pids:
+            try:
+                with open(f"/proc/{pid}/smaps_rollup") as fh:
+                    for line in fh:
+                        if line.startswith("Pss:"):
+                            total_kb += int(line.split()[1])
+                            seen = True
+                            break
+            except OSError:  # a worker that ended meanwhile, or no /proc
+                continue
+        return total_kb / 1024 if seen else float("nan")
+
     def _run(self) -> None:
+        next_pss = time.perf_counter()
         while not self._stop.is_set():
-            self.samples.append((time.perf_counter(), self.rss_mb()))
+            now = time.perf_counter()
+            self.samples.append((now, self.rss_mb()))
+            if self.pss_interval_s is not None and now >= next_pss:
+                self.pss_samples.append((now, self.pss_mb()))
+                next_pss = now + self.pss_interval_s
             self._stop.wait(self.interval_s)
 
     def __enter__(self) -> "MemorySampler":
@@ -84,6 +115,12 @@ class MemorySampler:
         if self._thread is not None:
             self._thread.join()
         self.samples.append((time.perf_counter(), self.rss_mb()))
+        if self.pss_interval_s is not None:
+            self.pss_samples.append((time.perf_counter(), self.pss_mb()))
+
+    def peak_pss_mb(self) -> float:
+        vals = [mb for _, mb in self.pss_samples if mb == mb]
+        return max(vals) if vals else float("nan")
 
     def peak_mb(self, start: float | None = None, end: float | None = None) -> float:
         vals = [mb for t, mb in self.samples if (start is None or t >= start) and (end is None or t <= end) and mb == mb]

@@ -52,7 +52,7 @@ def profile_run(session_dir: Path, workers: int, executor_name: str = "local", c
     tmp = Path(tempfile.mkdtemp(prefix="pgm-profile-"))
     profiler = cProfile.Profile() if cprofile_top else None
     try:
-        with MemorySampler() as mem:
+        with MemorySampler(pss_interval_s=1.0) as mem:
             t, c = time.perf_counter(), cpu_s()
             if profiler is not None:
                 profiler.enable()
@@ -77,6 +77,7 @@ def profile_run(session_dir: Path, workers: int, executor_name: str = "local", c
         "total_s": total_s,
         "total_cpu_s": total_cpu_s,
         "peak_rss_mb": mem.peak_mb(),
+        "peak_pss_mb": mem.peak_pss_mb(),
         "stages": stages.table(mem),
         "timings_s": {k: float(v) for k, v in result.timings.items()},
         "icp_edges": len(result.edges),
@@ -114,6 +115,9 @@ def format_table(data: dict) -> str:
     for r in data["stages"]:
         rows.append(row(r["stage"], r["seconds"], r["cpu_s"], r.get("peak_rss_mb", float("nan"))))
     rows.append(row("run total", data["total_s"], data["total_cpu_s"], data["peak_rss_mb"]))
+    if data.get("peak_pss_mb") == data.get("peak_pss_mb") and data.get("peak_pss_mb") is not None:
+        rows.append(f"peak MB above: RSS of this process + its workers summed (shared pages once per process); "
+                    f"peak PSS (shared pages split, sampled each 1 s): {data['peak_pss_mb']:.0f} MB")
     other = {k: v for k, v in data["timings_s"].items() if k not in ("front_end_s", "icp_s", "graph_s", "fusion_s", "total_s")}
     rows.append("other timings of run (wall s): " + ", ".join(f"{k} {v:.2f}" for k, v in other.items()))
     return "\n".join(rows)

@@ -25,6 +25,30 @@ def test_memory_sampler_sees_a_large_allocation():
     assert maxrss_mb()["self_mb"] > 250
 
 
+def test_pss_counts_pages_a_forked_child_shares_once_where_the_rss_sum_counts_them_twice():
+    pytest.importorskip("psutil")
+    import multiprocessing
+    import os
+
+    if not os.path.exists("/proc/self/smaps_rollup"):
+        pytest.skip("PSS needs Linux's /proc/PID/smaps_rollup")
+    block = np.ones(200 * 2**20 // 8)  # 200 MB, touched before the fork: shared by the child
+    ctx = multiprocessing.get_context("fork")
+    stop = ctx.Event()
+    child = ctx.Process(target=stop.wait, args=(10,))
+    child.start()
+    try:
+        time.sleep(0.2)
+        mem = MemorySampler()
+        rss, pss = mem.rss_mb(), mem.pss_mb()
+    finally:
+        stop.set()
+        child.join()
+    del block
+    assert rss - pss > 150  # the shared 200 MB: twice in the RSS sum, once in the PSS sum
+    assert pss > 190
+
+
 def test_stage_progress_times_each_stage():
     p = StageProgress()
     with p.stage("a", total=3) as advance:
@@ -180,3 +204,26 @@ def test_seeds_only_runs_the_base_seed_too_when_it_is_listed(tmp_path, monkeypat
     ran.clear()
     results = harness.run_benchmark(dataclasses.replace(opts, seeds_only=False))  # the base seed once, with every method
     assert ran == ["paper-0", "paper-1"] and sorted(results["accuracy_seeds"]["paper"]) == ["1"]
+
+
+def _profile_json(captures: int, wall: float, cpu: float, floor_wall: float, floor_cpu: float, fe: tuple) -> dict:
+    return {
+        "session": f"/s{captures}", "captures": captures, "executor": "local", "workers": 2,
+        "floor": {"floor_s": floor_wall, "floor_cpu_s": floor_cpu}, "total_s": wall, "total_cpu_s": cpu,
+        "peak_rss_mb": 900.0, "peak_pss_mb": 600.0, "load_avg_1min": [1.0, 2.0],
+        "stages": [{"stage": "front-end", "seconds": fe[0], "cpu_s": fe[1]}, {"stage": "only big", "seconds": 1.0, "cpu_s": 1.0}],
+    }
+
+
+def test_scaling_ratio_divides_the_big_point_by_the_small_one_and_each_by_its_floor():
+    from benchmarks.scaling_ratio import format_report, point_summary, ratios
+
+    big = point_summary(_profile_json(1000, 300.0, 540.0, 60.0, 90.0, (120.0, 230.0)))
+    small = point_summary(_profile_json(100, 25.0, 45.0, 6.0, 9.0, (10.0, 20.0)))
+    assert big["x_floor_wall"] == pytest.approx(5.0) and big["x_floor_cpu"] == pytest.approx(6.0)
+    r = ratios(big, small)
+    assert r["run"] == pytest.approx((12.0, 12.0))
+    assert r["front-end"] == pytest.approx((12.0, 11.5))
+    small["stages"].pop("only big", None)
+    assert "only big" not in ratios(big, small)  # a stage only one point has gives no ratio
+    assert "time(1000) / time(100)" in format_report(big, small)
