@@ -63,22 +63,40 @@ class BackendConfig(_Section):
     # --- camera model of the QR points (factors.camera_model_columns)
     camera_model: bool = Field(
         True, description="Estimate the colour camera's errors against the depth it is registered to (by default the "
-        "focal-length error, radial k1 and the principal point; camera_model_parameters), shared by every QR point "
-        "measurement (a D435 as built is 0.3-0.5 % off in focal length and 1-3 px in principal point)."
+        "focal-length error, radial k1, the principal point and the colour camera's roll against the depth camera; "
+        "camera_model_parameters), shared by every QR point measurement (a D435 as built is 0.3-0.5 % off in focal "
+        "length, 1-3 px in principal point and about 0.1 deg in its colour-depth registration)."
     )
     camera_model_sigma_depth_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the depth-scale error (fraction).")
     camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction).")
     camera_model_sigma_k1: float = Field(0.02, gt=0, description="Prior 1-sigma of the radial distortion k1 (unitless, r in normalised coordinates).")
     camera_model_parameters: tuple[
-        Literal["depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad"], ...
+        Literal["depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad",
+                "registration_roll_rad"], ...
     ] = Field(
-        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad"), min_length=1,
+        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad"),
+        min_length=1,
         description="What the camera model estimates (factors.camera_model_columns). 'depth_scale_error' on the QR "
         "points alone disagrees with the ICP edges, which carry the same scale (measured wrong on the as-built "
         "simulator); backend.depth_scale estimates it for every depth measurement instead, and then it is left out here."
     )
+    camera_model_drop_undetermined: tuple[str, ...] = Field(
+        ("registration_roll_rad",), description="Camera-model parameters dropped (and the graph solved again without "
+        "them) when their posterior sigma stays above observability_ratio of the prior: the colour-depth roll is told "
+        "from the hand-eye's roll only by the hand's turns (ICP edges), which a hand that never turns lacks."
+    )
     camera_model_sigma_principal_point_rad: float = Field(
         0.005, gt=0, description="Prior 1-sigma of each principal-point error as an angle (pixels / focal length)."
+    )
+    camera_model_sigma_registration_roll_rad: float = Field(
+        0.005, gt=0, description="Prior 1-sigma (radians) of the colour camera's turn about its optical axis against the "
+        "depth camera (the colour-depth registration's roll)."
+    )
+    colour_hand_eye: bool = Field(
+        True, description="Report the colour camera's hand-eye: the graph's (the depth camera's, which the ICP edges fix) "
+        "composed with the colour-depth registration the camera model implies (backend/colour_frame.py: its roll "
+        "from registration_roll_rad, its turns about x and y the prior share, consider_sigma_registration_rad against "
+        "consider_sigma_principal_point_rad, of the principal-point columns, which no scan separates from them)."
     )
     # --- the depth camera's length scale as a graph variable (backend/depth_scale.py)
     depth_scale: bool = Field(

@@ -187,7 +187,7 @@ def arm_model_prior_factor(
 # --------------------------------------------------------------------------- camera-model correction of QR points
 
 CAMERA_MODEL_PARAMETERS = ("depth_scale_error", "focal_scale_error", "radial_k1")
-CAMERA_MODEL_CHOICES = CAMERA_MODEL_PARAMETERS + ("principal_point_x_rad", "principal_point_y_rad")
+CAMERA_MODEL_CHOICES = CAMERA_MODEL_PARAMETERS + ("principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
 
 
 def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS) -> np.ndarray:
@@ -204,11 +204,18 @@ def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_M
     colour rays against the depth the point is cut from: ``c_x (z, 0, 0) + c_y (0, z, 0)``. Were
     QR points the only data it would be a rotation of the camera (the hand-eye); the capture ICP
     edges, which see only the depth camera, hold that rotation, so the two can be told apart.
+
+    The colour camera turned about its optical axis against the depth camera by ``rho``
+    (``T_depth_colour = Rz(rho)``, the registration's roll) reads the point's colour ray at
+    ``Rz(rho)^T p``: ``rho (y, -x, 0)``. Unlike the turns about x and y, no principal-point
+    shift can mimic it, so the QR points tell it apart from the depth camera's roll that the
+    ICP edges hold.
     """
     x, y, z = (float(v) for v in p_camera)
     r2 = (x * x + y * y) / (z * z)
     cols = {"depth_scale_error": (-x, -y, -z), "focal_scale_error": (x, y, 0.0), "radial_k1": (r2 * x, r2 * y, 0.0),
-            "principal_point_x_rad": (z, 0.0, 0.0), "principal_point_y_rad": (0.0, z, 0.0)}
+            "principal_point_x_rad": (z, 0.0, 0.0), "principal_point_y_rad": (0.0, z, 0.0),
+            "registration_roll_rad": (y, -x, 0.0)}
     return np.array([cols[n] for n in names], dtype=float).T
 
 

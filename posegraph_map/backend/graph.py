@@ -168,7 +168,8 @@ def camera_model_names(config: BackendConfig, depth_scale_estimated: bool) -> tu
 def camera_model_prior_sigmas(config: BackendConfig, names) -> np.ndarray:
     by = {"depth_scale_error": config.camera_model_sigma_depth_scale, "focal_scale_error": config.camera_model_sigma_focal_scale,
           "radial_k1": config.camera_model_sigma_k1, "principal_point_x_rad": config.camera_model_sigma_principal_point_rad,
-          "principal_point_y_rad": config.camera_model_sigma_principal_point_rad}
+          "principal_point_y_rad": config.camera_model_sigma_principal_point_rad,
+          "registration_roll_rad": config.camera_model_sigma_registration_roll_rad}
     return np.array([by[n] for n in names], dtype=float)
 
 
@@ -828,6 +829,15 @@ def refine_graph(
                          "cov": marginals.marginalCovariance(K) if marginals is not None else np.full((n, n), np.nan),
                          "prior_sigma": list(camera_model_prior_sigmas(config, names))}
         ratio = np.sqrt(np.clip(np.diag(camera_result["cov"]), 0, None)) / camera_model_prior_sigmas(config, names)
+        drop = {n: r for n, r in zip(names, ratio) if not r <= config.observability_ratio and n in config.camera_model_drop_undetermined}
+        if drop:  # solved again without them (e.g. the registration roll when the hand never turns)
+            kept = tuple(n for n in config.camera_model_parameters if n not in drop)
+            again = config.model_copy(update={"camera_model_parameters": kept} if kept else {"camera_model": False})
+            result = refine_graph(captures, stations, T_hand_camera_nominal, qr, edges, again, progress, arm_model,
+                                  variance_scales, station_edges)
+            result.warnings.insert(0, "camera model: dropped " + ", ".join(f"{n} ({r:.2f} of its prior sigma)" for n, r in drop.items())
+                                   + ": the data do not determine it; solved again without it")
+            return result
         weak = [f"{n} ({r:.2f} of its prior sigma)" for n, r in zip(names, ratio) if not r <= config.observability_ratio]
         if weak:
             warnings.append("camera model: the data hardly determine " + ", ".join(weak) + " (estimate is mostly the prior's 0)")
@@ -847,6 +857,7 @@ def refine_graph(
     if considered is not None:
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
         cov_hand_eye = cov_hand_eye + considered.added(H)
+    colour = _colour_hand_eye(camera_result, marginals, considered, config)
     identifiable = held = None
     if marginals is not None and unobservable:
         identifiable, held = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
@@ -865,6 +876,18 @@ def refine_graph(
             graph, values, marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
             cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings,
         )
+    if colour is not None:  # the graph's hand-eye is the depth camera's (colour_frame.py)
+        colour_he, extra = colour
+        T_hand_camera = colour_he.hand_eye(T_hand_camera)
+        cov_hand_eye = colour_he.covariance(cov_hand_eye, *extra)
+        observability["colour_depth_registration"] = {
+            "rotation_rad": [float(v) for v in colour_he.rotation_vector_rad],
+            "sigma_rad": [float(v) for v in np.sqrt(np.clip(np.diag(colour_he.G @ extra[1] @ colour_he.G.T)
+                                                            + colour_he.split_variance_rad2, 0, None))],
+            "note": "T_depth_colour's rotation vector (colour camera axes): the roll from the camera model's "
+                    "registration_roll_rad, the turns about x and y the prior share of its principal-point columns; "
+                    "T_hand_camera is the colour camera's = the graph's depth-camera hand-eye composed with it",
+        }
     residuals, outliers, variance = _residuals(records, values, config, down_weighted)
     flagged = sorted({o["capture"] for o in outliers if o["type"] == "arm"})
     if flagged:
@@ -900,6 +923,26 @@ def refine_graph(
         scale_free=scale_free,
         depth_scale=depth_scale_result,
     )
+
+
+def _colour_hand_eye(camera_result: dict, marginals, considered, config: BackendConfig):
+    """The colour-depth registration the camera model implies (``colour_frame.py``) and the covariance blocks its
+    composition with the graph's hand-eye needs, or None (off, no camera model, no turn column, no marginals)."""
+    from posegraph_map.backend import colour_frame
+
+    if not config.colour_hand_eye or not camera_result or marginals is None:
+        return None
+    colour = colour_frame.colour_hand_eye(camera_result["names"], camera_result["values"],
+                                          config.consider_sigma_principal_point_rad, config.consider_sigma_registration_rad)
+    if not np.any(colour.G):
+        return None
+    joint = marginals.jointMarginalCovariance(gtsam.KeyVector([H, K]))
+    cov_hk, cov_kk = np.asarray(joint.at(H, K)), np.asarray(joint.at(K, K))
+    s_h = s_k = None
+    if considered is not None:
+        s_h = considered.S[considered.columns[H]] * considered.sigmas
+        s_k = considered.S[considered.columns[K]] * considered.sigmas
+    return colour, (cov_hk, cov_kk, s_h, s_k)
 
 
 def _add_arm_scale_prior(graph, records, graph_arm_model, station_of, config: BackendConfig, warnings) -> None:

@@ -1,0 +1,99 @@
+"""Where a run's hand-eye rotation error comes from, against the truth.
+
+    python -m benchmarks.hand_eye_diagnosis SESSION OUT [SESSION OUT ...]
+
+For each run (``posegraph-map run SESSION --out OUT``) this prints, per camera axis (millidegrees,
+right tangent of the identifiable hand-eye: ``Log(X_identifiable^-1 X_estimated)``):
+
+* the error of OUT's ``hand_eye.yaml`` against the identifiable colour hand-eye
+  (``evaluation.identifiable_hand_eye``, what ``report.json`` scores) and its reported sigma;
+* the colour-depth registration the simulator planted (``truth/sensor_errors.yaml``
+  ``T_camera_depth``), as the turn a depth-camera hand-eye would show: ``Log(R_camera_depth)``;
+* the error against the identifiable *depth* hand-eye ``X_identifiable T_camera_depth``;
+* the registration the run estimated (``report.json`` ``hand_eye.observability.
+  colour_depth_registration``, the turn of ``T_depth_colour``) against the planted one
+  (``-Log(R_camera_depth)``).
+
+A diagnosis, not a figure of merit: the graph's camera variables sit where the depth clouds are
+(the capture ICP edges hold the hand-eye rotation), so a hand-eye estimated without the
+registration is off by it; the colour camera's turns about x and y against the depth camera
+are one thing with its principal-point error (``backend/colour_frame.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+
+def _pose(data: dict) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(data["rotation"], float)
+    T[:3, 3] = np.asarray(data["translation"], float)
+    return T
+
+
+def diagnose(session_dir: Path, out_dir: Path) -> dict:
+    """Per-axis rotation errors (rad) of OUT's hand-eye against the colour and the depth identifiable hand-eye."""
+    from posegraph_map.evaluation import identifiable_hand_eye
+    from posegraph_map.geometry import invert, rotvec_from_matrix
+    from posegraph_map.kinematics import load_arm
+    from posegraph_map.session import load_session
+
+    session = load_session(session_dir, check_files=False)
+    X_true = _pose(yaml.safe_load((session_dir / "truth" / "hand_eye.yaml").read_text()))
+    X_id = identifiable_hand_eye(X_true, session.load_arm(), load_arm(session_dir / "truth" / "arm_true.yaml"))
+    if X_id is None:
+        raise ValueError(f"{session_dir}: the identifiable hand-eye depends on the joints")
+    he = yaml.safe_load((out_dir / "hand_eye.yaml").read_text())
+    X = _pose(he)
+    sensor = yaml.safe_load((session_dir / "truth" / "sensor_errors.yaml").read_text())
+    R_cd = np.asarray(sensor["T_camera_depth"]["rotation"], float)
+    registration = rotvec_from_matrix(R_cd)
+    X_id_depth = X_id.copy()
+    X_id_depth[:3, :3] = X_id[:3, :3] @ R_cd
+    report = json.loads((out_dir / "report.json").read_text())
+    estimated = report.get("hand_eye", {}).get("observability", {}).get("colour_depth_registration")
+    return {
+        "error_colour_rad": rotvec_from_matrix(invert(X_id)[:3, :3] @ X[:3, :3]),
+        "sigma_rad": np.sqrt(np.clip(np.diag(np.asarray(he["covariance"], float))[:3], 0, None)),
+        "planted_registration_rad": registration,
+        "error_depth_rad": rotvec_from_matrix(invert(X_id_depth)[:3, :3] @ X[:3, :3]),
+        "estimated_T_depth_colour_rad": None if estimated is None else np.asarray(estimated["rotation_rad"], float),
+        "planted_T_depth_colour_rad": -registration,
+    }
+
+
+def _mdeg(v) -> str:
+    return "n/a" if v is None else " ".join(f"{x:+7.1f}" for x in np.degrees(v) * 1e3)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.hand_eye_diagnosis", description=__doc__.splitlines()[0])
+    parser.add_argument("pairs", nargs="+", help="SESSION OUT [SESSION OUT ...]")
+    args = parser.parse_args(argv)
+    if len(args.pairs) % 2:
+        parser.error("give SESSION OUT pairs")
+    norms = {"colour": [], "depth": []}
+    for s, o in zip(args.pairs[::2], args.pairs[1::2]):
+        d = diagnose(Path(s), Path(o))
+        norms["colour"].append(np.linalg.norm(d["error_colour_rad"]))
+        norms["depth"].append(np.linalg.norm(d["error_depth_rad"]))
+        print(f"{s} -> {o}  (millidegrees about camera x y z)")
+        print(f"  error vs identifiable colour hand-eye   {_mdeg(d['error_colour_rad'])}   |{np.degrees(norms['colour'][-1]):.3f} deg|"
+              f"   sigma {_mdeg(d['sigma_rad'])}")
+        print(f"  planted registration Log(R_camera_depth) {_mdeg(d['planted_registration_rad'])}")
+        print(f"  error vs identifiable depth hand-eye    {_mdeg(d['error_depth_rad'])}   |{np.degrees(norms['depth'][-1]):.3f} deg|")
+        print(f"  T_depth_colour estimated {_mdeg(d['estimated_T_depth_colour_rad'])}   planted {_mdeg(d['planted_T_depth_colour_rad'])}")
+    print(f"mean rotation error: vs colour {np.degrees(np.mean(norms['colour'])):.3f} deg, "
+          f"vs depth {np.degrees(np.mean(norms['depth'])):.3f} deg")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

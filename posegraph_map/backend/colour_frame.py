@@ -1,0 +1,105 @@
+"""The colour camera's hand-eye from the depth camera's one the graph solves for.
+
+The graph's camera variables sit where the depth clouds are: the capture ICP edges fix the
+hand-eye rotation by the hand's relative turns (``AX = XB`` on the depth camera), while the QR
+points, read along colour rays, are free to turn against them through the camera model. So the
+graph's ``T_hand_camera`` is the depth camera's, ``T_hand_depth``; the colour camera is
+``T_hand_colour = T_hand_depth T_depth_colour``, the colour-depth registration, which a D435
+as built gets wrong by about 0.1 degrees (issue 15). Its rotation ``(a, b, rho)`` (rotation
+vector of ``T_depth_colour``, colour camera axes) shows in the camera model (``factors.
+camera_model_columns``):
+
+* ``rho`` (about the optical axis) is the camera model's ``registration_roll_rad``: no
+  principal-point shift mimics it, so the QR points determine it;
+* ``a`` and ``b`` turn the colour rays exactly as a principal-point error does: the camera
+  model's ``principal_point_y_rad`` is ``c_y = p_y + a`` and ``principal_point_x_rad`` is
+  ``c_x = p_x - b`` (``p`` the principal point's own error as an angle). No scan separates the
+  two; with prior sigmas ``s_p`` and ``s_r`` (a priori, ``backend.consider_sigma_*``) the
+  expected registration given ``c`` is the share ``w = s_r^2 / (s_r^2 + s_p^2)`` of it. Its error
+  ``-(1 - w) r + w p`` has variance ``s_r^2 s_p^2 / (s_r^2 + s_p^2)`` per axis: the registration's
+  part comes with the considered registration (``consider.py``: the depth hand-eye responds to it
+  by ``-r``, the camera model by ``+r``), the principal point's part ``w^2 s_p^2`` is added here
+  (the camera model estimates the principal point, so it is not considered).
+
+The covariance of ``T_hand_colour`` (right tangent, rotation first) is that of the linear map
+``xi_colour = Ad(R^-1) xi_depth + [G; 0] k`` of the joint (hand-eye, camera model) marginal,
+the considered sensor errors' share through the same map, and the split's own variance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from posegraph_map.geometry import matrix_from_rotvec
+
+ROLL = "registration_roll_rad"
+
+
+def split_weight(sigma_principal_point_rad: float, sigma_registration_rad: float) -> float:
+    """Share of a colour-ray turn about x or y expected to be the registration's rather than the principal point's."""
+    r2, p2 = sigma_registration_rad**2, sigma_principal_point_rad**2
+    return r2 / (r2 + p2)
+
+
+def registration_map(names: tuple[str, ...] | list[str], weight: float) -> np.ndarray:
+    """3 x k: the registration rotation vector ``(a, b, rho)`` of ``T_depth_colour`` per unit of each camera-model entry."""
+    G = np.zeros((3, len(names)))
+    for j, name in enumerate(names):
+        if name == "principal_point_y_rad":
+            G[0, j] = weight
+        elif name == "principal_point_x_rad":
+            G[1, j] = -weight
+        elif name == ROLL:
+            G[2, j] = 1.0
+    return G
+
+
+@dataclass(frozen=True)
+class ColourHandEye:
+    """``T_depth_colour`` (rotation only) as the camera model estimates it, and what it adds to the hand-eye's covariance."""
+
+    rotation_vector_rad: np.ndarray  # (a, b, rho), colour-camera axes
+    G: np.ndarray  # 3 x k, camera model -> rotation vector
+    split_variance_rad2: np.ndarray  # 3, the principal point's share of the split (w^2 s_p^2 about x and y)
+
+    @property
+    def T_depth_colour(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = matrix_from_rotvec(self.rotation_vector_rad)
+        return T
+
+    def hand_eye(self, T_hand_depth: np.ndarray) -> np.ndarray:
+        return np.asarray(T_hand_depth, float) @ self.T_depth_colour
+
+    def covariance(self, cov_depth: np.ndarray, cov_depth_model: np.ndarray, cov_model: np.ndarray,
+                   considered_depth: np.ndarray | None = None, considered_model: np.ndarray | None = None) -> np.ndarray:
+        """6x6 covariance of ``T_hand_colour`` in its right tangent (rotation first).
+
+        ``cov_depth``: the depth hand-eye's 6x6 (consider share included); ``cov_depth_model``: 6 x k
+        cross covariance with the camera model, ``cov_model`` its k x k (graph marginals);
+        ``considered_*``: the considered errors' responses of both, each column scaled by its sigma
+        (6 x m, k x m), whose cross terms the map adds.
+        """
+        R = self.T_depth_colour[:3, :3]
+        J_h = np.zeros((6, 6))
+        J_h[:3, :3] = J_h[3:, 3:] = R.T  # Ad(R^-1) of a pure rotation
+        J_k = np.zeros((6, self.G.shape[1]))
+        J_k[:3] = self.G
+        cross = J_h @ cov_depth_model @ J_k.T
+        cov = J_h @ cov_depth @ J_h.T + cross + cross.T + J_k @ cov_model @ J_k.T
+        if considered_depth is not None and considered_model is not None:
+            a, b = J_h @ considered_depth, J_k @ considered_model
+            cov = cov + a @ b.T + b @ a.T + b @ b.T
+        cov[:3, :3] += np.diag(self.split_variance_rad2)
+        return 0.5 * (cov + cov.T)
+
+
+def colour_hand_eye(names, values: np.ndarray, sigma_principal_point_rad: float, sigma_registration_rad: float) -> ColourHandEye:
+    """The registration the camera model (``names``, estimate ``values``) implies; zero turn where it has no column."""
+    w = split_weight(sigma_principal_point_rad, sigma_registration_rad)
+    G = registration_map(tuple(names), w)
+    pp = (w * sigma_principal_point_rad) ** 2
+    split = np.array([pp if "principal_point_y_rad" in names else 0.0, pp if "principal_point_x_rad" in names else 0.0, 0.0])
+    return ColourHandEye(G @ np.asarray(values, float), G, split)

@@ -1,0 +1,121 @@
+"""The colour camera's hand-eye from the graph's depth-camera one (backend/colour_frame.py)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from posegraph_map.backend import colour_frame as cf
+from posegraph_map.backend.config import BackendConfig
+from posegraph_map.backend.factors import camera_model_columns
+from posegraph_map.backend.graph import refine_graph
+from posegraph_map.geometry import invert, matrix_from_rotvec, rotvec_from_matrix, se3_exp, se3_log
+from posegraph_map.testing.graph_scene import make_scene
+
+NAMES = ("focal_scale_error", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
+
+
+def _read_through_colour(p_depth: np.ndarray, R_depth_colour: np.ndarray) -> np.ndarray:
+    """The point a colour ray gives when cut with the depth surface (a wall facing the camera at the point's depth)."""
+    d = R_depth_colour.T @ p_depth  # the colour ray's direction in colour axes, read as camera (depth) axes
+    return d * p_depth[2] / d[2]
+
+
+def test_camera_model_columns_and_registration_map_agree_on_the_turn_both_ways():
+    """A turned colour camera moves QR points as the columns say, and the map gives the turn back (w = 1)."""
+    rng = np.random.default_rng(4)
+    turn = np.array([0.0012, -0.0008, 0.0015])  # (a, b, rho) of T_depth_colour, radians
+    R = matrix_from_rotvec(turn)
+    k_true = np.array([0.0, -turn[1], turn[0], turn[2]])  # c_x = -b, c_y = a, roll = rho
+    # near the optical axis (rays within 0.15 rad): a turn about x or y is a principal-point shift up to the
+    # field angle squared (the rest is a keystone no column models), the roll up to the turn squared
+    P = np.column_stack([rng.uniform(-0.1, 0.1, 40), rng.uniform(-0.1, 0.1, 40), rng.uniform(0.7, 1.0, 40)])
+    A = np.vstack([camera_model_columns(p, NAMES) for p in P])
+    b = np.concatenate([_read_through_colour(p, R) - p for p in P])
+    k = np.linalg.lstsq(A, b, rcond=None)[0]
+    np.testing.assert_allclose(k, k_true, atol=5e-5)
+    np.testing.assert_allclose(cf.registration_map(NAMES, 1.0) @ k, turn, atol=5e-5)
+    assert abs(k[3] - turn[2]) < 0.02 * turn[2]
+    # and back: the composition undoes the turn of the colour rays
+    colour = cf.colour_hand_eye(NAMES, k, sigma_principal_point_rad=1e-9, sigma_registration_rad=1.0)
+    np.testing.assert_allclose(colour.T_depth_colour[:3, :3], R, atol=3e-5)
+
+
+def test_split_weight_is_the_prior_share_of_the_registration():
+    assert cf.split_weight(0.0025, 0.001) == pytest.approx(1.0 / 7.25)
+    assert cf.split_weight(1.0, 1.0) == pytest.approx(0.5)
+    G = cf.registration_map(NAMES, 0.25)
+    np.testing.assert_allclose(G @ np.array([0.1, 0.004, 0.008, 0.002]), [0.002, -0.001, 0.002])
+
+
+def test_colour_covariance_matches_monte_carlo_of_the_exact_composition():
+    """The linear map of the joint (hand-eye, camera model) covariance, checked against sampled exact compositions."""
+    rng = np.random.default_rng(11)
+    n_k = len(NAMES)
+    L = rng.normal(size=(6 + n_k, 6 + n_k)) * np.concatenate([[2e-3] * 3, [2e-3] * 3, [1e-3] * n_k])[:, None]
+    cov = L @ L.T
+    X_hat = se3_exp(np.array([0.1, -3.0, 0.2, 0.01, 0.05, -0.07]))
+    k_hat = np.array([0.002, 0.003, -0.004, 0.002])
+    colour = cf.colour_hand_eye(NAMES, k_hat, 0.0025, 0.001)
+    C_hat = colour.hand_eye(X_hat)
+    samples = rng.multivariate_normal(np.zeros(6 + n_k), cov, size=20000)
+    errs = []
+    for s in samples:
+        X = X_hat @ se3_exp(s[:6])
+        R = matrix_from_rotvec(colour.G @ (k_hat + s[6:]))
+        T = X.copy()
+        T[:3, :3] = X[:3, :3] @ R
+        errs.append(se3_log(invert(C_hat) @ T))
+    sampled = np.cov(np.array(errs).T)
+    predicted = colour.covariance(cov[:6, :6], cov[:6, 6:], cov[6:, 6:]) - np.diag(np.r_[colour.split_variance_rad2, 0, 0, 0])
+    np.testing.assert_allclose(predicted, sampled, atol=0.05 * np.max(np.abs(sampled)))
+    # the split's own variance: the principal point's share about x and y, none about the optical axis
+    w = cf.split_weight(0.0025, 0.001)
+    np.testing.assert_allclose(colour.split_variance_rad2, [(w * 0.0025) ** 2] * 2 + [0.0])
+
+
+def _rolled_scene(rho: float):
+    scene = make_scene(seed=3, n_stations=1, captures_per_station=25, n_landmarks=12, arm_sigma_rotation_rad=np.radians(0.03),
+                       arm_sigma_translation_m=0.0005, qr_sigma_at_half_metre_m=0.0003)
+    R = matrix_from_rotvec(np.array([0.0, 0.0, rho]))
+    qr = [replace(o, p_camera=_read_through_colour(np.asarray(o.p_camera, float), R)) if o.p_camera is not None else o
+          for o in scene.qr]
+    return scene, qr
+
+
+def test_a_planted_colour_roll_is_found_and_the_colour_hand_eye_carries_it():
+    """QR points read by a colour camera rolled 6 mrad against the depth camera the ICP edges see."""
+    rho = 0.006
+    scene, qr = _rolled_scene(rho)
+    args = (scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, scene.edges)
+    est = refine_graph(*args, BackendConfig(camera_model_parameters=NAMES))
+    depth = refine_graph(*args, BackendConfig(camera_model_parameters=NAMES, colour_hand_eye=False))
+    cm = est.camera_model
+    j = cm["names"].index("registration_roll_rad")
+    sig = float(np.sqrt(cm["cov"][j, j]))
+    assert sig < rho / 2 and abs(cm["values"][j] - rho) < 3 * sig, (cm["values"][j], sig)
+    X_colour_true = scene.truth_T_hand_camera.copy()
+    X_colour_true[:3, :3] = X_colour_true[:3, :3] @ matrix_from_rotvec(np.array([0.0, 0.0, rho]))
+    err_colour = rotvec_from_matrix(invert(est.T_hand_camera)[:3, :3] @ X_colour_true[:3, :3])
+    err_depth = rotvec_from_matrix(invert(depth.T_hand_camera)[:3, :3] @ X_colour_true[:3, :3])
+    # the depth-camera hand-eye misses the roll, the colour one has it (within 3 sigma of its own covariance)
+    assert abs(err_depth[2]) > 0.7 * rho
+    assert abs(err_colour[2]) < 3 * np.sqrt(est.cov_hand_eye[2, 2]) < rho
+    # the translation is not touched, the report says what was composed
+    np.testing.assert_allclose(est.T_hand_camera[:3, 3], depth.T_hand_camera[:3, 3])
+    reg = est.hand_eye_observability["colour_depth_registration"]
+    assert reg["rotation_rad"][2] == pytest.approx(cm["values"][j])
+    assert "colour_depth_registration" not in depth.hand_eye_observability
+
+
+def test_the_roll_is_dropped_where_the_hand_never_turns():
+    """Without hand turns the ICP edges cannot hold the depth camera's roll: the colour roll is left to the prior."""
+    scene = make_scene(seed=2, n_stations=1, captures_per_station=12, n_landmarks=6, max_tilt_rad=0.0, max_roll_rad=0.0)
+    est = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges,
+                       BackendConfig(camera_model_parameters=NAMES))
+    assert "registration_roll_rad" not in est.camera_model["names"]
+    assert any(w.startswith("camera model: dropped registration_roll_rad") for w in est.warnings), est.warnings
+    reg = est.hand_eye_observability["colour_depth_registration"]
+    assert reg["rotation_rad"][2] == 0.0  # no roll column: the colour camera's roll is the depth camera's
