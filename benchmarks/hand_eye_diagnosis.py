@@ -14,6 +14,12 @@ right tangent of the identifiable hand-eye: ``Log(X_identifiable^-1 X_estimated)
   colour_depth_registration``, the turn of ``T_depth_colour``) against the planted one
   (``-Log(R_camera_depth)``).
 
+It also prints each run's arm-prior noise as the variance components left it (``report.json``
+``arm_calibration.variance_scales`` times the configured ``arm.sigma_*``) beside the scatter of
+the arm-prior residual at the truth: per capture ``Log(FK_cal(q)^-1 G^-1 S^-1 W_true X_id^-1)``
+with ``FK_cal`` the run's calibrated arm, ``G`` the planted base-z gauge, ``W_true`` the true
+(colour) camera pose, its mean over the captures (a hand-eye-like constant) removed.
+
 A diagnosis, not a figure of merit: the graph's camera variables sit where the depth clouds are
 (the capture ICP edges hold the hand-eye rotation), so a hand-eye estimated without the
 registration is off by it; the colour camera's turns about x and y against the depth camera
@@ -69,6 +75,43 @@ def diagnose(session_dir: Path, out_dir: Path) -> dict:
     }
 
 
+def arm_noise(session_dir: Path, out_dir: Path) -> dict:
+    """Std per axis (rad, m) of the arm-prior residual at the truth, and the arm sigmas the run's variance components gave."""
+    from posegraph_map import arm_model as am
+    from posegraph_map.config import load_config
+    from posegraph_map.evaluation import base_gauge, identifiable_hand_eye
+    from posegraph_map.geometry import Rz, invert, make_T, se3_log
+    from posegraph_map.kinematics import load_arm
+    from posegraph_map.session import load_session, load_truth
+
+    session, truth = load_session(session_dir, check_files=False), load_truth(session_dir)
+    arm, arm_true = session.load_arm(), load_arm(truth.arm_yaml)
+    X_id = identifiable_hand_eye(truth.T_hand_camera, arm, arm_true)
+    rotation, shift = base_gauge(arm, arm_true)
+    G_inv = invert(make_T(Rz(rotation), [0.0, 0.0, shift]))
+    report = json.loads((out_dir / "report.json").read_text())
+    cal = report["arm_calibration"]
+    identified = cal["identified"]
+    params = [p for p in am.candidate_parameters(arm, True) if p.name in identified]
+    delta = np.array([identified[p.name]["value"] for p in params])
+    res = []
+    for c in session.captures:
+        S = session.stations[c.station]
+        if not S.fixed or c.id not in truth.T_world_camera:
+            continue
+        hand_true = G_inv @ invert(S.T_world_base) @ truth.T_world_camera[c.id] @ invert(X_id)
+        res.append(se3_log(invert(am.forward(arm, params, delta, c.joints_rad)) @ hand_true))
+    res = np.array(res)
+    cfg = load_config(out_dir / "config.yaml")
+    scales = cal.get("variance_scales", {})
+    return {
+        "captures": len(res),
+        "std_rotation_rad": res[:, :3].std(axis=0), "std_translation_m": res[:, 3:].std(axis=0),
+        "vce_sigma_rotation_rad": cfg.arm.sigma_rotation_rad * np.sqrt(scales.get("arm_rotation", 1.0)),
+        "vce_sigma_translation_m": cfg.arm.sigma_translation_m * np.sqrt(scales.get("arm_translation", 1.0)),
+    }
+
+
 def _mdeg(v) -> str:
     return "n/a" if v is None else " ".join(f"{x:+7.1f}" for x in np.degrees(v) * 1e3)
 
@@ -90,6 +133,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  planted registration Log(R_camera_depth) {_mdeg(d['planted_registration_rad'])}")
         print(f"  error vs identifiable depth hand-eye    {_mdeg(d['error_depth_rad'])}   |{np.degrees(norms['depth'][-1]):.3f} deg|")
         print(f"  T_depth_colour estimated {_mdeg(d['estimated_T_depth_colour_rad'])}   planted {_mdeg(d['planted_T_depth_colour_rad'])}")
+        a = arm_noise(Path(s), Path(o))
+        print(f"  arm prior at the truth ({a['captures']} captures at the fixed station): std rotation "
+              f"{' '.join(f'{v * 1e3:.2f}' for v in a['std_rotation_rad'])} mrad, translation "
+              f"{' '.join(f'{v * 1e3:.2f}' for v in a['std_translation_m'])} mm; variance components: "
+              f"{a['vce_sigma_rotation_rad'] * 1e3:.2f} mrad, {a['vce_sigma_translation_m'] * 1e3:.2f} mm")
     print(f"mean rotation error: vs colour {np.degrees(np.mean(norms['colour'])):.3f} deg, "
           f"vs depth {np.degrees(np.mean(norms['depth'])):.3f} deg")
     return 0
