@@ -20,6 +20,12 @@ the arm-prior residual at the truth: per capture ``Log(FK_cal(q)^-1 G^-1 S^-1 W_
 with ``FK_cal`` the run's calibrated arm, ``G`` the planted base-z gauge, ``W_true`` the true
 (colour) camera pose, its mean over the captures (a hand-eye-like constant) removed.
 
+And the QR points' noise at the truth: each QR centre the front-end measured (camera frame) against
+the true code centre seen from the true camera, after a least-squares fit of six common sensor
+errors (``factors.camera_model_columns``: depth scale, focal length, k1, principal point, roll),
+whitened by the front-end's covariance (with ``backend.qr_min_sigma_m``): chi^2 per degree of
+freedom, to set beside the run's QR variance component.
+
 A diagnosis, not a figure of merit: the graph's camera variables sit where the depth clouds are
 (the capture ICP edges hold the hand-eye rotation), so a hand-eye estimated without the
 registration is off by it; the colour camera's turns about x and y against the depth camera
@@ -112,6 +118,36 @@ def arm_noise(session_dir: Path, out_dir: Path) -> dict:
     }
 
 
+def qr_noise(session_dir: Path) -> dict:
+    """Whitened chi^2 per dof of the front-end's QR points at the truth, after fitting the common sensor errors."""
+    from posegraph_map.backend.factors import camera_model_columns
+    from posegraph_map.config import load_config
+    from posegraph_map.geometry import invert
+    from posegraph_map.progress import Progress
+    from posegraph_map.session import load_session, load_truth
+    from posegraph_map.stages.front_end import run_front_end
+
+    session, truth = load_session(session_dir), load_truth(session_dir)
+    cfg = load_config(None)
+    centres = {q.text: q.center_world for q in truth.qr_codes}
+    names = ("depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad",
+             "registration_roll_rad")
+    rows, rhs = [], []
+    for cid, fe in run_front_end(session, cfg, Progress()).items():
+        for o in fe.observations:
+            if o.p_camera is None or o.bearing_only or o.text not in centres or cid not in truth.T_world_camera:
+                continue
+            p_true = (invert(truth.T_world_camera[cid]) @ np.r_[centres[o.text], 1.0])[:3]
+            own = o.cov_p_camera if o.cov_p_camera is not None else cfg.backend.qr_default_sigma_m**2 * np.eye(3)
+            L = np.linalg.cholesky(np.linalg.inv(own + cfg.backend.qr_min_sigma_m**2 * np.eye(3))).T
+            rows.append(L @ camera_model_columns(p_true, names))
+            rhs.append(L @ (np.asarray(o.p_camera, float) - p_true))
+    A, b = np.vstack(rows), np.concatenate(rhs)
+    k = np.linalg.lstsq(A, b, rcond=None)[0]
+    r = b - A @ k
+    return {"observations": len(rows), "chi2_per_dof": float(r @ r / (len(b) - len(k))), "fitted": dict(zip(names, k))}
+
+
 def _mdeg(v) -> str:
     return "n/a" if v is None else " ".join(f"{x:+7.1f}" for x in np.degrees(v) * 1e3)
 
@@ -138,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{' '.join(f'{v * 1e3:.2f}' for v in a['std_rotation_rad'])} mrad, translation "
               f"{' '.join(f'{v * 1e3:.2f}' for v in a['std_translation_m'])} mm; variance components: "
               f"{a['vce_sigma_rotation_rad'] * 1e3:.2f} mrad, {a['vce_sigma_translation_m'] * 1e3:.2f} mm")
+        q = qr_noise(Path(s))
+        qr_scale = json.loads((Path(o) / "report.json").read_text())["arm_calibration"].get("variance_scales", {}).get("qr_point")
+        print(f"  QR points at the truth ({q['observations']}), common sensor errors fitted: whitened chi2/dof "
+              f"{q['chi2_per_dof']:.2f}; the run's QR variance component {qr_scale:.2f}")
     print(f"mean rotation error: vs colour {np.degrees(np.mean(norms['colour'])):.3f} deg, "
           f"vs depth {np.degrees(np.mean(norms['depth'])):.3f} deg")
     return 0
