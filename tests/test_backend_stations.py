@@ -260,3 +260,57 @@ def test_a_global_registration_beyond_the_priors_reach_is_not_taken():
     assert not take_global_registration(0.4, 0.42, T0, near, cfg)  # not better enough
     turned = T0 @ make_T(matrix_from_rotvec([0, 0, 0.2]), [0.0, 0.0, 0.0])  # 11 deg > the 0.1 rad gate
     assert not take_global_registration(0.4, 0.9, T0, turned, cfg)
+
+
+def test_in_plane_directions_slide_a_plane_within_itself():
+    from posegraph_map.backend.stations import in_plane_directions, overlap_plane
+
+    rng = np.random.default_rng(11)
+    n = np.array([0.3, -0.9, 0.1])
+    n /= np.linalg.norm(n)
+    c = np.array([0.8, 0.6, 0.5])
+    u = np.cross(n, [0, 0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    P = c + rng.uniform(-0.5, 0.5, (400, 1)) * u + rng.uniform(-0.5, 0.5, (400, 1)) * v
+    n_fit, c_fit, rms = overlap_plane(P + rng.normal(0, 0.001, P.shape))
+    assert abs(abs(n_fit @ n) - 1) < 1e-4 and rms == pytest.approx(0.001, rel=0.2)
+    F = in_plane_directions(n, c)
+    assert np.linalg.matrix_rank(F) == 3
+    for xi, leaves in [(f, False) for f in F.T] + [(np.r_[np.zeros(3), n], True)]:
+        off = np.abs((transform_points(se3_exp(1e-3 * xi), P) - c) @ n).max()
+        if leaves:  # the shift along the normal leaves the plane
+            assert off > 0.9e-3
+        else:
+            assert off < 1e-6  # second order only
+
+
+def _rippled(clouds: dict, amplitude_m: float, wavelength_m: float, T_wb: dict, station_of: dict) -> dict:
+    """The wall (y = WALL_Y_M) given a vertical ripple along x of ``amplitude_m``: what a submap's shape error looks like."""
+    out = {}
+    for cid, c in clouds.items():
+        T = T_wb[station_of[cid]]
+        P = transform_points(T, c.points.astype(np.float64))
+        k = 2 * np.pi / wavelength_m
+        P[:, 1] += amplitude_m * np.sin(k * P[:, 0])
+        N = np.stack([-amplitude_m * k * np.cos(k * P[:, 0]), -np.ones(len(P)), np.zeros(len(P))], axis=1)
+        N /= np.linalg.norm(N, axis=1, keepdims=True)
+        T_bw = invert(T)
+        out[cid] = PreparedCloud(transform_points(T_bw, P).astype(np.float32), (N @ T_bw[:3, :3].T).astype(np.float32))
+    return out
+
+
+def test_a_flat_overlap_never_claims_the_slide_a_millimetre_ripple_suggests():
+    """Corrugation of 1 mm on a flat wall (within a submap's shape error) is no junction: the slide, the vertical
+    shift and the roll about the wall normal stay free (rank 3); without the flatness check they are claimed."""
+    clouds, T_wc, T_wb, station_of = two_station_scene(False)
+    subs = station_submaps(_rippled(clouds, 0.001, 0.25, T_wb, station_of), T_wc, T_wb, station_of)
+    T_true = invert(T_wb[0]) @ T_wb[1]
+    start = perturbed(T_true, 2, 0.01, 0.5)
+    edge = register_station_pair(subs[0], subs[1], start, 0.5)
+    assert edge is not None and edge.rank == 3
+    Q, _ = np.linalg.qr(edge.null_basis)
+    for k in (1, 3, 5):  # roll about the wall normal (base y), slide (x), vertical shift (z)
+        assert np.linalg.norm(Q.T @ np.eye(6)[k]) > 0.95
+    unchecked = register_station_pair(subs[0], subs[1], start, 0.5, StationPairsConfig(planar_overlap_rms_m=0.0))
+    assert unchecked is not None and unchecked.rank > 3

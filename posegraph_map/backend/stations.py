@@ -123,6 +123,11 @@ class StationPairsConfig(BaseModel):
         True, description="Walls are vertical extrusions (base z up): a pair factor never claims the vertical shift, "
         "which only normal noise and the submaps' shape errors fake (the codes fix it)."
     )
+    planar_overlap_rms_m: float = Field(
+        0.004, ge=0, description="An overlap whose points lie within this RMS (metres) of one plane is flat: its slide, "
+        "vertical shift and roll about the plane's normal are never claimed (only normal noise and the submaps' shape "
+        "errors put information there; 0 = no such check). A junction's arc departs from its chord by centimetres."
+    )
     refine_iterations: int = Field(30, ge=0, description="Gauss-Newton steps of the debiased final refinement of a pair.")
     refine_source_points: int = Field(6000, ge=200, description="Source points of the debiased final refinement.")
     slide_starts_m: list[float] = Field(
@@ -363,12 +368,12 @@ def _bounded_information(info: np.ndarray, length_m: float, min_sigma_m: float, 
 
 
 def _slide_constrained(res, src: PreparedCloud, tgt: PreparedCloud, icp_cfg: CloudConfig, cfg: StationPairsConfig,
-                       tangent_b: np.ndarray) -> bool:
+                       tangent_b: np.ndarray, free: np.ndarray | None = None) -> bool:
     """Whether the fit's information holds the slide along ``tangent_b`` (so other starts are worth trying)."""
     c = res.correspondences
     if len(c.src_idx) < 200:
         return False
-    info = _pair_information(res, src, tgt, icp_cfg, cfg)
+    info = _pair_information(res, src, tgt, icp_cfg, cfg, free)
     _, rank, null = _bounded_information(info.information, info.truncated.length_m, cfg.min_sigma_translation_m, cfg.max_sigma_m)
     if rank == 6 or null.size == 0:
         return True
@@ -398,23 +403,60 @@ def _tight_inliers(res, src: PreparedCloud, tgt: PreparedCloud, tol_m: float = 0
     return int(np.count_nonzero(np.abs(r) < tol_m))
 
 
-def _free_directions(cfg: StationPairsConfig) -> np.ndarray | None:
-    """The vertical shift (base z; tangent order rotation first) when walls are vertical extrusions."""
-    return np.array([0.0, 0, 0, 0, 0, 1.0]) if cfg.vertical_extrusion else None
+def overlap_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares plane of ``points`` (Nx3): (unit normal, centroid, RMS distance to the plane in metres)."""
+    P = np.asarray(points, float)
+    c = P.mean(axis=0)
+    w, V = np.linalg.eigh(np.cov((P - c).T))
+    return V[:, 0], c, float(np.sqrt(max(w[0], 0.0) * (len(P) - 1) / max(len(P), 1)))
 
 
-def _pair_information(res, src: PreparedCloud, tgt: PreparedCloud, icp_cfg: CloudConfig, cfg: StationPairsConfig):
-    """Debiased information of a submap registration (``clouds.information.debiased_edge_information``)."""
+def in_plane_directions(normal: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """6x3 tangent directions (right perturbation, rotation first) that slide a plane within itself.
+
+    Two translations along the plane and the rotation about its normal through ``centre``
+    (a point p moves by w x p + v; about the axis n through c: w = n, v = -n x c).
+    """
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    return np.column_stack([np.r_[np.zeros(3), u], np.r_[np.zeros(3), v], np.r_[n, -np.cross(n, centre)]])
+
+
+def _free_directions(cfg: StationPairsConfig, overlap_b: np.ndarray | None = None) -> np.ndarray | None:
+    """Directions a pair factor never claims (6 x k, tangent of T_a_b, rotation first).
+
+    The vertical shift (base z) when walls are vertical extrusions; and, when the overlap
+    (``overlap_b``, points in base b) is flat within ``planar_overlap_rms_m``, every in-plane
+    motion (``in_plane_directions``): the debiased information of a flat overlap's slide is
+    normal noise that the noise model's calibration left over (``large`` seed 1's flat pair 0-1
+    claimed a slide 2.9 sigma off).
+    """
+    if overlap_b is not None and len(overlap_b) >= 3 and cfg.planar_overlap_rms_m > 0:
+        n, c, rms = overlap_plane(overlap_b)
+        if rms <= cfg.planar_overlap_rms_m:
+            # the plane's own translations hold its (nearly) vertical shift: adding base z as well would, on a
+            # station tilted by a few mrad, span the difference of the two, i.e. the distance to the wall
+            return in_plane_directions(n, c)
+    return np.array([[0.0, 0, 0, 0, 0, 1.0]]).T if cfg.vertical_extrusion else None
+
+
+def _pair_information(res, src: PreparedCloud, tgt: PreparedCloud, icp_cfg: CloudConfig, cfg: StationPairsConfig,
+                      free: np.ndarray | None = None):
+    """Debiased information of a submap registration (``clouds.information.debiased_edge_information``).
+
+    ``free``: directions never claimed (``_free_directions``; default: the vertical shift alone)."""
     c = res.correspondences
     return debiased_edge_information(
         res.T_i_j, src.points[c.src_idx].astype(np.float64), tgt.points[c.tgt_idx].astype(np.float64),
         tgt.normals[c.tgt_idx].astype(np.float64), src.normals[c.src_idx].astype(np.float64), icp_cfg.information,
-        cfg.submap_voxel_m, c.weights, cfg.noise_bias_ratio, _free_directions(cfg),
+        cfg.submap_voxel_m, c.weights, cfg.noise_bias_ratio, _free_directions(cfg) if free is None else free,
     )
 
 
 def _refine_debiased(src: PreparedCloud, tgt: PreparedCloud, tree: cKDTree, T0: np.ndarray, icp_cfg: CloudConfig,
-                     cfg: StationPairsConfig):
+                     cfg: StationPairsConfig, free: np.ndarray | None = None):
     """Point-to-plane Gauss-Newton steps in every direction the debiased information keeps.
 
     The capture ICP steps only where the information exceeds 10x what normal noise fakes; a
@@ -450,7 +492,7 @@ def _refine_debiased(src: PreparedCloud, tgt: PreparedCloud, tree: cKDTree, T0: 
         H, g = Jw.T @ J, Jw.T @ r
         bias = calibrated_noise_information(H, T, p, n_i, N[c.src_idx] @ T[:3, :3].T, c.weights)
         kept = debiased_truncation(H, bias, length, icp_cfg.information.rank_threshold, cfg.noise_bias_ratio,
-                                   _free_directions(cfg))
+                                   _free_directions(cfg) if free is None else free)
         if kept.rank == 0:
             break
         V = D @ kept.range_basis  # the kept subspace, orthonormal in scaled coordinates
@@ -477,6 +519,11 @@ def register_station_pair(
     if len(src) < 200 or len(tgt) < 200:
         return None
     tree = cKDTree(tgt.points.astype(np.float64))
+    free = _free_directions(cfg, src.points)
+    if log.isEnabledFor(logging.INFO):
+        log.info("station pair %d-%d: overlap plane RMS %.1f mm%s", sub_a.station, sub_b.station,
+                 overlap_plane(src.points)[2] * 1e3, " (flat: in-plane motions not claimed)"
+                 if free is not None and free.shape[1] == 3 else "")
 
     coarse_cfg = icp_cfg.model_copy(update={"information": CloudConfig().information})
 
@@ -485,7 +532,7 @@ def register_station_pair(
         # inflates the normal-noise floor), then, aligned, the weak ones such as a junction's slide
         res = icp_gauss_newton(src, tgt, T0, coarse_cfg, tree)
         res = icp_gauss_newton(src, tgt, res.T_i_j, icp_cfg, tree)
-        res = _refine_debiased(src, tgt, tree, res.T_i_j, icp_cfg, cfg)
+        res = _refine_debiased(src, tgt, tree, res.T_i_j, icp_cfg, cfg, free)
         return res, len(res.correspondences.src_idx) / max(len(src), 1)
 
     # nearest-point ICP creeps along a weakly curved wall: also start shifted along the wall's
@@ -500,7 +547,7 @@ def register_station_pair(
         score = _tight_inliers(res_k, src, tgt)
         if best is None or score > best[0]:
             best = (score, res_k, fit_k)
-        if k == 0 and not _slide_constrained(res_k, src, tgt, icp_cfg, cfg, tangent_b):
+        if k == 0 and not _slide_constrained(res_k, src, tgt, icp_cfg, cfg, tangent_b, free):
             break  # a flat overlap: the slide is free and other starts cannot tell
     _, res, fitness = best
     used_global = False
@@ -533,7 +580,7 @@ def register_station_pair(
     q_i = tgt.points[c.tgt_idx].astype(np.float64)
     n_i = tgt.normals[c.tgt_idx].astype(np.float64)
     n_j = src.normals[c.src_idx].astype(np.float64)
-    info = _pair_information(res, src, tgt, icp_cfg, cfg)
+    info = _pair_information(res, src, tgt, icp_cfg, cfg, free)
     length = info.truncated.length_m
     H, rank, null = _bounded_information(info.information, length, cfg.min_sigma_translation_m, cfg.max_sigma_m)
     if rank == 0:

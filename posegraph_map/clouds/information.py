@@ -280,13 +280,14 @@ def debiased_truncation(
     The bias (``calibrated_noise_information``) is known to some tens of per cent, so a
     direction the surface does not constrain is left with a fraction of its bias; one it does
     constrain, however weakly (a flat/curved junction's slide along the wall), keeps what the
-    geometry gives. ``free_directions`` (6 x k, tangent of T_i_j) are known to be unconstrained
-    (the vertical shift on a vertically extruded wall) and are projected out first.
+    geometry gives. ``free_directions`` (6 x k, tangent of T_i_j; columns may repeat or be dependent) are
+    known to be unconstrained (the vertical shift on a vertically extruded wall) and are projected out first.
     """
     D = scale_matrix(length_m)
     Hs, Bs = D @ H @ D, D @ bias @ D
     if free_directions is not None and np.size(free_directions):
-        F = np.linalg.qr(np.linalg.inv(D) @ np.asarray(free_directions, float).reshape(6, -1))[0]  # scaled coordinates
+        U, sv, _ = np.linalg.svd(np.linalg.inv(D) @ np.asarray(free_directions, float).reshape(6, -1), full_matrices=False)
+        F = U[:, sv > 1e-3 * max(float(sv.max()), 1e-300)]  # orthonormal span in scaled coordinates; (nearly) repeated columns count once
         Pf = np.eye(6) - F @ F.T
         Hs, Bs = Pf @ Hs @ Pf, Pf @ Bs @ Pf
     C = 0.5 * ((Hs - Bs) + (Hs - Bs).T)
