@@ -464,7 +464,7 @@ def sigma_consistency(
             frames["identifiable"] = (ident, fixed.T_world_base @ G_base @ invert(fixed.T_world_base))
     if gauge and scale_free is not None:
         frames["scale_free"] = _scale_free_estimate(ident, scale_free, frames["identifiable"][1], T_hand_camera,
-                                                    truth, fixed.T_world_base)
+                                                    truth, fixed.T_world_base, codes)
     true_stations = {k: st.T_world_base for k, st in truth.stations.items()}
     out: dict = {}
     for name, (est, G) in frames.items():
@@ -497,9 +497,11 @@ def sigma_consistency(
 
 
 def _scale_free_estimate(ident: _Estimate, frame, G: np.ndarray, T_hand_camera: np.ndarray, truth,
-                         T_world_base_fixed: np.ndarray) -> tuple[_Estimate, np.ndarray]:
+                         T_world_base_fixed: np.ndarray, codes_as_reported: list[MappedCode]) -> tuple[_Estimate, np.ndarray]:
     """``ident`` with the scale-free covariances (``ScaleFreeFrame``), and ``G`` followed by the common scale about the
-    fixed base's origin that best moves its cameras onto the true ones (least squares, closed form)."""
+    fixed base's origin that best moves its cameras onto the true ones (least squares, closed form). Codes whose
+    reported position is not the one the frame's covariance belongs to (placed afterwards from other views) are left
+    out, as ``_held_fixed`` does."""
     ids = sorted(set(ident.T_world_camera) & set(truth.T_world_camera))
     o = T_world_base_fixed[:3, 3]
     C = np.array([transform_points(G, ident.T_world_camera[i][:3, 3]) for i in ids]) - o
@@ -508,8 +510,9 @@ def _scale_free_estimate(ident: _Estimate, frame, G: np.ndarray, T_hand_camera: 
     S = np.eye(4)
     S[:3, :3] *= s
     S[:3, 3] = (1.0 - s) * o
-    codes = [MappedCode(e.text, e.p_world, frame.cov_landmarks[e.key], e.key) for e in ident.codes
-             if e.key in frame.cov_landmarks]
+    same = {e.key for e in codes_as_reported
+            if e.key in frame.p_landmarks and np.allclose(frame.p_landmarks[e.key], e.p_world, atol=1e-9)}
+    codes = [MappedCode(e.text, e.p_world, frame.cov_landmarks[e.key], e.key) for e in ident.codes if e.key in same]
     xi = ident.xi_hand_eye
     if xi is not None:  # the hand-eye translation is as long as the arm: scaled with the map
         xi = xi - np.concatenate([np.zeros(3), (s - 1.0) * (T_hand_camera[:3, :3].T @ T_hand_camera[:3, 3])])

@@ -1149,7 +1149,8 @@ def _scale_free_frame(graph, values, marginals, considered: _Considered | None, 
         if values.exists(L(j)):
             g[columns[L(j)]] = np.asarray(lm.p_world, float) - origin
     g[columns[H]] = ident.scale_generator_hand_eye(values.atPose3(H).matrix())
-    u = consider.solve_normal(A_, f[:, None])[:, 0]  # Sigma f
+    N = (A_.T @ A_).tocsc() + 1e-12 * sp.identity(n, format="csc")  # as consider.solve_normal; one right-hand side:
+    u = spla.spsolve(N, f)  # Sigma f, a sparse solve (a dense one of paper's normal matrix takes 0.2 s)
     S_ = None if considered is None else considered.S
     if held is not None:
         B, M, S_held, _ = held
