@@ -135,3 +135,22 @@ def test_report_json_gives_the_held_sigmas_of_each_code_in_millimetres():
     lm = result.landmarks[0]
     np.testing.assert_allclose(summary["code_sigma_mm_xyz"][lm.key], np.sqrt(np.diag(result.identifiable.cov_landmarks[lm.key])) * 1e3)
     assert max(summary["code_sigma_mm_xyz"][lm.key]) < min(np.sqrt(np.diag(lm.cov_world))) * 1e3  # held: smaller than as reported
+
+
+def test_the_scale_free_frame_removes_the_common_scale_share_and_keeps_the_held_hand_eye_held():
+    from posegraph_map.backend.identifiable import ScaleFreeFrame
+
+    for scene in (make_scene(seed=3, n_stations=1, captures_per_station=12, n_landmarks=6), _pure_translation_scene()):
+        result = _solve(scene)
+        sf = result.scale_free
+        assert isinstance(sf, ScaleFreeFrame) and sf.scale_sigma > 0
+        base = result.identifiable
+        o = sf.origin_m
+        for lm in result.landmarks:
+            ref = lm.cov_world if base is None else base.cov_landmarks[lm.key]
+            g = (lm.p_world - o) / np.linalg.norm(lm.p_world - o)
+            # less variance along the scale's direction, and no more in total, than before the scale was removed
+            assert g @ sf.cov_landmarks[lm.key] @ g < g @ ref @ g
+            assert np.trace(sf.cov_landmarks[lm.key]) <= np.trace(ref) * (1 + 1e-9)
+        if base is not None:  # the held hand-eye translation stays held
+            assert np.all(np.diag(sf.cov_hand_eye)[3:] < 1e-6 * np.diag(result.cov_hand_eye)[3:])
