@@ -11,7 +11,10 @@ every station's pose error in its own base axes (x along the wall, y into it, z 
 reported sigma, and the median camera error within the station (camera in base) and in the
 world; every pair factor's error along each of its eigen-directions beside the sigma it
 claims, and its chi2 against its rank; the codes decoded from several stations with their
-error and sigma; the QR RMSE of the codes of each set of stations. The front-end and the ICP
+error and sigma; the QR RMSE of the codes of each set of stations; and the scale-free figures
+(``evaluation.without_unobservable_scale``) with every station's mean camera error after that
+fit, which shows what joins the stations badly once the common length scale is out (on `large`
+seed 1: the chain's height). The front-end and the ICP
 edges are cached in ``--cache`` (reruns solve only the graph). ``--true-depth-scale`` replaces
 session.yaml's depth scale by the simulated camera's (``truth/sensor_errors.yaml``): a diagnosis
 of what that common-mode error (which a scan cannot determine) costs the pair factors, never a
@@ -81,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     station_of = {c.id: c.station for c in session.captures}
     np.set_printoptions(precision=2, suppress=True, linewidth=160)
     print(f"identifiable: QR RMSE {gz['qr_rmse_mm']:.2f} mm, camera median {gz['camera_position_median_mm']:.2f} mm")
+    print_scale_free(codes, truth, g.T_world_camera, fixed.T_world_base, station_of)
     print("station: error rotation mrad (base x, y, z), translation mm | sigma | camera median mm in base, in world")
     for sid in sorted(g.T_world_base):
         T_est = G @ g.T_world_base[sid] @ invert(E)
@@ -123,6 +127,35 @@ def main(argv: list[str] | None = None) -> int:
     for st, errs in sorted(by_stations.items()):
         print(f"codes of stations {list(st)}: {len(errs)}, RMSE {np.sqrt(np.mean(np.square(errs))) * 1e3:.1f} mm")
     return 0
+
+
+def scale_free_station_errors(T_est: dict, T_true: dict, T_world_base_fixed: np.ndarray, station_of: dict) -> tuple:
+    """The scale-free fit (``evaluation.fit_base_similarity`` with the scale) and, per station, the mean camera
+    position error after it (mm, fixed base axes: x, y horizontal, z up): {station: (mean xyz, count)}."""
+    from posegraph_map.evaluation import Rz, fit_base_similarity
+    from posegraph_map.geometry import invert, transform_points
+
+    ids = sorted(set(T_est) & set(T_true))
+    to_base = invert(T_world_base_fixed)
+    C = transform_points(to_base, np.array([T_est[i][:3, 3] for i in ids]))
+    Ct = transform_points(to_base, np.array([T_true[i][:3, 3] for i in ids]))
+    fit = fit_base_similarity(C, Ct, True)
+    E = (fit.scale * C @ Rz(fit.rotation_rad).T + np.array([0.0, 0.0, fit.shift_m]) - Ct) * 1e3  # BaseSimilarity's map
+    st = np.array([station_of[i] for i in ids])
+    return fit, {int(k): (E[st == k].mean(axis=0), int(np.sum(st == k))) for k in sorted(set(st.tolist()))}
+
+
+def print_scale_free(codes, truth, T_est: dict, T_world_base_fixed: np.ndarray, station_of: dict) -> None:
+    """The scale-free figures (``evaluation.without_unobservable_scale``) and what is left per station."""
+    from posegraph_map import evaluation as ev
+
+    sf = ev.without_unobservable_scale(codes, truth.qr_codes, T_est, truth.T_world_camera, T_world_base_fixed)
+    fit, per_station = scale_free_station_errors(T_est, truth.T_world_camera, T_world_base_fixed, station_of)
+    print(f"scale-free: QR RMSE {sf['qr_rmse_mm']:.2f} mm, camera median {sf['camera_position_median_mm']:.2f} mm "
+          f"(map {fit.removed_scale_percent:+.3f} % too large)")
+    print("  mean camera error after the scale, per station (mm, fixed base axes x, y, z):")
+    for k, (m, n) in per_station.items():
+        print(f"    {k}: {m[0]:+6.1f} {m[1]:+6.1f} {m[2]:+6.1f}  ({n} cameras)")
 
 
 def with_true_depth_scale(session, folder: Path):
