@@ -12,6 +12,7 @@ from posegraph_map.backend.config import BackendConfig
 from posegraph_map.backend.factors import camera_model_columns
 from posegraph_map.backend.graph import refine_graph
 from posegraph_map.geometry import invert, matrix_from_rotvec, rotvec_from_matrix, se3_exp, se3_log
+from posegraph_map.stages.outputs import qr_map_csv_text
 from posegraph_map.testing.graph_scene import make_scene
 
 NAMES = ("focal_scale_error", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
@@ -108,6 +109,69 @@ def test_a_planted_colour_roll_is_found_and_the_colour_hand_eye_carries_it():
     reg = est.hand_eye_observability["colour_depth_registration"]
     assert reg["rotation_rad"][2] == pytest.approx(cm["values"][j])
     assert "colour_depth_registration" not in depth.hand_eye_observability
+    # cameras.csv's poses: the colour camera's, composed with the same registration as the hand-eye, so that
+    # T_world_camera == T_world_base @ T_base_hand @ T_hand_camera holds up to the graph's arm-prior residual
+    np.testing.assert_allclose(est.T_depth_colour[:3, :3], matrix_from_rotvec(np.asarray(reg["rotation_rad"])))
+    colour_cams = est.T_world_colour_camera()
+    T_hand_depth = est.T_hand_camera @ invert(est.T_depth_colour)
+    arm = {c.id: est.T_world_base[c.station] @ c.T_base_hand for c in scene.captures}
+
+    def miss_rad(T_a, T_b):
+        return np.array([np.linalg.norm(rotvec_from_matrix(invert(T_a[i])[:3, :3] @ T_b[i][:3, :3])) for i in sorted(T_b)])
+
+    via_colour = miss_rad({i: T @ est.T_hand_camera for i, T in arm.items()}, colour_cams)
+    via_depth = miss_rad({i: T @ T_hand_depth for i, T in arm.items()}, est.T_world_camera)
+    mixed = miss_rad({i: T @ est.T_hand_camera for i, T in arm.items()}, est.T_world_camera)
+    np.testing.assert_allclose(via_colour, via_depth, atol=1e-9)  # the arm-prior residual, in either camera
+    assert np.median(via_colour) < 0.3 * rho < 0.7 * rho < np.median(mixed)  # depth poses beside a colour hand-eye
+    # against the true colour cameras (the depth camera's turned by the planted roll) the colour poses win
+    true_colour = {i: T @ _turn(rho) for i, T in scene.truth_T_world_camera.items()}
+    assert np.median(miss_rad(true_colour, colour_cams)) < 0.3 * rho < 0.7 * rho < np.median(miss_rad(true_colour, est.T_world_camera))
+    # what uses the depth clouds keeps the graph's poses: the depth poses and the codes are those of the run without
+    # the colour hand-eye (so qr_map.csv and the fused map.ply do not change); without it cameras.csv is the graph's
+    for i, T in depth.T_world_camera.items():
+        np.testing.assert_array_equal(est.T_world_camera[i], T)
+    assert qr_map_csv_text(est.landmarks) == qr_map_csv_text(depth.landmarks)
+    np.testing.assert_array_equal(depth.T_depth_colour, np.eye(4))
+    for i, T in depth.T_world_colour_camera().items():
+        np.testing.assert_array_equal(T, depth.T_world_camera[i])
+
+
+def _turn(rho: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_rotvec(np.array([0.0, 0.0, rho]))
+    return T
+
+
+def test_colour_camera_poses_round_trip_and_their_covariance_turns_by_the_adjoint():
+    """colour -> depth -> colour with a planted T_depth_colour, and the covariance against the exact composition."""
+    rng = np.random.default_rng(21)
+    D = se3_exp(np.array([0.002, -0.001, 0.0015, 0.01, -0.004, 0.002]))  # a registration with a translation too
+    T_world_depth = {i: se3_exp(rng.normal(size=6)) for i in range(5)}
+    T_world_colour = cf.colour_camera_poses(T_world_depth, D)
+    for i, T in T_world_depth.items():
+        np.testing.assert_allclose(T_world_colour[i], T @ D, atol=1e-12)
+        assert not np.allclose(T_world_colour[i], T, atol=1e-4)
+    back = cf.depth_camera_poses(T_world_colour, D)
+    for i, T in T_world_depth.items():
+        np.testing.assert_allclose(back[i], T, atol=1e-12)
+    np.testing.assert_allclose(cf.colour_camera_poses(cf.depth_camera_poses(T_world_colour, D), D)[3], T_world_colour[3], atol=1e-12)
+    # covariance: T_world_depth Exp(xi) D = T_world_colour Exp(xi_colour), sampled
+    L = rng.normal(size=(6, 6)) * 1e-3
+    cov_depth = L @ L.T
+    T_d, T_c = T_world_depth[0], T_world_colour[0]
+    xi = rng.multivariate_normal(np.zeros(6), cov_depth, size=4000)
+    xi_c = np.array([se3_log(invert(T_c) @ T_d @ se3_exp(x) @ D) for x in xi])
+    predicted = cf.colour_camera_covariance(cov_depth, D)
+    np.testing.assert_allclose(predicted, np.cov(xi_c.T), atol=0.05 * np.max(np.abs(predicted)))
+    assert not np.allclose(predicted, cov_depth, atol=1e-3 * np.max(np.abs(cov_depth)))
+    # the registration's own variance goes onto the rotation block only; the responses turn by the same adjoint
+    cov_reg = np.diag([1e-8, 2e-8, 3e-8])
+    with_reg = cf.colour_camera_covariance(cov_depth, D, cov_reg)
+    np.testing.assert_allclose(with_reg - predicted, np.block([[cov_reg, np.zeros((3, 3))], [np.zeros((3, 6))]]), atol=1e-18)
+    B = rng.normal(size=(6, 2))
+    np.testing.assert_allclose(cf.colour_camera_responses({0: B}, D)[0] @ np.ones(2),
+                               se3_log(invert(T_c) @ T_d @ se3_exp(1e-6 * B @ np.ones(2)) @ D) / 1e-6, atol=1e-5)
 
 
 def test_the_roll_is_dropped_where_the_hand_never_turns():

@@ -69,6 +69,26 @@ def test_qr_map_rows_match_the_report(small_paper):
         assert int(fields[7]) >= 1
 
 
+def test_cameras_csv_is_the_colour_camera_the_report_scores(small_paper):
+    """cameras.csv is the colour camera (spec: frame ``camera``), and the report's camera accuracy is that of the
+    written file against truth/cameras.csv; cameras.tum holds the same poses."""
+    from posegraph_map.evaluation import camera_accuracy
+    from posegraph_map.geometry import matrix_from_quat_xyzw
+    from posegraph_map.session import read_cameras_csv
+
+    session, out, report = small_paper
+    written = read_cameras_csv(out / "cameras.csv")
+    assert camera_accuracy(written, read_cameras_csv(session / "truth" / "cameras.csv")) == pytest.approx(
+        report["accuracy"]["posegraph_map"]["cameras"])
+    reg = report["hand_eye"]["observability"]["colour_depth_registration"]["rotation_rad"]
+    assert np.linalg.norm(reg) > 0  # a registration was composed (else the frames coincide and this checks little)
+    tum = [line.split() for line in (out / "cameras.tum").read_text().splitlines() if not line.startswith("#")]
+    assert len(tum) == len(written)
+    tum_R = [matrix_from_quat_xyzw(np.array(t[4:8], float)) for t in tum]
+    for T in written.values():
+        assert any(np.allclose(R, T[:3, :3], atol=1e-7) for R in tum_R)
+
+
 def test_planted_faults_are_flagged(tmp_path):
     from posegraph_map.simulator import simulate
 

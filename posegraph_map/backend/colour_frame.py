@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posegraph_map.geometry import matrix_from_rotvec
+from posegraph_map.geometry import adjoint, invert, matrix_from_rotvec
 
 ROLL = "registration_roll_rad"
 
@@ -103,3 +103,42 @@ def colour_hand_eye(names, values: np.ndarray, sigma_principal_point_rad: float,
     pp = (w * sigma_principal_point_rad) ** 2
     split = np.array([pp if "principal_point_y_rad" in names else 0.0, pp if "principal_point_x_rad" in names else 0.0, 0.0])
     return ColourHandEye(G @ np.asarray(values, float), G, split)
+
+
+def colour_camera_poses(T_world_depth: dict[int, np.ndarray], T_depth_colour: np.ndarray) -> dict[int, np.ndarray]:
+    """``T_world_colour = T_world_depth @ T_depth_colour`` per capture (the spec's ``camera`` frame; cameras.csv)."""
+    D = np.asarray(T_depth_colour, float)
+    return {cid: np.asarray(T, float) @ D for cid, T in T_world_depth.items()}
+
+
+def depth_camera_poses(T_world_colour: dict[int, np.ndarray], T_depth_colour: np.ndarray) -> dict[int, np.ndarray]:
+    """The inverse of ``colour_camera_poses``: ``T_world_depth = T_world_colour @ T_depth_colour^-1``."""
+    D_inv = invert(np.asarray(T_depth_colour, float))
+    return {cid: np.asarray(T, float) @ D_inv for cid, T in T_world_colour.items()}
+
+
+def colour_camera_covariance(cov_world_depth: np.ndarray, T_depth_colour: np.ndarray,
+                             cov_registration_rad2: np.ndarray | None = None) -> np.ndarray:
+    """6x6 covariance of ``T_world_colour`` (right tangent, rotation first) from the depth camera's.
+
+    ``T_world_depth Exp(xi) T_depth_colour = T_world_colour Exp(Ad(T_depth_colour^-1) xi)``, so the
+    depth pose's covariance turns by the adjoint; ``cov_registration_rad2`` (3x3, the registration
+    rotation vector's, as ``hand_eye.yaml``'s covariance adds it: camera model marginal through ``G``
+    plus the split's variance) is added to the rotation block, its cross terms with the camera pose left out.
+    """
+    J = adjoint(invert(np.asarray(T_depth_colour, float)))
+    cov = J @ np.asarray(cov_world_depth, float) @ J.T
+    if cov_registration_rad2 is not None:
+        cov[:3, :3] += np.asarray(cov_registration_rad2, float)
+    return 0.5 * (cov + cov.T)
+
+
+def colour_camera_covariances(cov_world_depth: dict[int, np.ndarray], T_depth_colour: np.ndarray,
+                              cov_registration_rad2: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    return {cid: colour_camera_covariance(c, T_depth_colour, cov_registration_rad2) for cid, c in cov_world_depth.items()}
+
+
+def colour_camera_responses(response_depth: dict[int, np.ndarray], T_depth_colour: np.ndarray) -> dict[int, np.ndarray]:
+    """Responses (6 x k, right tangent of the depth pose) of each camera as responses of its colour pose."""
+    J = adjoint(invert(np.asarray(T_depth_colour, float)))
+    return {cid: J @ np.asarray(B, float) for cid, B in response_depth.items()}

@@ -113,6 +113,22 @@ class GraphResult:
     identifiable: object | None = None  # identifiable.IdentifiableFrame when hand-eye directions are unobservable, else None
     scale_free: object | None = None  # identifiable.ScaleFreeFrame: covariances with the common length scale removed
     depth_scale: dict = field(default_factory=dict)  # the estimated depth scale (depth_scale.py): lambda, origin_m, sigma
+    # T_world_camera / cov_world_camera are the graph's, the DEPTH camera's (the clouds fix them); T_hand_camera and
+    # cov_hand_eye the colour camera's. The registration between them (colour_frame.py; identity when not estimated):
+    T_depth_colour: np.ndarray = field(default_factory=lambda: np.eye(4))
+    cov_depth_colour_rad2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))  # its rotation vector's
+
+    def T_world_colour_camera(self) -> dict[int, np.ndarray]:
+        """Each capture's colour camera (the spec's ``camera`` frame): ``T_world_camera @ T_depth_colour``."""
+        from posegraph_map.backend.colour_frame import colour_camera_poses
+
+        return colour_camera_poses(self.T_world_camera, self.T_depth_colour)
+
+    def cov_world_colour_camera(self) -> dict[int, np.ndarray]:
+        """``cov_world_camera`` turned into the colour camera's tangent, with the registration's own variance."""
+        from posegraph_map.backend.colour_frame import colour_camera_covariances
+
+        return colour_camera_covariances(self.cov_world_camera, self.T_depth_colour, self.cov_depth_colour_rad2)
 
 
 @dataclass
@@ -876,14 +892,16 @@ def refine_graph(
             graph, values, marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
             cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings,
         )
+    T_depth_colour, cov_depth_colour = np.eye(4), np.zeros((3, 3))
     if colour is not None:  # the graph's hand-eye is the depth camera's (colour_frame.py)
         colour_he, extra = colour
         T_hand_camera = colour_he.hand_eye(T_hand_camera)
         cov_hand_eye = colour_he.covariance(cov_hand_eye, *extra)
+        T_depth_colour = colour_he.T_depth_colour
+        cov_depth_colour = colour_he.G @ extra[1] @ colour_he.G.T + np.diag(colour_he.split_variance_rad2)
         observability["colour_depth_registration"] = {
             "rotation_rad": [float(v) for v in colour_he.rotation_vector_rad],
-            "sigma_rad": [float(v) for v in np.sqrt(np.clip(np.diag(colour_he.G @ extra[1] @ colour_he.G.T)
-                                                            + colour_he.split_variance_rad2, 0, None))],
+            "sigma_rad": [float(v) for v in np.sqrt(np.clip(np.diag(cov_depth_colour), 0, None))],
             "note": "T_depth_colour's rotation vector (colour camera axes): the roll from the camera model's "
                     "registration_roll_rad, the turns about x and y the prior share of its principal-point columns; "
                     "T_hand_camera is the colour camera's = the graph's depth-camera hand-eye composed with it",
@@ -922,6 +940,8 @@ def refine_graph(
         identifiable=identifiable,
         scale_free=scale_free,
         depth_scale=depth_scale_result,
+        T_depth_colour=T_depth_colour,
+        cov_depth_colour_rad2=cov_depth_colour,
     )
 
 

@@ -34,7 +34,7 @@ def write_outputs(result, folder: Path) -> None:
     from posegraph_map.exports import write_exports
 
     g = result.graph
-    used = dict(g.T_world_camera)
+    used = g.T_world_colour_camera()  # the spec's camera frame, the colour camera's (the map stays fused with the depth's)
     (folder / "qr_map.csv").write_text(qr_map_csv_text(g.landmarks))
     (folder / "cameras.csv").write_text(cameras_csv_text(used))
     write_hand_eye_yaml(

@@ -110,7 +110,8 @@ def accuracy(result, truth: Truth) -> dict:
     paper_pts, _ = merged_cloud(result.front_end, paper.T_world_camera, 200_000)
     wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the four maps scored
     out = {}
-    for key, codes, T, X, pts in (("posegraph_map", ours_codes, g.T_world_camera, g.T_hand_camera, result.map_points),
+    T_colour = g.T_world_colour_camera()  # the truth's cameras are the colour camera's, as hand_eye.yaml is
+    for key, codes, T, X, pts in (("posegraph_map", ours_codes, T_colour, g.T_hand_camera, result.map_points),
                                   ("paper_method", paper_codes, paper.T_world_camera, s.T_hand_camera, paper_pts)):
         out[key] = {
             "qr": ev.qr_accuracy(codes, truth.qr_codes),
@@ -120,8 +121,9 @@ def accuracy(result, truth: Truth) -> dict:
             **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall),
         }
     out["posegraph_map"]["sigma_consistency"] = ev.sigma_consistency(
-        s, truth, ours_codes, g.T_world_camera, g.cov_world_camera, g.T_world_base, g.cov_world_base,
-        g.T_hand_camera, g.cov_hand_eye, identifiable=g.identifiable, scale_free=getattr(g, "scale_free", None),
+        s, truth, ours_codes, T_colour, g.cov_world_colour_camera(), g.T_world_base, g.cov_world_base,
+        g.T_hand_camera, g.cov_hand_eye, identifiable=colour_camera_frame(g.identifiable, g),
+        scale_free=colour_camera_frame(getattr(g, "scale_free", None), g),
     )
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
                   "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},
@@ -136,6 +138,22 @@ def accuracy(result, truth: Truth) -> dict:
         if free:
             out[key]["stations_without_unobservable_scale"] = free["stations"]
     return out
+
+
+def colour_camera_frame(frame, graph):
+    """An ``IdentifiableFrame`` / ``ScaleFreeFrame`` (or None) with its camera covariances and responses turned into the
+    colour camera's tangent (``colour_frame.colour_camera_covariance``), as the camera poses compared are the colour's."""
+    from dataclasses import replace
+
+    from posegraph_map.backend import colour_frame as cf
+
+    if frame is None:
+        return None
+    D = getattr(graph, "T_depth_colour", np.eye(4))
+    changes = {"cov_world_camera": cf.colour_camera_covariances(frame.cov_world_camera, D, graph.cov_depth_colour_rad2)}
+    if hasattr(frame, "response_cameras"):
+        changes["response_cameras"] = cf.colour_camera_responses(frame.response_cameras, D)
+    return replace(frame, **changes)
 
 
 def station_accuracy(session, truth: Truth, accuracy_of_method: dict, T_world_base: dict, cov_world_base: dict,
