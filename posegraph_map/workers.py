@@ -10,7 +10,9 @@ of the items.
 
 A terminal's Ctrl-C sends SIGINT to the whole foreground process group: the workers ignore it
 (the parent alone handles it) and, when the parent leaves by an exception, nothing queued is
-started and the chunks in flight are waited for. A worker that dies (killed, out of memory, a
+started and the workers are stopped (SIGTERM), the chunks in flight lost. (Waiting for them
+instead could hang: an interrupt inside ``recv_bytes`` of a large answer leaves the pipe
+mid-message, and a worker blocked writing an answer nobody reads never ends.) A worker that dies (killed, out of memory, a
 crash in native code) raises ``BrokenProcessPool`` in the parent, as ``concurrent.futures`` does.
 A worker's exception reaches the parent as itself when it pickles (``InputError`` does).
 
@@ -121,7 +123,7 @@ class WorkerPool:
                     return
                 self._collect(done)
         except BaseException:
-            self._drain()
+            self.terminate()
             raise
 
     def _collect(self, done: dict[int, list]) -> None:
@@ -149,16 +151,6 @@ class WorkerPool:
         w.busy = None
         self.terminate()
         return BrokenProcessPool(f"a worker process ended abruptly (exit code {w.process.exitcode})")
-
-    def _drain(self) -> None:
-        """After an error: start nothing more, wait for the chunks in flight (their results are dropped)."""
-        for w in self._workers:
-            if w.busy is not None and w.process.is_alive():
-                with contextlib.suppress(EOFError, OSError):
-                    wait([w.results, w.process.sentinel])
-                    if w.results.poll():
-                        w.results.recv_bytes()
-            w.busy = None
 
     def map(self, items: Iterable, chunksize: int = 1, on_done: Callable[[int], None] | None = None) -> list:
         """The worker's result for every item, in order; ``on_done(k)`` after each chunk of ``k`` items."""
@@ -201,10 +193,29 @@ class WorkerPool:
         self._join()
 
     def _join(self) -> None:
+        """Wait for every worker to end, reading and dropping any answer still coming.
+
+        Whatever the bookkeeping knew when the parent left (a chunk sent just before Ctrl-C and
+        not yet marked busy, a consumer that left ``imap`` between two results), a worker blocked
+        writing an answer larger than the pipe's buffer would otherwise never reach its stop
+        message, and joining it would wait for ever.
+        """
         if self._closed:
             return
+        alive = list(self._workers)
+        reading = {id(w.results): w.results for w in alive}
+        while alive:
+            ready = wait([w.process.sentinel for w in alive] + list(reading.values()))
+            for conn in [c for c in reading.values() if c in ready]:
+                try:
+                    conn.recv_bytes()
+                except (EOFError, OSError):  # the worker closed its end: nothing more will come
+                    del reading[id(conn)]
+            for w in [w for w in alive if w.process.sentinel in ready]:
+                w.process.join()
+                alive.remove(w)
+                reading.pop(id(w.results), None)
         for w in self._workers:
-            w.process.join()
             w.tasks.close()
             w.results.close()
         self._closed = True

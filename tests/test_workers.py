@@ -58,3 +58,52 @@ def test_a_worker_that_dies_raises_broken_process_pool():
 def test_streaming_imap_keeps_order():
     with WorkerPool(2, args=(abs,)) as pool:
         assert list(pool.imap((-x for x in range(7)), chunksize=2)) == list(range(7))
+
+
+
+def _big_answer(x: int) -> bytes:
+    return bytes(1_000_000)  # far larger than a pipe's buffer: the worker blocks writing it until it is read
+
+
+def _close_with_an_unrecorded_chunk_in_flight() -> None:
+    # what a Ctrl-C between sending a chunk and recording it as busy leaves (white box: the
+    # race is a few bytecodes wide); close() must still end every worker
+    pool = WorkerPool(2, args=(_big_answer,))
+    pool._workers[0].tasks.send((0, [0]))
+    pool.close()
+
+
+def _consumer_leaves_between_two_results() -> None:
+    with WorkerPool(2, args=(_big_answer,)) as pool:
+        for _ in pool.imap(range(4), chunksize=1):
+            raise KeyboardInterrupt
+
+
+def _ends_within(target, timeout_s: float = 60.0) -> bool:
+    import multiprocessing
+
+    def child():
+        try:
+            target()
+        except KeyboardInterrupt:
+            pass
+        os._exit(0)
+
+    proc = multiprocessing.get_context("fork").Process(target=child)
+    proc.start()
+    proc.join(timeout=timeout_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+        return False
+    return proc.exitcode == 0
+
+
+def test_close_reads_away_an_answer_nobody_waited_for():
+    # The Ctrl-C test of test_reliability hung about one run in three: the parent joined a worker
+    # that was blocked writing a 1 MB front-end answer nobody was going to read.
+    assert _ends_within(_close_with_an_unrecorded_chunk_in_flight)
+
+
+def test_leaving_imap_between_two_results_closes_the_pool():
+    assert _ends_within(_consumer_leaves_between_two_results)
