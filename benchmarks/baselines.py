@@ -188,8 +188,10 @@ def posegraph_outcome(result, name: str, family: str, seconds: float) -> MethodO
     if not codes:  # without QR factors there are no landmarks: QR centres from depth with the refined poses
         codes = depth_qr_centres(result.front_end, g.T_world_camera)
         detail["qr_from"] = "depth with the refined poses"
-    merged = _merged(result.front_end, g.T_world_camera)
-    return MethodOutcome(name, family, g.T_hand_camera, g.T_world_camera, codes, result.map_points, merged, seconds, detail)
+    merged = _merged(result.front_end, g.T_world_camera)  # the clouds are the depth camera's
+    # scored as the colour camera (cameras.csv, the truth's frame), as report.json does
+    return MethodOutcome(name, family, g.T_hand_camera, g.T_world_colour_camera(), codes, result.map_points, merged, seconds,
+                         detail)
 
 
 def ablation_outcome(full_result, ablation: str, front_end_s: float) -> MethodOutcome:
