@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.sessions import capture_count, ensure_session
-from posegraph_map.stages.report import colour_camera_frame, json_default
+from posegraph_map.stages.report import graph_sigma_consistency, json_default
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,6 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     from benchmarks.metrics import evaluate
     from benchmarks.opencv_handeye import ALL_METHODS
     from posegraph_map.config import PipelineConfig
-    from posegraph_map import evaluation as ev
     from posegraph_map.pipeline import refine
     from posegraph_map.session import load_session, load_truth
 
@@ -108,11 +107,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     rows = [evaluate(o, truth, session) for o in outcomes]
     g = full.graph
     ours_codes = outcomes[0].codes
-    # the colour camera's poses and covariances, as report.json scores them (the truth's cameras are the colour camera)
-    honesty = ev.sigma_consistency(session, truth, ours_codes, g.T_world_colour_camera(), g.cov_world_colour_camera(),
-                                   g.T_world_base, g.cov_world_base, g.T_hand_camera, g.cov_hand_eye,
-                                   identifiable=colour_camera_frame(g.identifiable, g),
-                                   scale_free=colour_camera_frame(g.scale_free, g))
+    honesty = graph_sigma_consistency(session, truth, ours_codes, g)  # as report.json scores it
     calib = full.arm_calibration or {}
     return {
         "sigma_consistency": honesty,

@@ -120,11 +120,7 @@ def accuracy(result, truth: Truth) -> dict:
             "map": ev.map_accuracy(pts, wall) if wall is not None else {},
             **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall),
         }
-    out["posegraph_map"]["sigma_consistency"] = ev.sigma_consistency(
-        s, truth, ours_codes, T_colour, g.cov_world_colour_camera(), g.T_world_base, g.cov_world_base,
-        g.T_hand_camera, g.cov_hand_eye, identifiable=colour_camera_frame(g.identifiable, g),
-        scale_free=colour_camera_frame(getattr(g, "scale_free", None), g),
-    )
+    out["posegraph_map"]["sigma_consistency"] = graph_sigma_consistency(s, truth, ours_codes, g)
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
                   "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},
                                    {sid: np.diag([st.sigma_rotation_rad**2] * 3 + [st.sigma_translation_m**2] * 3)
@@ -138,6 +134,19 @@ def accuracy(result, truth: Truth) -> dict:
         if free:
             out[key]["stations_without_unobservable_scale"] = free["stations"]
     return out
+
+
+def graph_sigma_consistency(session, truth: Truth, codes, graph) -> dict:
+    """``evaluation.sigma_consistency`` of a solved graph, its cameras compared as the colour camera (the truth's
+    cameras are the colour camera's, as hand_eye.yaml is) with the covariances of every frame turned to match."""
+    from posegraph_map import evaluation as ev
+
+    g = graph
+    return ev.sigma_consistency(
+        session, truth, codes, g.T_world_colour_camera(), g.cov_world_colour_camera(), g.T_world_base, g.cov_world_base,
+        g.T_hand_camera, g.cov_hand_eye, identifiable=colour_camera_frame(g.identifiable, g),
+        scale_free=colour_camera_frame(getattr(g, "scale_free", None), g),
+    )
 
 
 def colour_camera_frame(frame, graph):
