@@ -167,39 +167,48 @@ def table(results: list[dict]) -> str:
             f"{f' (scale-free {nees_sf:.2f})' if nees_sf is not None else ''} | "
             f"{chi} | {st_err} | {advice} |"
         )
-    lines += ["", "Targets of issue 14 on `large` (identifiable frame):", "",
-              "| session | QR RMSE <= 5 mm | >= 5x the paper's method | camera median <= 4 mm | map p95 <= 8 mm "
-              "| >= 90 % of the wall within 10 mm | <= 90 s end to end |", "|---|---|---|---|---|---|---|"]
-    for r in results:
-        if r["scenario"] != "large":
-            continue
-        ours = next(x for x in r["rows"] if x["method"] == "posegraph-map")
-        paper = next(x for x in r["rows"] if x["method"] != "posegraph-map" and "multiway" not in x["method"])
-        q, qp = ours["gauge_free_qr_rmse_mm"], paper["gauge_free_qr_rmse_mm"]
-        cov = ours.get("gauge_free_wall_within_10mm", float("nan"))
-
-        cam, p95, secs = ours["gauge_free_camera_median_mm"], ours["gauge_free_map_p95_mm"], r["seconds"]
-        cells = [(q <= 5, f"{q:.2f} mm"), (qp / q >= 5, f"{qp / q:.1f}x"), (cam <= 4, f"{cam:.2f} mm"),
-                 (p95 <= 8, f"{p95:.2f} mm"), (cov >= 0.9, f"{100 * cov:.0f} %"),
-                 (secs <= 90, f"{secs:.0f} s (load {r['load_average'][0]:.0f})")]
-        lines.append(f"| `large` seed {r['seed']} | " + " | ".join(f"{t} {'met' if ok else '**not met**'}" for ok, t in cells) + " |")
+    lines += target_lines(results, "gauge_free", "identifiable frame, as the issue states them")
+    lines += target_lines(results, "scale_free", "scale-free frame: the common length scale no scan observes removed too")
     lines += ["", "The other targets of issue 14 (five_station was the held-out check; the pair-registration changes of 2026-12-18 were diagnosed on it too, see README):", "",
               "| session | every moving station determined beyond its prior | undetermined directions named, with advice "
-              "| QR RMSE identifiable vs the paper's method |", "|---|---|---|---|"]
+              "| QR RMSE identifiable vs the paper's method | QR RMSE scale-free vs the paper's method |", "|---|---|---|---|---|"]
     for r in results:
         if r["scenario"] == "large":
             continue
         ours = next(x for x in r["rows"] if x["method"] == "posegraph-map")
         paper = next(x for x in r["rows"] if x["method"] != "posegraph-map" and "multiway" not in x["method"])
         q, qp = ours["gauge_free_qr_rmse_mm"], paper["gauge_free_qr_rmse_mm"]
+        qs, qps = ours.get("scale_free_qr_rmse_mm", float("nan")), paper.get("scale_free_qr_rmse_mm", float("nan"))
         links = r.get("station_links") or {}
         named = [p for p in links.get("pairs", []) if p["undetermined"]]
         n_und = len(r["undetermined_warnings"])
         lines.append(f"| `{r['scenario']}` seed {r['seed']} | {'yes' if n_und == 0 else f'no: {n_und} not'} | "
                      f"{len(named)} pair(s) named, {len(r.get('advice') or [])} advice | {q:.2f} vs {qp:.2f} mm: "
-                     f"{'not worse' if q <= qp else '**worse**'} |")
+                     f"{'not worse' if q <= qp else '**worse**'} | {_f(qs, 2)} vs {_f(qps, 2)} mm: "
+                     f"{'not worse' if qs <= qps else '**worse**' if qs > qps else '–'} |")
     lines += ["", END]
     return "\n".join(lines)
+
+
+def target_lines(results: list[dict], frame: str, title: str) -> list[str]:
+    """Issue 14's targets on every `large` run, scored in one frame (``gauge_free`` or ``scale_free`` row keys)."""
+    nan = float("nan")
+    lines = ["", f"Targets of issue 14 on `large` ({title}):", "",
+             "| session | QR RMSE <= 5 mm | >= 5x the paper's method | camera median <= 4 mm | map p95 <= 8 mm "
+             "| >= 90 % of the wall within 10 mm | <= 90 s end to end |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        if r["scenario"] != "large":
+            continue
+        ours = next(x for x in r["rows"] if x["method"] == "posegraph-map")
+        paper = next(x for x in r["rows"] if x["method"] != "posegraph-map" and "multiway" not in x["method"])
+        q, qp = ours.get(f"{frame}_qr_rmse_mm", nan), paper.get(f"{frame}_qr_rmse_mm", nan)
+        cov = ours.get(f"{frame}_wall_within_10mm", nan)
+        cam, p95, secs = ours.get(f"{frame}_camera_median_mm", nan), ours.get(f"{frame}_map_p95_mm", nan), r["seconds"]
+        cells = [(q <= 5, f"{q:.2f} mm"), (qp / q >= 5, f"{qp / q:.1f}x"), (cam <= 4, f"{cam:.2f} mm"),
+                 (p95 <= 8, f"{p95:.2f} mm"), (cov >= 0.9, f"{100 * cov:.0f} %"),
+                 (secs <= 90, f"{secs:.0f} s (load {r['load_average'][0]:.0f})")]
+        lines.append(f"| `large` seed {r['seed']} | " + " | ".join(f"{t} {'met' if ok else '**not met**'}" for ok, t in cells) + " |")
+    return lines
 
 
 def write_section(md: Path, section: str) -> None:

@@ -98,3 +98,20 @@ def test_station_diagnosis_can_take_the_true_depth_scale(tiny_session):
     true = with_true_depth_scale(session, folder)
     assert true.camera.depth_scale == 0.0010031 and session.camera.depth_scale != 0.0010031
     assert true.camera.fx == session.camera.fx and true.captures == session.captures
+
+
+def test_targets_are_scored_in_the_identifiable_and_the_scale_free_frame():
+    run = _result("large")
+    ours, paper = run["rows"]
+    ours.update(scale_free_qr_rmse_mm=2.0, scale_free_camera_median_mm=1.5, scale_free_map_p95_mm=9.0,
+                scale_free_wall_within_10mm=0.95)
+    paper.update(scale_free_qr_rmse_mm=8.0)
+    text = table([run, _result("large_flat")])
+    identifiable, scale_free = text.split("Targets of issue 14 on `large` (scale-free frame")
+    assert "| `large` seed 0 | 3.60 mm met | 7.5x met |" in identifiable
+    # scale-free: 2.00 mm met, 8 / 2 = 4.0x not met, p95 9 mm not met
+    (row,) = [line for line in scale_free.splitlines() if line.startswith("| `large` seed 0 |")]
+    assert row.startswith("| `large` seed 0 | 2.00 mm met | 4.0x **not met** | 1.50 mm met | 9.00 mm **not met** | 95 % met")
+    # rows without scale-free figures (older results) give no verdict of their own
+    (flat,) = [line for line in text.splitlines() if line.startswith("| `large_flat` seed 0 | yes |")]
+    assert flat.endswith("| – vs – mm: – |")
