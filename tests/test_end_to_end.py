@@ -146,3 +146,22 @@ def test_two_stations_are_joined_by_one_pair_factor_and_beat_the_paper_method(tw
     assert max(st["sigma_mm_xyz"]) < 25.0, st  # the pair factor and the shared codes at least halve the 50 mm prior
     assert isinstance(report["advice"], list)
     assert 0.0 < ours["map"]["wall_within_10mm_fraction"] <= 1.0
+
+
+def test_hand_eye_diagnosis_agrees_with_the_report(small_paper):
+    """benchmarks.hand_eye_diagnosis scores the written hand_eye.yaml as report.json does (identifiable colour
+    hand-eye), reads its sigma from the written covariance, and its depth-camera error differs by the planted
+    colour-depth registration."""
+    from benchmarks.hand_eye_diagnosis import diagnose
+    from posegraph_map.geometry import matrix_from_rotvec
+
+    session, out, report = small_paper
+    d = diagnose(session, out)
+    reported = report["accuracy"]["posegraph_map"]["hand_eye_identifiable"]["rotation_deg"]
+    assert np.degrees(np.linalg.norm(d["error_colour_rad"])) == pytest.approx(reported, rel=1e-6, abs=1e-9)
+    cov = np.asarray(yaml.safe_load((out / "hand_eye.yaml").read_text())["covariance"], float)
+    assert d["sigma_rad"] == pytest.approx(np.sqrt(np.diag(cov)[:3]))
+    assert np.linalg.norm(d["planted_registration_rad"]) > 0
+    # X^-1 X_id_depth = (X^-1 X_id) R_cd: the two errors are related by the planted turn exactly
+    R = matrix_from_rotvec(d["error_colour_rad"]).T @ matrix_from_rotvec(d["planted_registration_rad"])
+    assert matrix_from_rotvec(-d["error_depth_rad"]) == pytest.approx(R, abs=1e-12)
