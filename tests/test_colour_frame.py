@@ -183,3 +183,46 @@ def test_the_roll_is_dropped_where_the_hand_never_turns():
     assert any(w.startswith("camera model: dropped registration_roll_rad") for w in est.warnings), est.warnings
     reg = est.hand_eye_observability["colour_depth_registration"]
     assert reg["rotation_rad"][2] == 0.0  # no roll column: the colour camera's roll is the depth camera's
+
+
+def test_colour_pose_covariance_with_cross_terms_matches_monte_carlo_of_the_exact_composition():
+    """``ColourCameraTerms``: a depth pose correlated with the camera model, composed exactly, sampled."""
+    rng = np.random.default_rng(12)
+    n_k = len(NAMES)
+    L = rng.normal(size=(6 + n_k, 6 + n_k)) * np.concatenate([[2e-3] * 6, [1e-3] * n_k])[:, None]
+    cov = L @ L.T
+    T_world_depth = se3_exp(np.array([0.3, -1.0, 0.2, 0.4, 0.1, 0.9]))
+    k_hat = np.array([0.002, 0.003, -0.004, 0.002])
+    colour = cf.colour_hand_eye(NAMES, k_hat, 0.0025, 0.001)
+    T_world_colour = T_world_depth @ colour.T_depth_colour
+    terms = cf.ColourCameraTerms(colour.G, colour.split_variance_rad2, cov[6:, 6:], {0: cov[:6, 6:]})
+    errs = []
+    for s in rng.multivariate_normal(np.zeros(6 + n_k), cov, size=20000):
+        D = np.eye(4)
+        D[:3, :3] = matrix_from_rotvec(colour.G @ (k_hat + s[6:]))
+        errs.append(se3_log(invert(T_world_colour) @ T_world_depth @ se3_exp(s[:6]) @ D))
+    sampled = np.cov(np.array(errs).T)
+    predicted = terms.covariance(0, cov[:6, :6], colour.T_depth_colour) - np.diag(np.r_[colour.split_variance_rad2, 0, 0, 0])
+    np.testing.assert_allclose(predicted, sampled, atol=0.05 * np.max(np.abs(sampled)))
+    # without the cross terms it is the old sum (a camera missing from ``cross``)
+    own = colour.G @ cov[6:, 6:] @ colour.G.T + np.diag(colour.split_variance_rad2)
+    np.testing.assert_allclose(terms.covariances({1: cov[:6, :6]}, colour.T_depth_colour)[1],
+                               cf.colour_camera_covariance(cov[:6, :6], colour.T_depth_colour, own), atol=1e-15)
+
+
+def test_colour_poses_roll_is_not_the_depth_roll_plus_the_registrations():
+    """The colour rays fix the colour camera's roll: its sigma is well below the depth pose's and the registration's
+    summed (they are anti-correlated), and the colour poses' roll errors are within it on a planted 6 mrad roll."""
+    rho = 0.006
+    scene, qr = _rolled_scene(rho)
+    est = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, scene.edges,
+                       BackendConfig(camera_model_parameters=NAMES))
+    assert est.colour_camera_terms is not None and set(est.colour_camera_terms.cross) == set(est.cov_world_camera)
+    new = est.cov_world_colour_camera()
+    summed = cf.colour_camera_covariances(est.cov_world_camera, est.T_depth_colour, est.cov_depth_colour_rad2)
+    ratio = [np.sqrt(new[i][2, 2] / summed[i][2, 2]) for i in new]
+    assert np.median(ratio) < 0.7, np.median(ratio)
+    assert min(np.linalg.eigvalsh(c).min() for c in new.values()) > 0
+    cams = est.T_world_colour_camera()
+    z2 = [se3_log(invert(T) @ scene.truth_T_world_camera[i] @ _turn(rho))[2] ** 2 / new[i][2, 2] for i, T in cams.items()]
+    assert 0.1 < np.mean(z2) < 3.0, np.mean(z2)

@@ -142,3 +142,39 @@ def colour_camera_responses(response_depth: dict[int, np.ndarray], T_depth_colou
     """Responses (6 x k, right tangent of the depth pose) of each camera as responses of its colour pose."""
     J = adjoint(invert(np.asarray(T_depth_colour, float)))
     return {cid: J @ np.asarray(B, float) for cid, B in response_depth.items()}
+
+
+@dataclass(frozen=True)
+class ColourCameraTerms:
+    """What composing each depth pose with the estimated registration adds to its covariance, correlations included.
+
+    ``T_world_colour = T_world_depth T_depth_colour(k)``: to first order its right tangent is
+    ``Ad(T_depth_colour^-1) xi_depth + [G; 0] dk`` (``k`` the camera model, ``G`` its map to the
+    registration's rotation vector), so its covariance needs each camera's cross covariance with
+    the camera model, not only the registration's own variance. The two are strongly
+    anti-correlated about the optical axis: the colour rays fix the colour camera's roll, the depth
+    pose and the estimated roll each carry the other's error with the opposite sign, and a common
+    considered registration error moves the depth pose by ``-r`` and the roll by ``+r``
+    (``consider.py``). Leaving the cross terms out counts that shared variance in every camera
+    (camera rotation about z (err/sigma)^2 0.34 over ``paper`` seeds 0-3, README).
+    """
+
+    G: np.ndarray  # 3 x k, camera model -> registration rotation vector (ColourHandEye.G)
+    split_variance_rad2: np.ndarray  # 3, the principal point's share of the split about x and y
+    cov_model: np.ndarray  # k x k, the camera model's covariance, consider share included
+    cross: dict  # capture -> 6 x k, cross covariance of its depth pose (right tangent) with the camera model, consider share included
+
+    def covariance(self, capture: int, cov_world_depth: np.ndarray, T_depth_colour: np.ndarray) -> np.ndarray:
+        """6x6 covariance of the colour pose of ``capture`` (right tangent, rotation first)."""
+        J_h = adjoint(invert(np.asarray(T_depth_colour, float)))
+        J_k = np.zeros((6, self.G.shape[1]))
+        J_k[:3] = self.G
+        cross = J_h @ np.asarray(self.cross[capture], float) @ J_k.T
+        cov = J_h @ np.asarray(cov_world_depth, float) @ J_h.T + cross + cross.T + J_k @ self.cov_model @ J_k.T
+        cov[:3, :3] += np.diag(self.split_variance_rad2)
+        return 0.5 * (cov + cov.T)
+
+    def covariances(self, cov_world_depth: dict[int, np.ndarray], T_depth_colour: np.ndarray) -> dict[int, np.ndarray]:
+        own = self.G @ self.cov_model @ self.G.T + np.diag(self.split_variance_rad2)  # a camera without its cross terms
+        return {cid: self.covariance(cid, c, T_depth_colour) if cid in self.cross else
+                colour_camera_covariance(c, T_depth_colour, own) for cid, c in cov_world_depth.items()}

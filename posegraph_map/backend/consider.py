@@ -132,8 +132,8 @@ def key_columns(values: gtsam.Values) -> dict[int, slice]:
 
 def sensitivities(
     A: sp.csr_matrix, columns: dict[int, slice], rows_qr: list[tuple[int, int, np.ndarray]],
-    rows_icp: list[tuple[int, int, np.ndarray]], names: tuple[str, ...],
-) -> np.ndarray:
+    rows_icp: list[tuple[int, int, np.ndarray]], names: tuple[str, ...], extra_rhs: np.ndarray | None = None,
+):
     """n x k: change of the estimate (tangent of every variable) per unit of each considered parameter.
 
     ``rows_qr``: (first whitened row, auxiliary point key, measured p_camera) of each QR point
@@ -141,6 +141,9 @@ def sensitivities(
     change of a measurement is read off the factor's own Jacobian block (robust weights
     included): ``e = q - z`` and ``e = Log(T_meas^-1 C_i^-1 C_j)`` both move by minus the
     measurement change through the block of ``q`` / ``C_j``.
+
+    ``extra_rhs`` (n x m): further right-hand sides solved with the same factorisation; then
+    ``(S, N^-1 extra_rhs)`` is returned (e.g. the columns of the covariance of one variable).
     """
     idx = [PARAMETERS.index(n) for n in names]
     D = np.zeros((A.shape[0], len(idx)))
@@ -151,7 +154,11 @@ def sensitivities(
     for r0, key, T in rows_icp:
         B = A[r0:r0 + 6, columns[key]].toarray()
         D[r0:r0 + 6] = -B @ icp_columns(T)[:, idx]
-    return solve_normal(A, np.asarray(A.T @ D))
+    rhs = np.asarray(A.T @ D)
+    if extra_rhs is None:
+        return solve_normal(A, rhs)
+    X = solve_normal(A, np.hstack([rhs, np.asarray(extra_rhs, float)]))
+    return X[:, :rhs.shape[1]], X[:, rhs.shape[1]:]
 
 
 def solve_normal(A: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:

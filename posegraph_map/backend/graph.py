@@ -117,6 +117,8 @@ class GraphResult:
     # cov_hand_eye the colour camera's. The registration between them (colour_frame.py; identity when not estimated):
     T_depth_colour: np.ndarray = field(default_factory=lambda: np.eye(4))
     cov_depth_colour_rad2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))  # its rotation vector's
+    # each camera's cross covariance with the camera model, for the colour poses' covariances (None: left out)
+    colour_camera_terms: object | None = None  # colour_frame.ColourCameraTerms
 
     def T_world_colour_camera(self) -> dict[int, np.ndarray]:
         """Each capture's colour camera (the spec's ``camera`` frame): ``T_world_camera @ T_depth_colour``."""
@@ -128,6 +130,8 @@ class GraphResult:
         """``cov_world_camera`` turned into the colour camera's tangent, with the registration's own variance."""
         from posegraph_map.backend.colour_frame import colour_camera_covariances
 
+        if self.colour_camera_terms is not None:  # with each camera's correlation with the estimated registration
+            return self.colour_camera_terms.covariances(self.cov_world_camera, self.T_depth_colour)
         return colour_camera_covariances(self.cov_world_camera, self.T_depth_colour, self.cov_depth_colour_rad2)
 
 
@@ -874,15 +878,26 @@ def refine_graph(
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
         cov_hand_eye = cov_hand_eye + considered.added(H)
     colour = _colour_hand_eye(camera_result, marginals, considered, config)
+    # the colour poses' correlations with the registration (colour_frame.ColourCameraTerms); in metres only, so not
+    # with the depth-scale variable (its sensor-world covariances are rescaled afterwards)
+    colour_cam = None if colour is None or scale_origin is not None else \
+        (colour[0], _camera_model_covariance_columns(graph, values, considered))
     identifiable = held = None
     if marginals is not None and unobservable:
         identifiable, held = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
-                                                 observability["unobservable"], landmarks, cov_world_base)
+                                                 observability["unobservable"], landmarks, cov_world_base, colour_cam)
     fixed_station = next((st for st in stations if st.fixed), None)
     scale_free = None
     if marginals is not None and fixed_station is not None:
         scale_free = _scale_free_frame(graph, values, marginals, considered, held, landmarks, cov_world_base,
-                                       fixed_station.T_world_base[:3, 3])
+                                       fixed_station.T_world_base[:3, 3], colour_cam)
+    colour_terms = None
+    if colour_cam is not None:
+        from posegraph_map.backend import consider
+
+        colour_terms = _colour_camera_terms(colour_cam[0], values, consider.key_columns(values), colour_cam[1],
+                                            None if considered is None else considered.S,
+                                            None if considered is None else considered.sigmas)
     T_world_camera = {cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures}
     T_world_base = {st.id: (st.T_world_base.copy() if st.fixed else values.atPose3(S(st.id)).matrix()) for st in stations}
     T_hand_camera = values.atPose3(H).matrix()
@@ -942,6 +957,7 @@ def refine_graph(
         depth_scale=depth_scale_result,
         T_depth_colour=T_depth_colour,
         cov_depth_colour_rad2=cov_depth_colour,
+        colour_camera_terms=colour_terms,
     )
 
 
@@ -1043,6 +1059,7 @@ class _Considered:
     columns: dict[int, slice]
     names: tuple[str, ...]
     sigmas: np.ndarray
+    cov_columns_model: np.ndarray | None = None  # n x k_model: the camera model's columns of the graph's covariance
 
     def added(self, key: int) -> np.ndarray:
         from posegraph_map.backend import consider
@@ -1107,11 +1124,55 @@ def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendCo
     sigmas = np.array([sig.of(n) for n in names])
     A_, _ = vce.whitened_system(graph, values)
     columns = consider.key_columns(values)
-    return _Considered(consider.sensitivities(A_, columns, rows_qr, rows_icp, names), columns, names, sigmas)
+    if not values.exists(K):
+        return _Considered(consider.sensitivities(A_, columns, rows_qr, rows_icp, names), columns, names, sigmas)
+    S_, cov_xk = consider.sensitivities(A_, columns, rows_qr, rows_icp, names, extra_rhs=_unit_columns(A_.shape[1], columns[K]))
+    return _Considered(S_, columns, names, sigmas, cov_xk)
+
+
+def _unit_columns(n: int, cols: slice) -> np.ndarray:
+    E = np.zeros((n, cols.stop - cols.start))
+    E[cols, :] = np.eye(cols.stop - cols.start)
+    return E
+
+
+def _camera_model_covariance_columns(graph, values, considered: _Considered | None) -> np.ndarray:
+    """n x k: the camera model's columns of the solved graph's covariance (from the consider solve when there was one)."""
+    from posegraph_map.backend import consider
+
+    if considered is not None and considered.cov_columns_model is not None:
+        return considered.cov_columns_model
+    A_, _ = vce.whitened_system(graph, values)
+    return consider.solve_normal(A_, _unit_columns(A_.shape[1], consider.key_columns(values)[K]))
+
+
+def _colour_camera_terms(colour_he, values, columns, cov_xk: np.ndarray, S_: np.ndarray | None, sigmas,
+                         adjust=None):
+    """``colour_frame.ColourCameraTerms`` of every camera: its cross covariance with the camera model and the camera
+    model's covariance, the consider share (sensitivities ``S_``, at ``sigmas``) included. ``adjust(cross, key)`` turns a
+    graph cross covariance block (rows of ``key``, columns of the camera model) into a frame's (held / scale-free)."""
+    from posegraph_map.backend.colour_frame import ColourCameraTerms
+
+    adjust = adjust or (lambda block, key: block)
+    kk = columns[K]
+    cov_model = adjust(cov_xk[kk], K)
+    s_k = None if S_ is None else S_[kk] * sigmas
+    if s_k is not None:
+        cov_model = cov_model + s_k @ s_k.T
+    cross = {}
+    for key in values.keys():
+        sym = gtsam.Symbol(key)
+        if sym.chr() != ord("c"):
+            continue
+        block = adjust(cov_xk[columns[key]], key)
+        if s_k is not None:
+            block = block + (S_[columns[key]] * sigmas) @ s_k.T
+        cross[int(sym.index())] = block
+    return ColourCameraTerms(colour_he.G, colour_he.split_variance_rad2, 0.5 * (cov_model + cov_model.T), cross)
 
 
 def _identifiable_frame(graph, values, marginals, considered: _Considered | None, cov_prior, unobservable, names,
-                        landmarks, cov_world_base) -> tuple[object, tuple]:
+                        landmarks, cov_world_base, colour_cam=None) -> tuple[object, tuple]:
     """Covariances (consider share included) with the unobservable hand-eye coordinates held fixed, and every
     variable's response to them (``identifiable.py``), from the solved graph's own linearisation; and
     ``(B, M, conditioned consider sensitivities, F)`` for ``_scale_free_frame``."""
@@ -1144,11 +1205,15 @@ def _identifiable_frame(graph, values, marginals, considered: _Considered | None
         if values.exists(S(sid)):
             frame.cov_world_base[sid] = cov(S(sid))
             frame.response_stations[sid] = B[columns[S(sid)]]
+    if colour_cam is not None:  # the colour poses' cross terms, conditioned as the covariances are
+        frame.colour_camera_terms = _colour_camera_terms(
+            colour_cam[0], values, columns, colour_cam[1], S_held, None if considered is None else considered.sigmas,
+            lambda block, key: block - B[columns[key]] @ M @ B[columns[K]].T)
     return frame, (B, M, S_held, F)
 
 
 def _scale_free_frame(graph, values, marginals, considered: _Considered | None, held, landmarks, cov_world_base,
-                      origin: np.ndarray) -> object:
+                      origin: np.ndarray, colour_cam=None) -> object:
     """Covariances (consider share included; with the held hand-eye coordinates held, when there are any) of what is
     left once the common length scale fitted to the cameras is removed (``identifiable.ScaleFreeFrame``)."""
     from posegraph_map.backend import consider, identifiable as ident
@@ -1200,6 +1265,17 @@ def _scale_free_frame(graph, values, marginals, considered: _Considered | None, 
     for sid in cov_world_base:
         if values.exists(S(sid)):
             frame.cov_world_base[sid] = cov(S(sid))
+    if colour_cam is not None:  # the colour poses' cross terms with the same fit removed (g is 0 on the camera model)
+        kk = columns[K]
+
+        def adjust(block: np.ndarray, key: int) -> np.ndarray:
+            c_ = columns[key]
+            if held is not None:
+                block = block - held[0][c_] @ held[1] @ held[0][kk].T
+            return block - np.outer(g[c_], u[kk]) - np.outer(u[c_], g[kk]) + v * np.outer(g[c_], g[kk])
+
+        frame.colour_camera_terms = _colour_camera_terms(colour_cam[0], values, columns, colour_cam[1], S_free,
+                                                         None if considered is None else considered.sigmas, adjust)
     return frame
 
 

@@ -50,6 +50,7 @@ class IdentifiableFrame:
     response_cameras: dict[int, np.ndarray] = field(default_factory=dict)  # capture -> 6 x k
     cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # moving station -> 6x6
     response_stations: dict[int, np.ndarray] = field(default_factory=dict)  # moving station -> 6 x k
+    colour_camera_terms: object | None = None  # colour_frame.ColourCameraTerms in this frame (None: no colour camera)
 
 
 def functionals(cov_prior: np.ndarray, directions: list[np.ndarray]) -> np.ndarray:
@@ -116,6 +117,7 @@ class ScaleFreeFrame:
     p_landmarks: dict[str, np.ndarray] = field(default_factory=dict)  # key -> the estimate these belong to
     cov_world_camera: dict[int, np.ndarray] = field(default_factory=dict)  # capture -> 6x6 (right tangent)
     cov_world_base: dict[int, np.ndarray] = field(default_factory=dict)  # moving station -> 6x6
+    colour_camera_terms: object | None = None  # colour_frame.ColourCameraTerms in this frame (None: no colour camera)
 
 
 def scale_generator_pose(T_world_x: np.ndarray, origin: np.ndarray) -> np.ndarray:

@@ -159,7 +159,9 @@ def colour_camera_frame(frame, graph):
     if frame is None:
         return None
     D = getattr(graph, "T_depth_colour", np.eye(4))
-    changes = {"cov_world_camera": cf.colour_camera_covariances(frame.cov_world_camera, D, graph.cov_depth_colour_rad2)}
+    terms = getattr(frame, "colour_camera_terms", None)  # with each camera's cross terms with the registration
+    changes = {"cov_world_camera": terms.covariances(frame.cov_world_camera, D) if terms is not None else
+               cf.colour_camera_covariances(frame.cov_world_camera, D, graph.cov_depth_colour_rad2)}
     if hasattr(frame, "response_cameras"):
         changes["response_cameras"] = cf.colour_camera_responses(frame.response_cameras, D)
     return replace(frame, **changes)
