@@ -218,6 +218,8 @@ def test_colour_poses_roll_is_not_the_depth_roll_plus_the_registrations():
     est = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, scene.edges,
                        BackendConfig(camera_model_parameters=NAMES))
     assert est.colour_camera_terms is not None and set(est.colour_camera_terms.cross) == set(est.cov_world_camera)
+    per_unit = est.sensor_consider["hand_eye_error_per_unit"]  # what benchmarks.consider_check multiplies
+    assert set(per_unit) == set(est.sensor_consider["parameters"]) and all(len(v) == 6 for v in per_unit.values())
     new = est.cov_world_colour_camera()
     summed = cf.colour_camera_covariances(est.cov_world_camera, est.T_depth_colour, est.cov_depth_colour_rad2)
     ratio = [np.sqrt(new[i][2, 2] / summed[i][2, 2]) for i in new]

@@ -1,0 +1,112 @@
+"""The hand-eye translation's error against what the planted sensor errors predict through the consider responses.
+
+    python -m benchmarks.consider_check SESSION OUT [SESSION OUT ...]
+
+For each run (``posegraph-map run SESSION --out OUT`` on a simulated session) this prints, per
+camera axis (mm, tangent of the estimate: ``Log(X_estimated^-1 X_identifiable)``, as
+``report.json``'s sigma consistency scores it):
+
+* the error of OUT's ``hand_eye.yaml`` against the identifiable hand-eye and its reported sigma;
+* the error the considered sensor errors predict (``backend/consider.py``), to first order: the
+  response per unit of each considered error (``report.json`` ``sensor_consider.
+  hand_eye_error_per_unit``) times the value the simulator planted (``truth/sensor_errors.yaml``:
+  the depth-scale error, the colour-depth registration ``T_camera_depth``);
+* what is left (error minus prediction), the part the graph's own marginal covariance is about.
+
+A diagnosis of the consider model, not a figure of merit: where the prediction follows the error,
+the considered share of the sigma is the right size even when (error / sigma)^2 over a few seeds
+is small (the planted errors of one seed can cancel along an axis). Needs joint columns and
+``truth/arm_true.yaml`` (the identifiable hand-eye).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+
+def planted_consider_values(sensor_errors: dict) -> dict[str, float]:
+    """The considered parameters (``consider.PARAMETERS`` names) as ``truth/sensor_errors.yaml`` planted them.
+
+    Depth scale: the stated depth unit reads ``1 / (1 + e)`` of the truth, i.e. ``(1 - e)`` to first
+    order (``e``: ``depth_scale_error_percent`` / 100), the consider model's convention; the
+    registration: ``T_camera_depth = Exp(omega, t)``, rotation vector and translation (first order).
+    The colour intrinsics are left out (the camera model estimates them).
+    """
+    from posegraph_map.geometry import rotvec_from_matrix
+
+    T = sensor_errors["T_camera_depth"]
+    omega = rotvec_from_matrix(np.asarray(T["rotation"], float))
+    t = np.asarray(T["translation"], float)
+    out = {"depth_scale_error": float(sensor_errors["depth_scale_error_percent"]) / 100.0}
+    for i, axis in enumerate("xyz"):
+        out[f"registration_rotation_{axis}_rad"] = float(omega[i])
+        out[f"registration_translation_{axis}_m"] = float(t[i])
+    return out
+
+
+def predicted_error(per_unit: dict[str, list[float]], planted: dict[str, float]) -> np.ndarray:
+    """6-vector (rotation first): sum over the considered errors of response x planted value."""
+    out = np.zeros(6)
+    for name, col in per_unit.items():
+        out += np.asarray(col, float) * planted.get(name, 0.0)
+    return out
+
+
+def check(session_dir: Path, out_dir: Path) -> dict:
+    """Translation error, prediction and sigma (metres) of one run's hand-eye, per camera axis."""
+    from posegraph_map.evaluation import identifiable_hand_eye
+    from posegraph_map.geometry import invert, se3_log
+    from posegraph_map.kinematics import load_arm
+    from posegraph_map.session import load_session
+
+    session = load_session(session_dir, check_files=False)
+    he_true = yaml.safe_load((session_dir / "truth" / "hand_eye.yaml").read_text())
+    X_true = np.eye(4)
+    X_true[:3, :3], X_true[:3, 3] = np.asarray(he_true["rotation"], float), np.asarray(he_true["translation"], float)
+    X_id = identifiable_hand_eye(X_true, session.load_arm(), load_arm(session_dir / "truth" / "arm_true.yaml"))
+    if X_id is None:
+        raise ValueError(f"{session_dir}: the identifiable hand-eye depends on the joints")
+    he = yaml.safe_load((out_dir / "hand_eye.yaml").read_text())
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = np.asarray(he["rotation"], float), np.asarray(he["translation"], float)
+    report = json.loads((out_dir / "report.json").read_text())
+    per_unit = (report.get("sensor_consider") or {}).get("hand_eye_error_per_unit")
+    if not per_unit:
+        raise ValueError(f"{out_dir}/report.json: no sensor_consider.hand_eye_error_per_unit (consider off, or an older run)")
+    planted = planted_consider_values(yaml.safe_load((session_dir / "truth" / "sensor_errors.yaml").read_text()))
+    error = se3_log(invert(X) @ X_id)
+    pred = predicted_error(per_unit, planted)
+    return {"error_m": error[3:], "predicted_m": pred[3:],
+            "sigma_m": np.sqrt(np.clip(np.diag(np.asarray(he["covariance"], float))[3:], 0, None))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("pairs", nargs="+", help="SESSION OUT [SESSION OUT ...]")
+    args = ap.parse_args(argv)
+    if len(args.pairs) % 2:
+        print("error: give SESSION OUT pairs", file=sys.stderr)
+        return 2
+    rows = []
+    print("hand-eye translation per camera axis x / y / z, mm (error = Log(X_est^-1 X_identifiable))")
+    for s, o in zip(args.pairs[::2], args.pairs[1::2]):
+        r = check(Path(s), Path(o))
+        rows.append(r)
+        mm = lambda v: " / ".join(f"{x * 1e3:+.3f}" for x in v)  # noqa: E731
+        print(f"{s}\n  error      {mm(r['error_m'])}\n  predicted  {mm(r['predicted_m'])}"
+              f"\n  left       {mm(r['error_m'] - r['predicted_m'])}\n  sigma      {mm(r['sigma_m'])}")
+    z2 = np.mean([(r["error_m"] / r["sigma_m"]) ** 2 for r in rows], axis=0)
+    p2 = np.mean([(r["predicted_m"] / r["sigma_m"]) ** 2 for r in rows], axis=0)
+    print("mean (error / sigma)^2      " + " / ".join(f"{v:.2f}" for v in z2))
+    print("mean (predicted / sigma)^2  " + " / ".join(f"{v:.2f}" for v in p2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

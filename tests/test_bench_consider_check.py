@@ -1,0 +1,28 @@
+"""benchmarks.consider_check: the planted sensor errors in the consider model's parameters, and the prediction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks.consider_check import planted_consider_values, predicted_error
+from posegraph_map.backend import consider
+from posegraph_map.geometry import matrix_from_rotvec
+
+
+def test_planted_values_are_named_as_the_considered_parameters():
+    omega, t = np.array([1e-3, -2e-3, 5e-4]), np.array([3e-4, -1e-4, 4e-4])
+    sensor = {"depth_scale_error_percent": 0.3, "T_camera_depth": {"rotation": matrix_from_rotvec(omega).tolist(),
+                                                                   "translation": t.tolist()}}
+    got = planted_consider_values(sensor)
+    assert set(got) <= set(consider.PARAMETERS)
+    assert got["depth_scale_error"] == pytest.approx(0.003)
+    np.testing.assert_allclose([got[f"registration_rotation_{a}_rad"] for a in "xyz"], omega, atol=1e-12)
+    np.testing.assert_allclose([got[f"registration_translation_{a}_m"] for a in "xyz"], t, atol=1e-15)
+
+
+def test_prediction_sums_response_times_planted_value_and_ignores_unplanted():
+    per_unit = {"depth_scale_error": [0, 0, 0, 0, 0, 0.135], "registration_translation_z_m": [0, 0, 0, 0, 0, -0.92],
+                "radial_k1": [1.0] * 6}
+    planted = {"depth_scale_error": 0.003, "registration_translation_z_m": 4e-4}
+    np.testing.assert_allclose(predicted_error(per_unit, planted), [0, 0, 0, 0, 0, 0.135 * 0.003 - 0.92 * 4e-4])
