@@ -1,10 +1,10 @@
-"""The hand-eye translation's error against what the planted sensor errors predict through the consider responses.
+"""The hand-eye's error against what the planted sensor errors predict through the consider responses.
 
     python -m benchmarks.consider_check SESSION OUT [SESSION OUT ...]
 
 For each run (``posegraph-map run SESSION --out OUT`` on a simulated session) this prints, per
-camera axis (mm, tangent of the estimate: ``Log(X_estimated^-1 X_identifiable)``, as
-``report.json``'s sigma consistency scores it):
+camera axis (translation mm, rotation mrad, tangent of the estimate: ``Log(X_estimated^-1
+X_identifiable)``, as ``report.json``'s sigma consistency scores it):
 
 * the error of OUT's ``hand_eye.yaml`` against the identifiable hand-eye and its reported sigma;
 * the error the considered sensor errors predict (``backend/consider.py``), to first order: the
@@ -59,7 +59,7 @@ def predicted_error(per_unit: dict[str, list[float]], planted: dict[str, float])
 
 
 def check(session_dir: Path, out_dir: Path) -> dict:
-    """Translation error, prediction and sigma (metres) of one run's hand-eye, per camera axis."""
+    """Error, prediction and sigma (6-vectors, rotation first: rad, m) of one run's hand-eye, per camera axis."""
     from posegraph_map.evaluation import identifiable_hand_eye
     from posegraph_map.geometry import invert, se3_log
     from posegraph_map.kinematics import load_arm
@@ -82,8 +82,7 @@ def check(session_dir: Path, out_dir: Path) -> dict:
     planted = planted_consider_values(yaml.safe_load((session_dir / "truth" / "sensor_errors.yaml").read_text()))
     error = se3_log(invert(X) @ X_id)
     pred = predicted_error(per_unit, planted)
-    return {"error_m": error[3:], "predicted_m": pred[3:],
-            "sigma_m": np.sqrt(np.clip(np.diag(np.asarray(he["covariance"], float))[3:], 0, None))}
+    return {"error": error, "predicted": pred, "sigma": np.sqrt(np.clip(np.diag(np.asarray(he["covariance"], float)), 0, None))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,17 +93,18 @@ def main(argv: list[str] | None = None) -> int:
         print("error: give SESSION OUT pairs", file=sys.stderr)
         return 2
     rows = []
-    print("hand-eye translation per camera axis x / y / z, mm (error = Log(X_est^-1 X_identifiable))")
+    print("hand-eye per camera axis x / y / z: translation mm; rotation mrad (error = Log(X_est^-1 X_identifiable))")
+    fmt = lambda v: " / ".join(f"{x * 1e3:+.3f}" for x in v[3:]) + ";  " + " / ".join(f"{x * 1e3:+.3f}" for x in v[:3])  # noqa: E731
     for s, o in zip(args.pairs[::2], args.pairs[1::2]):
         r = check(Path(s), Path(o))
         rows.append(r)
-        mm = lambda v: " / ".join(f"{x * 1e3:+.3f}" for x in v)  # noqa: E731
-        print(f"{s}\n  error      {mm(r['error_m'])}\n  predicted  {mm(r['predicted_m'])}"
-              f"\n  left       {mm(r['error_m'] - r['predicted_m'])}\n  sigma      {mm(r['sigma_m'])}")
-    z2 = np.mean([(r["error_m"] / r["sigma_m"]) ** 2 for r in rows], axis=0)
-    p2 = np.mean([(r["predicted_m"] / r["sigma_m"]) ** 2 for r in rows], axis=0)
-    print("mean (error / sigma)^2      " + " / ".join(f"{v:.2f}" for v in z2))
-    print("mean (predicted / sigma)^2  " + " / ".join(f"{v:.2f}" for v in p2))
+        print(f"{s}\n  error      {fmt(r['error'])}\n  predicted  {fmt(r['predicted'])}"
+              f"\n  left       {fmt(r['error'] - r['predicted'])}\n  sigma      {fmt(r['sigma'])}")
+    z2 = np.mean([(r["error"] / r["sigma"]) ** 2 for r in rows], axis=0)
+    p2 = np.mean([(r["predicted"] / r["sigma"]) ** 2 for r in rows], axis=0)
+    both = lambda v: " / ".join(f"{x:.2f}" for x in v[3:]) + ";  " + " / ".join(f"{x:.2f}" for x in v[:3])  # noqa: E731
+    print("mean (error / sigma)^2      " + both(z2))
+    print("mean (predicted / sigma)^2  " + both(p2))
     return 0
 
 

@@ -228,3 +228,17 @@ def test_colour_poses_roll_is_not_the_depth_roll_plus_the_registrations():
     cams = est.T_world_colour_camera()
     z2 = [se3_log(invert(T) @ scene.truth_T_world_camera[i] @ _turn(rho))[2] ** 2 / new[i][2, 2] for i, T in cams.items()]
     assert 0.1 < np.mean(z2) < 3.0, np.mean(z2)
+
+
+def test_hand_eye_error_per_unit_is_the_considered_share_of_the_colour_hand_eye_covariance():
+    """sum_k sigma_k^2 r_k r_k^T of the reported responses is what the consider step adds to hand_eye.yaml's covariance."""
+    scene, qr = _rolled_scene(0.006)
+    args = (scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, scene.edges)
+    on = refine_graph(*args, BackendConfig(camera_model_parameters=NAMES))
+    off = refine_graph(*args, BackendConfig(camera_model_parameters=NAMES, consider_sensor_errors=False))
+    np.testing.assert_allclose(on.T_hand_camera, off.T_hand_camera, atol=1e-12)
+    sigmas = on.sensor_consider["parameters"]
+    R = np.column_stack([np.asarray(on.sensor_consider["hand_eye_error_per_unit"][n]) * s for n, s in sigmas.items()])
+    added = on.cov_hand_eye - off.cov_hand_eye
+    np.testing.assert_allclose(added, R @ R.T, atol=1e-3 * np.max(np.abs(added)))
+    assert np.trace(added) > 0.1 * np.trace(off.cov_hand_eye)

@@ -876,12 +876,18 @@ def refine_graph(
                                           depth_scale_estimated=scale_origin is not None) if marginals is not None else None)
     if considered is not None:
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
-        # first order: the (depth-camera) hand-eye's error Log(X_est^-1 X_true), rotation first, per unit of each
-        # considered error (the sign of consider.sensitivities' columns); benchmarks.consider_check reads it
-        consider_report["hand_eye_error_per_unit"] = {
-            n: [float(v) for v in considered.S[considered.columns[H], j]] for j, n in enumerate(considered.names)}
         cov_hand_eye = cov_hand_eye + considered.added(H)
     colour = _colour_hand_eye(camera_result, marginals, considered, config)
+    if considered is not None:
+        # first order: the reported hand-eye's error Log(X_est^-1 X_true), rotation first, per unit of each considered
+        # error (the sign of consider.sensitivities' columns; the colour hand-eye's through its composition, as its
+        # covariance); benchmarks.consider_check reads it
+        per_unit = considered.S[considered.columns[H]]
+        if colour is not None:
+            R = colour[0].T_depth_colour[:3, :3]
+            per_unit = np.vstack([R.T @ per_unit[:3] + colour[0].G @ considered.S[considered.columns[K]], R.T @ per_unit[3:]])
+        consider_report["hand_eye_error_per_unit"] = {
+            n: [float(v) for v in per_unit[:, j]] for j, n in enumerate(considered.names)}
     # the colour poses' correlations with the registration (colour_frame.ColourCameraTerms); in metres only, so not
     # with the depth-scale variable (its sensor-world covariances are rescaled afterwards)
     colour_cam = None if colour is None or scale_origin is not None else \
