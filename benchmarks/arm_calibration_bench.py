@@ -6,8 +6,8 @@ runs the front-end and the ICP edges first (not timed), then the graph stage
 (``stages.graph.solve_graph``: the arm self-calibration's solves, variance components,
 marginals, the consider parameters) and prints one JSON object with its CPU and wall
 seconds and the cProfile's top entries. ``--before`` times it as it was before the analytic
-identification Jacobian and the dense redundancy numbers (central differences of the forward
-kinematics; a sparse LU solve per whitened row), the same answer. Imports are done before
+identification Jacobian and the redundancy numbers by one forward substitution (central differences of
+the forward kinematics; SuperLU's solve per whitened row), the same answer. Imports are done before
 the clock starts.
 """
 
@@ -43,10 +43,10 @@ def measure(session_dir: Path, before: bool, top: int = 8) -> dict:
     front = run_front_end(session, cfg, Progress())
     priors = arm_priors(session, cfg)
     edges = icp_edges(session, front, priors, cfg, Progress()).edges
-    saved = (am.identification_jacobian, vce.DENSE_VARIABLES)
+    saved = (am.identification_jacobian, vce.LU_SOLVE_REDUNDANCY)
     if before:
         am.identification_jacobian = lambda arm, params, d, q, tau_nm=None: am.identification_jacobian_numeric(arm, params, d, q)
-        vce.DENSE_VARIABLES = 0
+        vce.LU_SOLVE_REDUNDANCY = True
     try:
         profile = cProfile.Profile(time.process_time)
         cpu, wall = time.process_time(), time.perf_counter()
@@ -55,7 +55,7 @@ def measure(session_dir: Path, before: bool, top: int = 8) -> dict:
         profile.disable()
         cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
     finally:
-        am.identification_jacobian, vce.DENSE_VARIABLES = saved
+        am.identification_jacobian, vce.LU_SOLVE_REDUNDANCY = saved
     text = io.StringIO()
     pstats.Stats(profile, stream=text).sort_stats("cumulative").print_stats(top)
     calib = solved.arm_calibration or {}

@@ -98,7 +98,7 @@ def private_api_uses(source: str, filename: str = "<planted>") -> list[str]:
 
 # Known exceptions, each with its reason (to be replaced by a public option, then removed from here):
 KNOWN_PATCHES = {
-    "arm_calibration_bench.py": "--before swaps arm_model.identification_jacobian and variance.DENSE_VARIABLES "
+    "arm_calibration_bench.py": "--before swaps arm_model.identification_jacobian and variance.LU_SOLVE_REDUNDANCY "
                                 "to time the earlier implementation",
 }
 

@@ -13,22 +13,39 @@ def _system(rng, m=300, n=40):
     return A.tocsr(), rng.normal(size=m)
 
 
-def test_redundancies_sum_to_rows_minus_unknowns_and_the_dense_and_sparse_paths_agree(monkeypatch):
+def test_redundancies_sum_to_rows_minus_unknowns_and_the_forward_and_lu_solve_paths_agree(monkeypatch):
     rng = np.random.default_rng(5)
     A, b = _system(rng)
     x = np.linalg.lstsq(A.toarray(), b, rcond=None)[0]
     r = b - A @ x  # residual at the solution, as the graph gives it
     comps = {"g1": vce.Component(np.arange(0, 120), 120.0), "g2": vce.Component(np.arange(120, 300), 180.0)}
-    dense = vce.estimate(A, r, comps)
-    assert abs(dense["g1"].redundancy + dense["g2"].redundancy - (300 - 40)) < 1e-8
+    forward = vce.estimate(A, r, comps)
+    assert abs(forward["g1"].redundancy + forward["g2"].redundancy - (300 - 40)) < 1e-8
     # exact redundancy numbers from the hat matrix
     H = A.toarray() @ np.linalg.solve((A.T @ A).toarray(), A.toarray().T)
-    assert abs(dense["g1"].redundancy - (120 - np.trace(H[:120, :120]))) < 1e-8
-    assert abs(dense["g1"].omega - float(r[:120] @ r[:120])) < 1e-12
-    monkeypatch.setattr(vce, "DENSE_VARIABLES", 0)  # the sparse-LU path
-    sparse = vce.estimate(A, r, comps)
+    assert abs(forward["g1"].redundancy - (120 - np.trace(H[:120, :120]))) < 1e-8
+    assert abs(forward["g1"].omega - float(r[:120] @ r[:120])) < 1e-12
+    monkeypatch.setattr(vce, "LU_SOLVE_REDUNDANCY", True)  # SuperLU's solve, column by column
+    lu = vce.estimate(A, r, comps)
     for name in comps:
-        assert abs(sparse[name].redundancy - dense[name].redundancy) < 1e-8
+        assert abs(lu[name].redundancy - forward[name].redundancy) < 1e-8
+
+
+def test_the_hutchinson_estimate_is_the_same_with_one_forward_substitution_as_with_lu_solves(monkeypatch):
+    """Beyond EXACT_ROWS the probes (seeded, drawn group by group) give the same trace by either path."""
+    rng = np.random.default_rng(6)
+    A, b = _system(rng)
+    comps = {"g1": vce.Component(np.arange(0, 120), 120.0), "g2": vce.Component(np.arange(120, 300), 180.0)}
+    monkeypatch.setattr(vce, "EXACT_ROWS", 10)
+    forward = vce.estimate(A, b, comps)
+    monkeypatch.setattr(vce, "LU_SOLVE_REDUNDANCY", True)
+    lu = vce.estimate(A, b, comps)
+    H = A.toarray() @ np.linalg.solve((A.T @ A).toarray(), A.toarray().T)
+    for name, c in comps.items():
+        assert abs(lu[name].redundancy - forward[name].redundancy) < 1e-9 * c.dof
+        exact = c.dof - np.trace(H[np.ix_(c.rows, c.rows)])
+        assert forward[name].redundancy != exact  # an estimate (48 probes), not the exact trace ...
+        assert abs(forward[name].redundancy - exact) < 0.15 * c.dof  # ... but near it
 
 
 def test_variance_factor_finds_a_group_whose_sigma_is_wrong():

@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
+from posegraph_map.backend.normal import NormalSystem
 from posegraph_map.geometry import adjoint
 
 PARAMETERS = (
@@ -133,6 +133,7 @@ def key_columns(values: gtsam.Values) -> dict[int, slice]:
 def sensitivities(
     A: sp.csr_matrix, columns: dict[int, slice], rows_qr: list[tuple[int, int, np.ndarray]],
     rows_icp: list[tuple[int, int, np.ndarray]], names: tuple[str, ...], extra_rhs: np.ndarray | None = None,
+    normal: NormalSystem | None = None,
 ):
     """n x k: change of the estimate (tangent of every variable) per unit of each considered parameter.
 
@@ -144,6 +145,7 @@ def sensitivities(
 
     ``extra_rhs`` (n x m): further right-hand sides solved with the same factorisation; then
     ``(S, N^-1 extra_rhs)`` is returned (e.g. the columns of the covariance of one variable).
+    ``normal``: ``A``'s factorised normal system (``normal.NormalSystem``), when the caller has it.
     """
     idx = [PARAMETERS.index(n) for n in names]
     D = np.zeros((A.shape[0], len(idx)))
@@ -156,19 +158,14 @@ def sensitivities(
         D[r0:r0 + 6] = -B @ icp_columns(T)[:, idx]
     rhs = np.asarray(A.T @ D)
     if extra_rhs is None:
-        return solve_normal(A, rhs)
-    X = solve_normal(A, np.hstack([rhs, np.asarray(extra_rhs, float)]))
+        return solve_normal(A, rhs, normal)
+    X = solve_normal(A, np.hstack([rhs, np.asarray(extra_rhs, float)]), normal)
     return X[:, :rhs.shape[1]], X[:, rhs.shape[1]:]
 
 
-def solve_normal(A: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
-    """``N^-1 rhs`` with ``N = A^T A`` (dense up to 3000 variables, a sparse symmetric LU beyond)."""
-    n = A.shape[1]
-    N = (A.T @ A).tocsc() + 1e-12 * sp.identity(n, format="csc")
-    if n <= 3000:
-        return np.linalg.solve(N.toarray(), rhs)
-    lu = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    return lu.solve(rhs)
+def solve_normal(A: sp.csr_matrix, rhs: np.ndarray, normal: NormalSystem | None = None) -> np.ndarray:
+    """``N^-1 rhs`` with ``N = A^T A`` (``normal.NormalSystem``: factorised once, sparse; ``normal`` when given)."""
+    return (NormalSystem(A) if normal is None else normal).solve(rhs)
 
 
 def added_covariance(S: np.ndarray, columns: dict[int, slice], key: int, sigmas: np.ndarray) -> np.ndarray:

@@ -35,7 +35,6 @@ from functools import partial
 import gtsam
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.special import gammaincinv
 
 from posegraph_map.backend.association import LandmarkGroup, associate
@@ -150,6 +149,7 @@ class _Record:
     rebuild: Callable[[gtsam.noiseModel.Base], gtsam.NonlinearFactor] | None = None  # same factor, new noise
     components: tuple[tuple[str, tuple[int, ...], float], ...] = ()  # (variance component, whitened rows, dof)
     base_noise: gtsam.noiseModel.Base | None = None  # the configured noise, before variance components
+    applied: tuple | None = None  # (row scales, down-weighted) the graph's factor was last given by _apply_scales
 
     def with_noise(self, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
         # CustomFactor cannot be cloned from Python: arm priors are rebuilt instead.
@@ -405,26 +405,36 @@ def station_pair_records(station_edges, stations: dict[int, Station], config: Ba
     return out
 
 
-def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig, progress, stage: str):
+class _Damping:
+    """LM's damping factors ``sqrt(lambda) I`` on every variable, one graph per lambda, kept for every solve of a
+    graph with these variables (rebuilding them was 2 % of the graph stage on 418 captures)."""
+
+    def __init__(self, values: gtsam.Values):
+        self.dims = {key: _dim(values, key) for key in values.keys()}
+        self.graphs: dict[int, gtsam.GaussianFactorGraph] = {}
+
+    def __call__(self, exponent: int) -> gtsam.GaussianFactorGraph:  # lambda = 10**exponent
+        if exponent not in self.graphs:
+            g = gtsam.GaussianFactorGraph()
+            root = np.sqrt(10.0**exponent)
+            for key, d in self.dims.items():
+                g.add(gtsam.JacobianFactor(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d)))
+            self.graphs[exponent] = g
+        return self.graphs[exponent]
+
+
+def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig, progress, stage: str,
+           damping: _Damping | None = None):
     """Levenberg-Marquardt from ``initial``; returns the values and the cost after every accepted step.
 
     Driven from Python (linearize, damp with lambda*I, solve, accept or raise lambda). GTSAM's
     own LevenbergMarquardtOptimizer calls the Python CustomFactors back from C++ and was ~14x
     slower here: 1000 captures / 5963 QR / 999 ICP, 5 iterations each, same final cost to 1e-11:
-    21.3 s CPU vs 1.5 s CPU (measured 2026-12-13, 2 cores).
+    21.3 s CPU vs 1.5 s CPU (measured 2026-12-13, 2 cores). ``damping``: the damping graphs of earlier solves
+    of the same variables.
     """
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
-    dims = {key: _dim(initial, key) for key in initial.keys()}
-    damping_cache: dict[int, gtsam.GaussianFactorGraph] = {}
-
-    def damping(exponent: int) -> gtsam.GaussianFactorGraph:  # lambda = 10**exponent
-        if exponent not in damping_cache:
-            g = gtsam.GaussianFactorGraph()
-            root = np.sqrt(10.0**exponent)
-            for key, d in dims.items():
-                g.add(gtsam.JacobianFactor(key, root * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d)))
-            damping_cache[exponent] = g
-        return damping_cache[exponent]
+    damping = _Damping(initial) if damping is None else damping
 
     values = initial
     cost = float(graph.error(values))
@@ -665,13 +675,18 @@ def _apply_scales(graph, records: list[_Record], scales: dict[str, float], confi
         d = np.ones(rec.base_noise.dim())
         for name, rows, _ in rec.components:
             d[list(rows)] = np.sqrt(scales.get(name, 1.0))
+        applied = (tuple(d), rec.index in down_weighted)
+        if rec.applied == applied:  # the factor in the graph has this noise already
+            continue
+        rec.applied = applied
         R = np.asarray(rec.base_noise.R()) / d[:, None]
         rec.noise = gtsam.noiseModel.Gaussian.SqrtInformation(R)
         effective = gtsam.noiseModel.Gaussian.SqrtInformation(R / config.outlier_inflation) if rec.index in down_weighted else rec.noise
         graph.replace(rec.index, rec.with_noise(effective if rec.robust_k is None else robust(effective, config.robust_kernel, rec.robust_k)))
 
 
-def _variance_components(graph, records, values, config: BackendConfig, progress, down_weighted: set[int], scales: dict[str, float]):
+def _variance_components(graph, records, values, config: BackendConfig, progress, down_weighted: set[int], scales: dict[str, float],
+                         damping: _Damping | None = None):
     """Re-estimate each group's variance factor from its residuals and re-solve until all are ~1 (``variance.py``).
 
     Outliers (down-weighted factors) do not inform their group's noise. A group with less
@@ -681,7 +696,7 @@ def _variance_components(graph, records, values, config: BackendConfig, progress
     history: list[dict] = []
     if scales:
         _apply_scales(graph, records, scales, config, down_weighted)
-        values, _ = _solve(graph, values, config, progress, "solve (variance components)")
+        values, _ = _solve(graph, values, config, progress, "solve (variance components)", damping)
     for _ in range(config.vce_rounds):
         A_, b = vce.whitened_system(graph, values)
         offsets = vce.factor_row_offsets(graph)
@@ -707,7 +722,7 @@ def _variance_components(graph, records, values, config: BackendConfig, progress
         if not changed:
             break
         _apply_scales(graph, records, scales, config, down_weighted)
-        values, _ = _solve(graph, values, config, progress, "solve (variance components)")
+        values, _ = _solve(graph, values, config, progress, "solve (variance components)", damping)
     return values, scales, history
 
 
@@ -771,7 +786,8 @@ def refine_graph(
     log.info("graph: %d factors, %d variables", graph.size(), initial.size())
 
     t0, c0 = time.perf_counter(), time.process_time()
-    values, costs = _solve(graph, initial, config, progress, "solve")
+    damping = _Damping(initial)
+    values, costs = _solve(graph, initial, config, progress, "solve", damping)
     stages = [{"stage": "solve", "iterations": len(costs) - 1, "cost_start": costs[0], "cost_end": costs[-1]}]
     timings["solve"] = time.perf_counter() - t0
     timings["solve_cpu"] = time.process_time() - c0
@@ -783,7 +799,7 @@ def refine_graph(
         if not new:
             break
         log.info("re-fit %d: %d outlier factor(s) down-weighted", round_ + 1, len(new))
-        values, refit_costs = _solve(graph, values, config, progress, "solve (outliers down-weighted)")
+        values, refit_costs = _solve(graph, values, config, progress, "solve (outliers down-weighted)", damping)
         costs += refit_costs[1:]
         stages.append({"stage": f"refit {round_ + 1}", "down_weighted": len(new), "iterations": len(refit_costs) - 1,
                        "cost_start": refit_costs[0], "cost_end": refit_costs[-1]})
@@ -794,11 +810,12 @@ def refine_graph(
     scales = dict(variance_scales or {})
     vce_history: list[dict] = []
     if config.variance_components:
-        values, scales, vce_history = _variance_components(graph, records, values, config, progress, down_weighted, scales)
+        values, scales, vce_history = _variance_components(graph, records, values, config, progress, down_weighted, scales,
+                                                                  damping)
         stages.append({"stage": "variance components", "rounds": len(vce_history)})
     elif scales:
         _apply_scales(graph, records, scales, config, down_weighted)
-        values, _ = _solve(graph, values, config, progress, "solve (given variance components)")
+        values, _ = _solve(graph, values, config, progress, "solve (given variance components)", damping)
     timings["variance_components"] = time.perf_counter() - t0
     timings["variance_components_cpu"] = time.process_time() - c0
 
@@ -825,7 +842,7 @@ def refine_graph(
                 t0, c0 = time.perf_counter(), time.process_time()
                 locked = gtsam.NonlinearFactorGraph(graph)
                 locked.replace(he_index, _lock_prior(T_hand_camera_nominal, cov_prior, unobservable, config))
-                values, costs_locked = _solve(locked, values, config, progress, "solve (hand-eye locked)")
+                values, costs_locked = _solve(locked, values, config, progress, "solve (hand-eye locked)", damping)
                 costs += costs_locked[1:]
                 stages.append({"stage": "hand-eye locked", "iterations": len(costs_locked) - 1,
                                "cost_start": costs_locked[0], "cost_end": costs_locked[-1]})
@@ -872,7 +889,8 @@ def refine_graph(
         arm_result = {"names": list(arm_model.names), "delta": np.asarray(arm_model.delta0, float) + x[:k],
                       "cov": cov_a[:k, :k], "prior_sigma": np.asarray(arm_model.prior_sigma, float)}
     consider_report: dict = {}
-    considered = (_consider_sensor_errors(graph, values, records, qr, edges, config,
+    system = _Linearised(graph, values)  # the final linearisation, factorised once for every covariance below
+    considered = (_consider_sensor_errors(system, values, records, qr, edges, config,
                                           depth_scale_estimated=scale_origin is not None) if marginals is not None else None)
     if considered is not None:
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
@@ -891,21 +909,19 @@ def refine_graph(
     # the colour poses' correlations with the registration (colour_frame.ColourCameraTerms); in metres only, so not
     # with the depth-scale variable (its sensor-world covariances are rescaled afterwards)
     colour_cam = None if colour is None or scale_origin is not None else \
-        (colour[0], _camera_model_covariance_columns(graph, values, considered))
+        (colour[0], _camera_model_covariance_columns(system, considered))
     identifiable = held = None
     if marginals is not None and unobservable:
-        identifiable, held = _identifiable_frame(graph, values, marginals, considered, cov_prior, unobservable,
+        identifiable, held = _identifiable_frame(system, values, marginals, considered, cov_prior, unobservable,
                                                  observability["unobservable"], landmarks, cov_world_base, colour_cam)
     fixed_station = next((st for st in stations if st.fixed), None)
     scale_free = None
     if marginals is not None and fixed_station is not None:
-        scale_free = _scale_free_frame(graph, values, marginals, considered, held, landmarks, cov_world_base,
+        scale_free = _scale_free_frame(system, values, marginals, considered, held, landmarks, cov_world_base,
                                        fixed_station.T_world_base[:3, 3], colour_cam)
     colour_terms = None
     if colour_cam is not None:
-        from posegraph_map.backend import consider
-
-        colour_terms = _colour_camera_terms(colour_cam[0], values, consider.key_columns(values), colour_cam[1],
+        colour_terms = _colour_camera_terms(colour_cam[0], values, system.columns, colour_cam[1],
                                             None if considered is None else considered.S,
                                             None if considered is None else considered.sigmas)
     T_world_camera = {cap.id: values.atPose3(C(cap.id)).matrix() for cap in captures}
@@ -914,7 +930,7 @@ def refine_graph(
     depth_scale_result: dict = {}
     if scale_origin is not None:  # (the identifiable frame above stays in the sensor world: 0.2-0.5 % off in scale)
         depth_scale_result, cov_hand_eye = _to_metric(
-            graph, values, marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
+            system, values, marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
             cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings,
         )
     T_depth_colour, cov_depth_colour = np.eye(4), np.zeros((3, 3))
@@ -1008,8 +1024,39 @@ def _add_arm_scale_prior(graph, records, graph_arm_model, station_of, config: Ba
     records.append(_Record("arm_scale", factor, noise, 1, {"fit": fit}, index=graph.size() - 1))
 
 
-def _to_metric(graph, values, marginals, cov_a, origin, config: BackendConfig, T_world_camera, T_world_base, T_hand_camera,
-               cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings):
+class _Linearised:
+    """The graph's whitened system at ``values`` (``variance.whitened_system``), its columns per key and its
+    factorised normal matrix (``normal.NormalSystem``), each made when first needed and then shared."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+        self.graph, self.values = graph, values
+        self._A = self._columns = self._normal = None
+
+    @property
+    def A(self) -> sp.csr_matrix:
+        if self._A is None:
+            self._A, _ = vce.whitened_system(self.graph, self.values)
+        return self._A
+
+    @property
+    def columns(self) -> dict[int, slice]:
+        if self._columns is None:
+            from posegraph_map.backend import consider
+
+            self._columns = consider.key_columns(self.values)
+        return self._columns
+
+    @property
+    def normal(self):
+        if self._normal is None:
+            from posegraph_map.backend.normal import NormalSystem
+
+            self._normal = NormalSystem(self.A)
+        return self._normal
+
+
+def _to_metric(system: _Linearised, values, marginals, cov_a, origin, config: BackendConfig, T_world_camera, T_world_base,
+               T_hand_camera, cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings):
     """The sensor-world solution back in metres, in place (``depth_scale.py``); returns (report dict, hand-eye cov)."""
     from posegraph_map.backend import consider
     from posegraph_map.backend import depth_scale as ds
@@ -1019,13 +1066,10 @@ def _to_metric(graph, values, marginals, cov_a, origin, config: BackendConfig, T
     var = float(cov_a[-1, -1])
     cross = None
     if marginals is not None and np.isfinite(var):
-        A_, _ = vce.whitened_system(graph, values)
-        columns = consider.key_columns(values)
-        n = A_.shape[1]
-        e = np.zeros(n)
+        columns = system.columns
+        e = np.zeros(system.A.shape[1])
         e[columns[A].stop - 1] = 1.0
-        N = (A_.T @ A_).tocsc() + 1e-12 * sp.identity(n, format="csc")
-        cross = spla.spsolve(N, e)  # column of N^-1: covariance of every variable with x
+        cross = system.normal.solve(e)  # column of N^-1: covariance of every variable with x
         var = float(cross[columns[A].stop - 1])
 
     def pose_cov(cov, key, T):
@@ -1099,7 +1143,7 @@ class _Considered:
         }
 
 
-def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendConfig,
+def _consider_sensor_errors(system: _Linearised, values, records, qr, edges, config: BackendConfig,
                             depth_scale_estimated: bool = False) -> _Considered | None:
     """The unestimated sensor errors' response of every variable (``consider.py``), or None when off or nothing is measured.
 
@@ -1116,7 +1160,7 @@ def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendCo
                   if n not in estimated
                   and not (depth_scale_estimated and n == "depth_scale_error"))
     rows_qr, rows_icp = [], []
-    offsets = vce.factor_row_offsets(graph)
+    offsets = vce.factor_row_offsets(system.graph)
     for rec in records:
         if rec.type == "qr_point":
             k = rec.ids["observation"]
@@ -1132,11 +1176,12 @@ def _consider_sensor_errors(graph, values, records, qr, edges, config: BackendCo
                                   config.consider_sigma_principal_point_rad, config.consider_sigma_k1,
                                   config.consider_sigma_registration_rad, config.consider_sigma_registration_m)
     sigmas = np.array([sig.of(n) for n in names])
-    A_, _ = vce.whitened_system(graph, values)
-    columns = consider.key_columns(values)
+    columns = system.columns
     if not values.exists(K):
-        return _Considered(consider.sensitivities(A_, columns, rows_qr, rows_icp, names), columns, names, sigmas)
-    S_, cov_xk = consider.sensitivities(A_, columns, rows_qr, rows_icp, names, extra_rhs=_unit_columns(A_.shape[1], columns[K]))
+        return _Considered(consider.sensitivities(system.A, columns, rows_qr, rows_icp, names, normal=system.normal),
+                           columns, names, sigmas)
+    S_, cov_xk = consider.sensitivities(system.A, columns, rows_qr, rows_icp, names,
+                                        extra_rhs=_unit_columns(system.A.shape[1], columns[K]), normal=system.normal)
     return _Considered(S_, columns, names, sigmas, cov_xk)
 
 
@@ -1146,14 +1191,11 @@ def _unit_columns(n: int, cols: slice) -> np.ndarray:
     return E
 
 
-def _camera_model_covariance_columns(graph, values, considered: _Considered | None) -> np.ndarray:
+def _camera_model_covariance_columns(system: _Linearised, considered: _Considered | None) -> np.ndarray:
     """n x k: the camera model's columns of the solved graph's covariance (from the consider solve when there was one)."""
-    from posegraph_map.backend import consider
-
     if considered is not None and considered.cov_columns_model is not None:
         return considered.cov_columns_model
-    A_, _ = vce.whitened_system(graph, values)
-    return consider.solve_normal(A_, _unit_columns(A_.shape[1], consider.key_columns(values)[K]))
+    return system.normal.solve(_unit_columns(system.A.shape[1], system.columns[K]))
 
 
 def _colour_camera_terms(colour_he, values, columns, cov_xk: np.ndarray, S_: np.ndarray | None, sigmas,
@@ -1181,17 +1223,16 @@ def _colour_camera_terms(colour_he, values, columns, cov_xk: np.ndarray, S_: np.
     return ColourCameraTerms(colour_he.G, colour_he.split_variance_rad2, 0.5 * (cov_model + cov_model.T), cross)
 
 
-def _identifiable_frame(graph, values, marginals, considered: _Considered | None, cov_prior, unobservable, names,
-                        landmarks, cov_world_base, colour_cam=None) -> tuple[object, tuple]:
+def _identifiable_frame(system: _Linearised, values, marginals, considered: _Considered | None, cov_prior, unobservable,
+                        names, landmarks, cov_world_base, colour_cam=None) -> tuple[object, tuple]:
     """Covariances (consider share included) with the unobservable hand-eye coordinates held fixed, and every
     variable's response to them (``identifiable.py``), from the solved graph's own linearisation; and
     ``(B, M, conditioned consider sensitivities, F)`` for ``_scale_free_frame``."""
     from posegraph_map.backend import consider, identifiable as ident
 
     F = ident.functionals(cov_prior, unobservable)
-    A_, _ = vce.whitened_system(graph, values)
-    columns = consider.key_columns(values)
-    B, M = ident.response(A_, columns, H, F)
+    columns = system.columns
+    B, M = ident.response(system.A, columns, H, F, system.normal)
     S_held = None if considered is None else ident.conditioned_sensitivities(considered.S, B, F, columns[H])
 
     def cov(key: int) -> np.ndarray:
@@ -1222,15 +1263,14 @@ def _identifiable_frame(graph, values, marginals, considered: _Considered | None
     return frame, (B, M, S_held, F)
 
 
-def _scale_free_frame(graph, values, marginals, considered: _Considered | None, held, landmarks, cov_world_base,
-                      origin: np.ndarray, colour_cam=None) -> object:
+def _scale_free_frame(system: _Linearised, values, marginals, considered: _Considered | None, held, landmarks,
+                      cov_world_base, origin: np.ndarray, colour_cam=None) -> object:
     """Covariances (consider share included; with the held hand-eye coordinates held, when there are any) of what is
     left once the common length scale fitted to the cameras is removed (``identifiable.ScaleFreeFrame``)."""
     from posegraph_map.backend import consider, identifiable as ident
 
-    A_, _ = vce.whitened_system(graph, values)
-    columns = consider.key_columns(values)
-    n = A_.shape[1]
+    columns = system.columns
+    n = system.A.shape[1]
     cameras = {int(gtsam.Symbol(k).index()): k for k in values.keys() if gtsam.Symbol(k).chr() == ord("c")}
     T_cam = {cid: values.atPose3(k).matrix() for cid, k in cameras.items()}
     f = ident.scale_functional(n, {cid: columns[k] for cid, k in cameras.items()}, T_cam, origin)
@@ -1244,8 +1284,7 @@ def _scale_free_frame(graph, values, marginals, considered: _Considered | None, 
         if values.exists(L(j)):
             g[columns[L(j)]] = np.asarray(lm.p_world, float) - origin
     g[columns[H]] = ident.scale_generator_hand_eye(values.atPose3(H).matrix())
-    N = (A_.T @ A_).tocsc() + 1e-12 * sp.identity(n, format="csc")  # as consider.solve_normal; one right-hand side:
-    u = spla.spsolve(N, f)  # Sigma f, a sparse solve (a dense one of paper's normal matrix takes 0.2 s)
+    u = system.normal.solve(f)  # Sigma f
     S_ = None if considered is None else considered.S
     if held is not None:
         B, M, S_held, _ = held

@@ -59,13 +59,15 @@ def functionals(cov_prior: np.ndarray, directions: list[np.ndarray]) -> np.ndarr
     return np.column_stack([Pm @ np.asarray(v, float) for v in directions])
 
 
-def response(A: sp.csr_matrix, columns: dict[int, slice], hand_eye_key: int, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def response(A: sp.csr_matrix, columns: dict[int, slice], hand_eye_key: int, F: np.ndarray,
+             normal=None) -> tuple[np.ndarray, np.ndarray]:
     """``(B, M)``: n x k ``B = Sigma_{x,h} F M^-1`` and ``M = F^T Sigma_{h,h} F`` (k x k, the fixed coordinates' variance)
-    from the whitened system ``A`` (columns per key as ``consider.key_columns``)."""
+    from the whitened system ``A`` (columns per key as ``consider.key_columns``; ``normal``: its factorised
+    ``normal.NormalSystem``, when the caller has it)."""
     h = columns[hand_eye_key]
     E = np.zeros((A.shape[1], h.stop - h.start))
     E[h, :] = np.eye(h.stop - h.start)
-    sigma_xh = solve_normal(A, E)  # n x 6: the hand-eye's columns of N^-1
+    sigma_xh = solve_normal(A, E, normal)  # n x 6: the hand-eye's columns of N^-1
     M = F.T @ sigma_xh[h] @ F
     B = sigma_xh @ F @ np.linalg.inv(M)
     # F^T B_h = I in exact arithmetic; make it so to rounding (the held coordinates are then exactly removed)

@@ -646,6 +646,7 @@ def pair_determination(
             name = BASE_DIRECTION_NAMES[int(np.argmax(np.abs(v)))]
             if name not in undetermined:
                 undetermined.append(name)
+    undetermined.sort(key=BASE_DIRECTION_NAMES.index)  # not the eigenvalues' order: rounding swaps near-equal ones
     sig = [float(np.sqrt(max(cov[k, k], 0.0))) for k in range(6)]
     centre = None if edge is None else transform_points(T_world_base[a], edge.centre_a)
     return PairDetermination(a, b, float(overlap_area_m2), 0 if edge is None else edge.rank, sorted(shared_codes),

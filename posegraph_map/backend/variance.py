@@ -22,11 +22,13 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+
+from posegraph_map.backend.normal import NormalSystem
 
 EXACT_ROWS = 4000  # rows of the whitened system up to which every redundancy number is computed
 PROBES = 48  # Hutchinson probes per group beyond it
-DENSE_VARIABLES = 3000  # variables up to which N is inverted densely for the exact redundancy numbers
+LU_SOLVE_REDUNDANCY = False  # True: N^-1 applied by SuperLU's solve, column by column (the same numbers, slower)
+BLOCK_ROWS = 512  # rows whose exact redundancy numbers are computed together (bounds the dense n x rows block)
 
 
 @dataclass
@@ -60,34 +62,39 @@ def whitened_system(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     return full[:, : n_cols - 1].tocsr(), np.asarray(full[:, n_cols - 1].todense()).ravel()
 
 
-def estimate(A: sp.csr_matrix, b: np.ndarray, components: dict[str, Component], seed: int = 0) -> dict[str, ComponentEstimate]:
-    """Omega, redundancy and variance factor of every component at the solution of ``A x = b``."""
-    n = A.shape[1]
-    N = (A.T @ A).tocsc() + 1e-12 * sp.identity(n, format="csc")
+def estimate(A: sp.csr_matrix, b: np.ndarray, components: dict[str, Component], seed: int = 0,
+             normal: NormalSystem | None = None) -> dict[str, ComponentEstimate]:
+    """Omega, redundancy and variance factor of every component at the solution of ``A x = b``.
+
+    ``normal``: ``A``'s normal system already factorised (``normal.NormalSystem``), else it is here.
+    The redundancy numbers' ``a_r^T N^-1 a_r`` are quadratic forms: one forward substitution with
+    the factor for all rows (or all probes) at once (``NormalSystem.quadratic_forms``).
+    """
+    A = sp.csr_matrix(A)
+    normal = NormalSystem(A) if normal is None else normal
+    quad = _lu_solve_quadratic_forms(normal) if LU_SOLVE_REDUNDANCY else normal.quadratic_forms
     out = {}
-    if A.shape[0] <= EXACT_ROWS and n <= DENSE_VARIABLES:
-        # diagonal of A N^-1 A^T (1 - redundancy numbers) through the dense inverse of the small N:
-        # one n x n inversion instead of a sparse solve with every row as a right-hand side
-        N_inv = np.linalg.inv(N.toarray())
-        hat = np.asarray((A @ N_inv) * A.toarray()).sum(axis=1) if n else np.zeros(A.shape[0])
-        for name, c in components.items():
-            out[name] = _component(b, c, float(np.sum(hat[c.rows])))
-        return out
-    # N is symmetric positive definite: a symmetric ordering without pivoting keeps the fill small
-    lu = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     if A.shape[0] <= EXACT_ROWS:
-        At = A.T.toarray()
-        hat = np.einsum("ij,ji->i", A.toarray(), lu.solve(At))
+        hat = np.zeros(A.shape[0])
+        for start in range(0, A.shape[0] if A.shape[1] else 0, BLOCK_ROWS):  # blocks bound the dense n x rows array
+            hat[start:start + BLOCK_ROWS] = quad(A[start:start + BLOCK_ROWS].T.toarray())
         for name, c in components.items():
             out[name] = _component(b, c, float(np.sum(hat[c.rows])))
         return out
     rng = np.random.default_rng(seed)
-    for name, c in components.items():
+    probes = []
+    for name, c in components.items():  # the probes drawn group by group, as before: the same estimate
         Z = rng.choice([-1.0, 1.0], size=(len(c.rows), PROBES))
-        Y = np.asarray(A[c.rows].T @ Z)
-        trace = float(np.mean(np.sum(Y * lu.solve(Y), axis=0)))
+        probes.append(np.asarray(A[c.rows].T @ Z))
+    forms = quad(np.hstack(probes)) if probes else np.zeros(0)
+    for k, (name, c) in enumerate(components.items()):
+        trace = float(np.mean(forms[k * PROBES:(k + 1) * PROBES]))
         out[name] = _component(b, c, trace)
     return out
+
+
+def _lu_solve_quadratic_forms(normal: NormalSystem):
+    return lambda Y: np.sum(Y * normal.solve(Y), axis=0)
 
 
 def _component(b: np.ndarray, c: Component, trace: float) -> ComponentEstimate:
