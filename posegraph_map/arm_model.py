@@ -356,10 +356,13 @@ def calibrate_in_graph(
     cov_hand: dict[int, np.ndarray],
     solve,
     settings: CalibrationSettings = CalibrationSettings(),
+    first_pass=None,
 ):
     """Solve the graph with the shared arm-model variable; returns (graph result, report dict).
 
-    ``solve(arm_model_input, variance_scales)`` runs the factor graph. Pass 1 keeps every
+    ``solve(arm_model_input, variance_scales)`` runs the factor graph; ``first_pass`` (same call, default
+    ``solve``) runs pass 1, of whose result only the variance scales and the arm model are read (a solve
+    without the map's covariances: ``backend.graph.refine_graph(covariances=False)``). Pass 1 keeps every
     candidate that is not numerically dependent; pass 2 re-linearises at its estimate and
     re-selects with the arm-prior noise the data showed (variance components); parameters whose
     posterior sigma is still above ``max_posterior_ratio`` of the prior are dropped last
@@ -379,7 +382,7 @@ def calibrate_in_graph(
     F, J = linearise(delta)
     sel = select_parameters(params, F, J, station_of, cov_hand, prior, 0.0, settings.min_singular_ratio)
     passes = [{"pass": 1, "kept": len(sel.kept), "criterion": "numerically independent"}]
-    graph = solve(graph_input(params, sel.kept, delta, F, J, prior), None)
+    graph = (first_pass or solve)(graph_input(params, sel.kept, delta, F, J, prior), None)
     scales = dict(graph.variance_components.get("scales", {}))
     delta = _full(params, graph.arm_model)
 

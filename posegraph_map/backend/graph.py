@@ -118,6 +118,7 @@ class GraphResult:
     cov_depth_colour_rad2: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))  # its rotation vector's
     # each camera's cross covariance with the camera model, for the colour poses' covariances (None: left out)
     colour_camera_terms: object | None = None  # colour_frame.ColourCameraTerms
+    covariances: bool = True  # False: solved with refine_graph(covariances=False), no map covariances (see there)
 
     def T_world_colour_camera(self) -> dict[int, np.ndarray]:
         """Each capture's colour camera (the spec's ``camera`` frame): ``T_world_camera @ T_depth_colour``."""
@@ -489,11 +490,28 @@ def _dim(values: gtsam.Values, key: int) -> int:
     return 3 if c in (ord("l"), ord("q")) else 6
 
 
-def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings: list[str]) -> gtsam.Marginals | None:
+class _Marginals:
+    """``gtsam.Marginals`` with each variable's marginal covariance computed once (the report, the identifiable and
+    the scale-free frames each ask for every camera's and code's: GTSAM recomputes it on every call)."""
+
+    def __init__(self, marginals: gtsam.Marginals):
+        self._marginals = marginals
+        self._cache: dict[int, np.ndarray] = {}
+
+    def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (GTSAM's name)
+        if key not in self._cache:
+            self._cache[key] = np.asarray(self._marginals.marginalCovariance(key))
+        return self._cache[key].copy()
+
+    def jointMarginalCovariance(self, keys):  # noqa: N802
+        return self._marginals.jointMarginalCovariance(keys)
+
+
+def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings: list[str]) -> _Marginals | None:
     """Marginals at ``values``; when GTSAM finds the system indeterminant, retry with a 1 km / 1000 rad prior
     on every variable (it changes nothing measurable, but lets a nearly free variable report a huge sigma)."""
     try:
-        return gtsam.Marginals(graph, values)
+        return _Marginals(gtsam.Marginals(graph, values))
     except RuntimeError as err:
         regularised = gtsam.NonlinearFactorGraph(graph)
         for key in values.keys():
@@ -505,7 +523,7 @@ def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, warnings
             else:
                 regularised.add(gtsam.PriorFactorPose3(key, values.atPose3(key), gtsam.noiseModel.Isotropic.Sigma(6, 1e3)))
         try:
-            marginals = gtsam.Marginals(regularised, values)
+            marginals = _Marginals(gtsam.Marginals(regularised, values))
         except RuntimeError as err2:
             warnings.append(f"marginal covariances unavailable: {str(err2).strip().splitlines()[0]}")
             return None
@@ -740,6 +758,7 @@ def refine_graph(
     arm_model=None,
     variance_scales: dict[str, float] | None = None,
     station_edges=(),
+    covariances: bool = True,
 ) -> GraphResult:
     """Jointly refine camera poses, stations, hand-eye and QR landmarks; see the module docstring.
 
@@ -748,6 +767,10 @@ def refine_graph(
     variance factors per group (from an earlier solve); re-estimated when
     ``config.variance_components`` is on. ``station_edges`` (``backend.stations.StationEdge``): one
     factor per registered station pair (outside the variance components: its sigmas are its own).
+    ``covariances=False``: the same estimates, variance components, hand-eye observability, camera-model and
+    arm-model results (with their covariances), but no covariances of the cameras, stations and codes, no
+    consider terms, no identifiable or scale-free frame (``GraphResult.covariances`` False): for a solve that
+    is read only for those (the arm self-calibration's first pass, a solve redone with more factors).
     """
     config = config or BackendConfig()
     timings: dict[str, float] = {}
@@ -855,9 +878,10 @@ def refine_graph(
                 timings["solve_locked_cpu"] = time.process_time() - c0
 
     t0, c0 = time.perf_counter(), time.process_time()
-    landmarks = _landmarks(groups, qr, values, marginals, config, warnings)
-    cov_world_base = _station_covariances(stations, marginals, config, warnings)
-    cov_world_camera = {} if marginals is None else {cap.id: marginals.marginalCovariance(C(cap.id)) for cap in captures}
+    map_marginals = marginals if covariances else None  # the cameras', stations' and codes' covariances
+    landmarks = _landmarks(groups, qr, values, map_marginals, config, warnings)
+    cov_world_base = _station_covariances(stations, map_marginals, config, warnings)
+    cov_world_camera = {} if map_marginals is None else {cap.id: marginals.marginalCovariance(C(cap.id)) for cap in captures}
     camera_result: dict = {}
     if values.exists(K):
         names = camera_model_names(config, scale_origin is not None)
@@ -871,7 +895,7 @@ def refine_graph(
             kept = tuple(n for n in config.camera_model_parameters if n not in drop)
             again = config.model_copy(update={"camera_model_parameters": kept} if kept else {"camera_model": False})
             result = refine_graph(captures, stations, T_hand_camera_nominal, qr, edges, again, progress, arm_model,
-                                  variance_scales, station_edges)
+                                  variance_scales, station_edges, covariances)
             result.warnings.insert(0, "camera model: dropped " + ", ".join(f"{n} ({r:.2f} of its prior sigma)" for n, r in drop.items())
                                    + ": the data do not determine it; solved again without it")
             return result
@@ -891,7 +915,7 @@ def refine_graph(
     consider_report: dict = {}
     system = _Linearised(graph, values)  # the final linearisation, factorised once for every covariance below
     considered = (_consider_sensor_errors(system, values, records, qr, edges, config,
-                                          depth_scale_estimated=scale_origin is not None) if marginals is not None else None)
+                                          depth_scale_estimated=scale_origin is not None) if map_marginals is not None else None)
     if considered is not None:
         consider_report = considered.add_to(values, landmarks, cov_world_camera, cov_world_base)
         cov_hand_eye = cov_hand_eye + considered.added(H)
@@ -908,15 +932,15 @@ def refine_graph(
             n: [float(v) for v in per_unit[:, j]] for j, n in enumerate(considered.names)}
     # the colour poses' correlations with the registration (colour_frame.ColourCameraTerms); in metres only, so not
     # with the depth-scale variable (its sensor-world covariances are rescaled afterwards)
-    colour_cam = None if colour is None or scale_origin is not None else \
+    colour_cam = None if colour is None or scale_origin is not None or map_marginals is None else \
         (colour[0], _camera_model_covariance_columns(system, considered))
     identifiable = held = None
-    if marginals is not None and unobservable:
+    if map_marginals is not None and unobservable:
         identifiable, held = _identifiable_frame(system, values, marginals, considered, cov_prior, unobservable,
                                                  observability["unobservable"], landmarks, cov_world_base, colour_cam)
     fixed_station = next((st for st in stations if st.fixed), None)
     scale_free = None
-    if marginals is not None and fixed_station is not None:
+    if map_marginals is not None and fixed_station is not None:
         scale_free = _scale_free_frame(system, values, marginals, considered, held, landmarks, cov_world_base,
                                        fixed_station.T_world_base[:3, 3], colour_cam)
     colour_terms = None
@@ -930,7 +954,7 @@ def refine_graph(
     depth_scale_result: dict = {}
     if scale_origin is not None:  # (the identifiable frame above stays in the sensor world: 0.2-0.5 % off in scale)
         depth_scale_result, cov_hand_eye = _to_metric(
-            system, values, marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
+            system, values, map_marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
             cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings,
         )
     T_depth_colour, cov_depth_colour = np.eye(4), np.zeros((3, 3))
@@ -984,6 +1008,7 @@ def refine_graph(
         T_depth_colour=T_depth_colour,
         cov_depth_colour_rad2=cov_depth_colour,
         colour_camera_terms=colour_terms,
+        covariances=covariances,
     )
 
 

@@ -120,10 +120,13 @@ def arm_priors(session: Session, config: PipelineConfig) -> ArmPriors:
     return ArmPriors(T_base_hand, cov_hand, source, fk_trusted, mismatched, model_warning)
 
 
-def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray], config: PipelineConfig, solve):
+def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray], config: PipelineConfig, solve,
+                       covariances: bool = True):
     """The graph with one arm-model variable shared by all arm priors (``arm_model.calibrate_in_graph``).
 
-    ``solve(T_base_hand, arm_model, variance_scales)`` runs the factor graph. Returns the graph
+    ``solve(T_base_hand, arm_model, variance_scales, covariances)`` runs the factor graph: the first pass
+    without the map's covariances (only its variance scales and arm model are read), the others with
+    them unless ``covariances`` is False (the caller solves again anyway). Returns the graph
     and report.json's ``arm_calibration`` (identified parameters with sigmas, dropped ones and why).
     ``graph`` (the solve with the nominal arm) is returned unchanged when no capture has joints.
     """
@@ -140,7 +143,10 @@ def self_calibrate_arm(session: Session, graph, cov_hand: dict[int, np.ndarray],
     )
     station_of = {c.id: c.station for c in session.captures}
 
-    def solve_model(model, scales):
-        return solve({c.id: model.T_base_hand[c.id] for c in session.captures}, model, scales)
+    def solve_model(model, scales, with_covariances=covariances):
+        return solve({c.id: model.T_base_hand[c.id] for c in session.captures}, model, scales, with_covariances)
 
-    return am.calibrate_in_graph(session.load_arm(), joints, station_of, cov_hand, solve_model, settings)
+    def first_pass(model, scales):
+        return solve_model(model, scales, False)
+
+    return am.calibrate_in_graph(session.load_arm(), joints, station_of, cov_hand, solve_model, settings, first_pass)

@@ -48,19 +48,22 @@ def solve_graph(
     station_edges: list = []
     last_call: dict = {}
 
-    def solve(T_base_hand: dict[int, np.ndarray], arm_model=None, variance_scales=None):
+    def solve(T_base_hand: dict[int, np.ndarray], arm_model=None, variance_scales=None, covariances: bool = True):
         last_call.update(T_base_hand=dict(T_base_hand), arm_model=arm_model, variance_scales=variance_scales)
         captures = [CaptureInput(c.id, c.station, T_base_hand[c.id], priors.cov_hand[c.id]) for c in session.captures]
         return refine_graph(captures, stations, session.T_hand_camera, observations, edges, config.backend,
-                            arm_model=arm_model, variance_scales=variance_scales, station_edges=station_edges)
+                            arm_model=arm_model, variance_scales=variance_scales, station_edges=station_edges,
+                            covariances=covariances)
 
     links = None
     with progress.stage("factor graph", total=None):
         calibration = None
         if priors.fk_trusted and config.arm.self_calibrate != "off":
-            graph, calibration = self_calibrate_arm(session, None, priors.cov_hand, config, solve)
+            # with several stations the calibrated graph is solved again (with the station pairs): its
+            # covariances would be thrown away
+            graph, calibration = self_calibrate_arm(session, None, priors.cov_hand, config, solve, covariances=not multi)
         if calibration is None:
-            graph = solve(priors.T_base_hand)
+            graph = solve(priors.T_base_hand, covariances=not multi)
         if multi:
             # submaps from the self-calibrated within-station poses (an uncalibrated arm bends them by mm)
             from posegraph_map.backend.stations import determine_pairs, link_stations
@@ -72,7 +75,7 @@ def solve_graph(
             links = link_stations(clouds, sensor_world_poses(graph.T_world_camera, graph.depth_scale),
                                   sensor_world_poses(graph.T_world_base, graph.depth_scale), station_of, config.stations)
             station_edges.extend(links.edges)
-            if station_edges:
+            if station_edges or not graph.covariances:
                 graph = solve(**last_call)
             determine_pairs(links, graph.T_world_base, graph.landmarks, station_of, config.stations)
     return SolvedGraph(graph, observations, calibration, links)
