@@ -300,3 +300,20 @@ def test_outlier_gates_are_the_chi_square_quantiles():
     assert sorted(gates) == [1, 2, 3, 6, 12]
     for dof, gate in gates.items():
         assert gate == float(chi2.ppf(config.outlier_probability, dof))
+
+
+def test_a_solve_without_covariances_has_the_same_estimates_and_no_map_covariances(scene, result):
+    """refine_graph(covariances=False): what the arm calibration's first pass and pre-station-pair solves read."""
+    cheap = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges, BackendConfig(),
+                         covariances=False)
+    assert result.covariances and not cheap.covariances
+    for cid, T in result.T_world_camera.items():
+        assert np.array_equal(cheap.T_world_camera[cid], T)
+    assert np.array_equal(cheap.T_hand_camera, result.T_hand_camera)
+    assert cheap.hand_eye_observability == result.hand_eye_observability  # its marginal covariance is there
+    assert np.all(np.linalg.eigvalsh(result.cov_hand_eye - cheap.cov_hand_eye) > -1e-15)  # without the consider share
+    assert cheap.variance_components == result.variance_components
+    assert cheap.cov_world_camera == {} and result.cov_world_camera
+    assert all(np.isnan(lm.cov_world).all() for lm in cheap.landmarks)
+    assert all(np.isfinite(lm.cov_world).all() for lm in result.landmarks)
+    assert cheap.scale_free is None and result.scale_free is not None

@@ -19,6 +19,9 @@ def test_the_stage_runs_from_its_cache_and_reproduces_its_own_outputs(tiny_sessi
     assert any("solve_graph" in line for line in again["cprofile_top"])
     a, b = (pickle.loads(p.read_bytes()) for p in (first, second))
     assert set(a["graph"]["T_world_camera"]) == {str(c) for c in range(5)}
+    # two stations without a registered pair: the calibrated graph is solved once more, with the map's covariances
+    assert a["station_links"]["factors"] == [] and a["graph"]["covariances"] is True
+    assert set(a["graph"]["cov_world_camera"]) == {str(c) for c in range(5)}
     assert compare(a, b) == []  # the same inputs, the same numbers
     assert main(["--compare", str(first), str(second)]) == 0
 

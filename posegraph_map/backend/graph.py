@@ -769,8 +769,9 @@ def refine_graph(
     factor per registered station pair (outside the variance components: its sigmas are its own).
     ``covariances=False``: the same estimates, variance components, hand-eye observability, camera-model and
     arm-model results (with their covariances), but no covariances of the cameras, stations and codes, no
-    consider terms, no identifiable or scale-free frame (``GraphResult.covariances`` False): for a solve that
-    is read only for those (the arm self-calibration's first pass, a solve redone with more factors).
+    consider terms (the hand-eye's covariance is its marginal alone), no identifiable or scale-free frame
+    (``GraphResult.covariances`` False): for a solve that is read only for those (the arm self-calibration's
+    first pass, a solve redone with more factors).
     """
     config = config or BackendConfig()
     timings: dict[str, float] = {}
