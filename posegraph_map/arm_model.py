@@ -245,10 +245,9 @@ def select_parameters(
     whiten = {i: np.linalg.cholesky(np.linalg.inv(cov_hand[i])).T for i in ids}
     A = np.vstack([whiten[i] @ J[i] for i in ids]) * prior_sigma
     B_base, B_he = _nuisance_columns(F, station_of, ids)
-    W = np.zeros((6 * len(ids), 6 * len(ids)))
-    for r, i in enumerate(ids):
-        W[6 * r: 6 * r + 6, 6 * r: 6 * r + 6] = whiten[i]
-    B_base, B_he = W @ B_base, W @ B_he
+    for r, i in enumerate(ids):  # whitened block by block (a dense 6n x 6n W was 0.3 GB at 1000 captures)
+        B_base[6 * r: 6 * r + 6] = whiten[i] @ B_base[6 * r: 6 * r + 6]
+        B_he[6 * r: 6 * r + 6] = whiten[i] @ B_he[6 * r: 6 * r + 6]
     A_free = _project_out(np.hstack([B_base, B_he]), A)
     A_no_he = _project_out(B_he, A)
     raw = np.linalg.norm(A, axis=0)

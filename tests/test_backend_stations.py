@@ -314,3 +314,27 @@ def test_a_flat_overlap_never_claims_the_slide_a_millimetre_ripple_suggests():
         assert np.linalg.norm(Q.T @ np.eye(6)[k]) > 0.95
     unchecked = register_station_pair(subs[0], subs[1], start, 0.5, StationPairsConfig(planar_overlap_rms_m=0.0))
     assert unchecked is not None and unchecked.rank > 3
+
+
+def test_voxel_merge_is_bit_for_bit_the_row_unique_and_add_at_computation():
+    """The integer-code grouping and bincount sums (backend.stations._voxel_merge) against the plain definition."""
+    from posegraph_map.backend.stations import _voxel_merge
+
+    rng = np.random.default_rng(11)
+    for n in (0, 1, 7, 5000):
+        pts = rng.uniform(-2.0, 2.0, (n, 3)) * [1.0, 0.05, 1.0]
+        nrm, w = rng.normal(size=(n, 3)), rng.uniform(0.1, 3.0, n)
+        col = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+        keys = np.floor(pts / 0.01).astype(np.int64)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
+        W, P, N, C = np.zeros(len(counts)), np.zeros((len(counts), 3)), np.zeros((len(counts), 3)), np.zeros((len(counts), 3))
+        np.add.at(W, inverse, w)
+        np.add.at(P, inverse, pts * w[:, None])
+        np.add.at(N, inverse, nrm * w[:, None])
+        np.add.at(C, inverse, col.astype(np.float64) * w[:, None])
+        P /= W[:, None]
+        N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+        got = _voxel_merge(pts, nrm, col, 0.01, w)
+        for a, b in zip(got, (P, N, (C / W[:, None]).astype(np.uint8))):
+            assert a.shape == b.shape and np.array_equal(a, b)

@@ -189,26 +189,45 @@ class PairDetermination:
 
 def _voxel_merge(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None, voxel_m: float,
                  weights: np.ndarray | None = None):
-    """Weighted mean point, normal and colour per voxel."""
+    """Weighted mean point, normal and colour per voxel (voxels in the lexicographic order of their integer keys)."""
     keys = np.floor(points / voxel_m).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    inverse, m = _voxel_index(keys)
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
-    m = len(counts)
-    W = np.zeros(m)
-    np.add.at(W, inverse, w)
-    P = np.zeros((m, 3))
-    N = np.zeros((m, 3))
-    np.add.at(P, inverse, points * w[:, None])
-    np.add.at(N, inverse, normals * w[:, None])
+    W = np.bincount(inverse, weights=w, minlength=m).astype(float, copy=False)  # sums in the points' order, as np.add.at's
+    P = _sum_rows(inverse, points * w[:, None], m)
+    N = _sum_rows(inverse, normals * w[:, None], m)
     P /= W[:, None]
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
     C = None
     if colors is not None:
-        C = np.zeros((m, 3))
-        np.add.at(C, inverse, colors.astype(np.float64) * w[:, None])
+        C = _sum_rows(inverse, colors.astype(np.float64) * w[:, None], m)
         C = (C / W[:, None]).astype(np.uint8)
     return P, N, C
+
+
+def _voxel_index(keys: np.ndarray) -> tuple[np.ndarray, int]:
+    """(each row's voxel index, voxel count) for integer keys (n x 3), voxels numbered in lexicographic key order.
+
+    ``np.unique(keys, axis=0)`` sorts rows as structured records (on 418 captures' submaps 3 s of the graph
+    stage); one int64 code per row, ``((x - x0) * ny + y - y0) * nz + z - z0``, sorts in the same order."""
+    if len(keys) == 0:
+        return np.zeros(0, dtype=np.intp), 0
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:  # a code would overflow: the general path
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        return inverse.ravel(), len(counts)
+    k = keys - lo
+    code = (k[:, 0] * span[1] + k[:, 1]) * span[2] + k[:, 2]
+    _, inverse = np.unique(code, return_inverse=True)
+    inverse = inverse.ravel()
+    return inverse, int(inverse.max()) + 1
+
+
+def _sum_rows(inverse: np.ndarray, values: np.ndarray, m: int) -> np.ndarray:
+    """m x 3: the rows of ``values`` summed per index, in row order (``np.add.at``'s sums)."""
+    sums = [np.bincount(inverse, weights=values[:, c], minlength=m) for c in range(values.shape[1])]
+    return np.column_stack(sums).astype(float, copy=False)
 
 
 def smoothed_normals(points: np.ndarray, normals: np.ndarray, radius_m: float, max_neighbours: int = 120) -> np.ndarray:
