@@ -242,3 +242,22 @@ def test_hand_eye_error_per_unit_is_the_considered_share_of_the_colour_hand_eye_
     added = on.cov_hand_eye - off.cov_hand_eye
     np.testing.assert_allclose(added, R @ R.T, atol=1e-3 * np.max(np.abs(added)))
     assert np.trace(added) > 0.1 * np.trace(off.cov_hand_eye)
+
+
+def test_scale_free_frame_keeps_the_colour_rotation_covariances():
+    """A scale turns nothing: the scale-free frame's colour hand-eye and colour cameras have exactly the reported
+    rotation covariances (both composed with the registration, cross terms included), only the translations change."""
+    from posegraph_map.stages.report import colour_camera_frame
+
+    scene, qr = _rolled_scene(0.006)
+    est = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, scene.edges,
+                       BackendConfig(camera_model_parameters=NAMES))
+    sf = est.scale_free
+    assert sf is not None and sf.colour_camera_terms is not None
+    scale = np.max(np.abs(est.cov_hand_eye[:3, :3]))
+    np.testing.assert_allclose(sf.cov_hand_eye[:3, :3], est.cov_hand_eye[:3, :3], atol=1e-9 * scale)
+    assert not np.allclose(sf.cov_hand_eye[3:, 3:], est.cov_hand_eye[3:, 3:], rtol=1e-3)
+    reported = est.cov_world_colour_camera()
+    free = colour_camera_frame(sf, est).cov_world_camera
+    for i, c in reported.items():
+        np.testing.assert_allclose(free[i][:3, :3], c[:3, :3], atol=1e-9 * np.max(np.abs(c[:3, :3])))

@@ -1224,6 +1224,22 @@ def _camera_model_covariance_columns(system: _Linearised, considered: _Considere
     return system.normal.solve(_unit_columns(system.A.shape[1], system.columns[K]))
 
 
+def _colour_hand_eye_in_frame(colour_he, cov_depth: np.ndarray, columns, cov_xk: np.ndarray, S_: np.ndarray | None,
+                              sigmas, adjust, P: np.ndarray | None = None) -> np.ndarray:
+    """A frame's (held / scale-free) covariance of the colour hand-eye, composed as hand_eye.yaml's is
+    (``ColourHandEye.covariance``) from the frame's depth hand-eye covariance ``cov_depth`` (consider share
+    included, projected by ``P`` when given) and the frame's cross covariances with the camera model."""
+    h, kk = columns[H], columns[K]
+    cross, cov_k = adjust(cov_xk[h], H), adjust(cov_xk[kk], K)
+    s_h = s_k = None
+    if S_ is not None:
+        s_h, s_k = S_[h] * sigmas, S_[kk] * sigmas
+    if P is not None:
+        cross = P @ cross
+        s_h = None if s_h is None else P @ s_h
+    return colour_he.covariance(cov_depth, cross, cov_k, s_h, s_k)
+
+
 def _colour_camera_terms(colour_he, values, columns, cov_xk: np.ndarray, S_: np.ndarray | None, sigmas,
                          adjust=None):
     """``colour_frame.ColourCameraTerms`` of every camera: its cross covariance with the camera model and the camera
@@ -1282,10 +1298,15 @@ def _identifiable_frame(system: _Linearised, values, marginals, considered: _Con
         if values.exists(S(sid)):
             frame.cov_world_base[sid] = cov(S(sid))
             frame.response_stations[sid] = B[columns[S(sid)]]
-    if colour_cam is not None:  # the colour poses' cross terms, conditioned as the covariances are
-        frame.colour_camera_terms = _colour_camera_terms(
-            colour_cam[0], values, columns, colour_cam[1], S_held, None if considered is None else considered.sigmas,
-            lambda block, key: block - B[columns[key]] @ M @ B[columns[K]].T)
+    if colour_cam is not None:  # the colour poses and hand-eye with their cross terms, conditioned as the covariances are
+        sig = None if considered is None else considered.sigmas
+
+        def adjust(block: np.ndarray, key: int) -> np.ndarray:
+            return block - B[columns[key]] @ M @ B[columns[K]].T
+
+        frame.colour_camera_terms = _colour_camera_terms(colour_cam[0], values, columns, colour_cam[1], S_held, sig, adjust)
+        frame.cov_hand_eye = _colour_hand_eye_in_frame(colour_cam[0], frame.cov_hand_eye, columns, colour_cam[1], S_held,
+                                                       sig, adjust, P)
     return frame, (B, M, S_held, F)
 
 
@@ -1349,8 +1370,10 @@ def _scale_free_frame(system: _Linearised, values, marginals, considered: _Consi
                 block = block - held[0][c_] @ held[1] @ held[0][kk].T
             return block - np.outer(g[c_], u[kk]) - np.outer(u[c_], g[kk]) + v * np.outer(g[c_], g[kk])
 
-        frame.colour_camera_terms = _colour_camera_terms(colour_cam[0], values, columns, colour_cam[1], S_free,
-                                                         None if considered is None else considered.sigmas, adjust)
+        sig = None if considered is None else considered.sigmas
+        frame.colour_camera_terms = _colour_camera_terms(colour_cam[0], values, columns, colour_cam[1], S_free, sig, adjust)
+        frame.cov_hand_eye = _colour_hand_eye_in_frame(colour_cam[0], frame.cov_hand_eye, columns, colour_cam[1], S_free,
+                                                       sig, adjust, P if held is not None else None)
     return frame
 
 
