@@ -227,3 +227,27 @@ def test_calibrated_noise_scale_grows_when_the_two_clouds_share_their_normal_err
     unit = normal_noise_information(T, P, n_i)
     assert float(ez @ partly @ ez) / float(ez @ H @ ez) > 0.7  # rescaled up to what the free direction shows
     assert np.all(np.isfinite(unit))
+
+
+def test_footprint_area_counts_occupied_cells_like_a_row_wise_unique():
+    from posegraph_map.clouds.information import footprint_area_m2
+
+    rng = np.random.default_rng(11)
+    for tilt in (0.0, 0.4, 1.2):
+        n = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+        a = np.cross(n, [1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.cross(n, [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        uv = rng.uniform(-0.3, 0.2, size=(3000, 2))
+        pts = uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0, 0.001, (3000, 1)) * n
+        normals = np.tile(n, (3000, 1))
+        # reference: the cells as rows, in the same tangent frame the function builds
+        m = normals.mean(axis=0) / np.linalg.norm(normals.mean(axis=0))
+        ea = np.cross(m, [1.0, 0.0, 0.0])
+        if np.linalg.norm(ea) < 0.1:
+            ea = np.cross(m, [0.0, 1.0, 0.0])
+        ea /= np.linalg.norm(ea)
+        eb = np.cross(m, ea)
+        cells = np.unique(np.floor(np.stack([pts @ ea, pts @ eb], axis=1) / 0.01).astype(np.int64), axis=0)
+        assert footprint_area_m2(pts, normals, 0.01) == pytest.approx(len(cells) * 0.01**2, rel=1e-12)
+    assert footprint_area_m2(np.zeros((0, 3)), np.zeros((0, 3)), 0.01) == 0.0

@@ -162,3 +162,22 @@ def test_register_pairs_threads_match_processes(wall_scan):
         assert x.edge is not None and y.edge is not None
         np.testing.assert_allclose(x.edge.T_i_j, y.edge.T_i_j, atol=1e-12)
         assert np.isnan(x.predicted_overlap)
+
+
+def test_a_kept_target_index_gives_the_same_edge(wall_scan):
+    from posegraph_map.clouds.registration import TargetIndex
+
+    T_world_camera, clouds = wall_scan
+    T_init = invert(T_world_camera[10]) @ T_world_camera[11] @ se3_exp(np.array([0.01, -0.01, 0.005, 0.01, 0.004, -0.003]))
+    index = TargetIndex.of(clouds[10])
+    plain = register_pair(10, 11, clouds[10], clouds[11], T_init, CFG)
+    kept = register_pair(10, 11, clouds[10], clouds[11], T_init, CFG, target_index=index)
+    assert plain.edge is not None and kept.edge is not None
+    np.testing.assert_array_equal(plain.edge.T_i_j, kept.edge.T_i_j)
+    np.testing.assert_array_equal(plain.edge.information, kept.edge.information)
+    # the unbalanced tree answers like a balanced one
+    q = clouds[11].points.astype(np.float64) + 0.003
+    d0, i0 = cKDTree(clouds[10].points.astype(np.float64)).query(q, k=1, distance_upper_bound=0.02)
+    d1, i1 = index.tree.query(q, k=1, distance_upper_bound=0.02)
+    np.testing.assert_array_equal(i0, i1)
+    np.testing.assert_array_equal(d0, d1)

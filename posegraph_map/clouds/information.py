@@ -145,8 +145,10 @@ def footprint_area_m2(points: np.ndarray, normals: np.ndarray, cell_m: float) ->
     a /= np.linalg.norm(a)
     b = np.cross(n, a)
     uv = np.stack([points @ a, points @ b], axis=1)
-    cells = np.unique(np.floor(uv / cell_m).astype(np.int64), axis=0)
-    return float(len(cells)) * cell_m**2
+    cells = np.floor(uv / cell_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]  # one integer per cell: a 1-D unique, not a row-wise one
+    return float(len(np.unique(keys))) * cell_m**2
 
 
 @dataclass

@@ -67,6 +67,30 @@ class PairResult:
     predicted_overlap: float = float("nan")
 
 
+@dataclass(frozen=True)
+class TargetIndex:
+    """A target cloud ready for correspondence queries: float64 points and normals and their KD-tree.
+
+    Built once per capture and reused by every pair it is the target of (``_run_batch``); the tree
+    is unbalanced (sliding-midpoint splits: a third faster to query on these clouds than median
+    splits, and faster to build; the same nearest neighbours).
+    """
+
+    points: np.ndarray  # Nx3 float64
+    normals: np.ndarray  # Nx3 float64
+    tree: cKDTree
+
+    @classmethod
+    def of(cls, cloud: PreparedCloud) -> "TargetIndex":
+        points = np.asarray(cloud.points, np.float64)
+        return cls(points, np.asarray(cloud.normals, np.float64), kd_tree(points))
+
+
+def kd_tree(points: np.ndarray) -> cKDTree:
+    """The KD-tree ICP queries (unbalanced, not compacted: see ``TargetIndex``)."""
+    return cKDTree(np.asarray(points, np.float64), balanced_tree=False, compact_nodes=False)
+
+
 def _match(
     tree: cKDTree,
     target: PreparedCloud,
@@ -83,7 +107,7 @@ def _match(
     ok = np.isfinite(dist)
     src_idx = np.nonzero(ok)[0]
     tgt_idx = idx[ok]
-    n_t = target.normals[tgt_idx].astype(np.float64)
+    n_t = np.asarray(target.normals[tgt_idx], np.float64)
     n_s = src_normals[src_idx] @ R.T
     agree = np.abs(np.einsum("ni,ni->n", n_t, n_s)) > cos_normal  # sign-free: fragments may lack a viewpoint
     src_idx, tgt_idx, n_t = src_idx[agree], tgt_idx[agree], n_t[agree]
@@ -99,10 +123,16 @@ def icp_gauss_newton(
     T_init: np.ndarray,
     config: CloudConfig,
     tree: cKDTree | None = None,
+    target_index: TargetIndex | None = None,
 ) -> IcpResult:
-    """Align source (capture j) to target (capture i): returns T_i_j with p_i = T_i_j p_j."""
+    """Align source (capture j) to target (capture i): returns T_i_j with p_i = T_i_j p_j.
+
+    ``target_index`` (``TargetIndex.of(target)``) saves building the target's tree again.
+    """
     reg, inf = config.registration, config.information
-    tree = tree if tree is not None else cKDTree(target.points.astype(np.float64))
+    if target_index is not None:
+        tree, target = target_index.tree, target_index
+    tree = tree if tree is not None else kd_tree(target.points)
     all_p = source.points.astype(np.float64)
     all_n = source.normals.astype(np.float64)
     if len(all_p) > reg.max_source_points:
@@ -123,8 +153,8 @@ def icp_gauss_newton(
         if len(c.src_idx) < 6:
             break
         p_j = src_p[c.src_idx]
-        q_i = target.points[c.tgt_idx].astype(np.float64)
-        n_i = target.normals[c.tgt_idx].astype(np.float64)
+        q_i = np.asarray(target.points[c.tgt_idx], np.float64)
+        n_i = np.asarray(target.normals[c.tgt_idx], np.float64)
         J = point_to_plane_jacobians(T, p_j, n_i)
         r = point_to_plane_residuals(T, p_j, q_i, n_i)
         Jw = J * c.weights[:, None]
@@ -193,8 +223,12 @@ def register_pair(
     cloud_j: PreparedCloud,
     T_i_j_init: np.ndarray,
     config: CloudConfig | None = None,
+    target_index: TargetIndex | None = None,
 ) -> PairResult:
-    """ICP of capture j onto capture i from the arm-prior guess, checked and with information."""
+    """ICP of capture j onto capture i from the arm-prior guess, checked and with information.
+
+    ``target_index`` is ``TargetIndex.of(cloud_i)`` when the caller keeps it for several pairs.
+    """
     cfg = config or CloudConfig()
     reg = cfg.registration
     start = time.perf_counter()
@@ -204,7 +238,7 @@ def register_pair(
     if reg.method == "open3d":
         res = icp_open3d(cloud_j, cloud_i, T_i_j_init, cfg)
     else:
-        res = icp_gauss_newton(cloud_j, cloud_i, T_i_j_init, cfg)
+        res = icp_gauss_newton(cloud_j, cloud_i, T_i_j_init, cfg, target_index=target_index)
     c = res.correspondences
     n_in = len(c.src_idx)
     fitness = n_in / max(len(cloud_j), 1)
@@ -246,8 +280,12 @@ def _run_batch(
     batch: list[tuple[int, int, np.ndarray, float]], clouds: Mapping[int, PreparedCloud], config: CloudConfig
 ) -> list[PairResult]:
     out = []
+    index: dict[int, TargetIndex] = {}  # pairs come sorted by i: a target's tree serves its run of pairs
     for i, j, T_init, predicted in batch:
-        res = register_pair(i, j, clouds[i], clouds[j], T_init, config)
+        if i not in index:
+            index.clear()
+            index[i] = TargetIndex.of(clouds[i])
+        res = register_pair(i, j, clouds[i], clouds[j], T_init, config, target_index=index[i])
         res.predicted_overlap = predicted
         out.append(res)
     return out
