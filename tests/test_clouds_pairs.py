@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from posegraph_map.clouds import CloudConfig, PairsConfig, candidate_pairs, predicted_overlap
+from posegraph_map.clouds.pairs import sparse_pairs
 from posegraph_map.testing import D435_640, look_at
 from posegraph_map.geometry import Ry, make_T
 
@@ -89,10 +90,71 @@ def test_candidate_pairs_1000_captures_fast_and_linear():
     pairs = candidate_pairs(poses, D435_640, CloudConfig())
     seconds = time.perf_counter() - t
     assert seconds < 5.0
-    k = CloudConfig().pairs.max_neighbours
-    assert 1000 * 2 < len(pairs) <= 1000 * k + 999
+    k = CloudConfig().pairs.max_partners  # a spanning forest (<= 999 pairs) plus pairs within the cap
+    assert 1000 * 1.5 < len(pairs) <= 1000 * k // 2 + 999
     partners = {cid: 0 for cid in poses}
     for i, j, _ in pairs:
         partners[i] += 1
         partners[j] += 1
     assert min(partners.values()) >= 2
+
+
+def _components(pairs, nodes) -> set[frozenset]:
+    parent = {k: k for k in nodes}
+
+    def root(k):
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    for i, j, *_ in pairs:
+        parent[root(i)] = root(j)
+    groups: dict = {}
+    for k in nodes:
+        groups.setdefault(root(k), set()).add(k)
+    return {frozenset(g) for g in groups.values()}
+
+
+def test_sparse_pairs_caps_partners_keeps_connectivity_and_prefers_overlap():
+    rng = np.random.default_rng(3)
+    nodes = list(range(40))
+    # two dense clusters and a weak bridge: every capture has many partners
+    pairs = [(i, j, float(rng.uniform(0.3, 0.9))) for i in range(20) for j in range(i + 1, 20)]
+    pairs += [(i, j, float(rng.uniform(0.3, 0.9))) for i in range(20, 40) for j in range(i + 1, 40)]
+    pairs.append((5, 33, 0.21))
+    kept = sparse_pairs(pairs, 3)
+    assert set(kept) <= set(pairs)
+    assert _components(kept, nodes) == _components(pairs, nodes)  # the bridge stays
+    assert (5, 33, 0.21) in kept
+    degree = {k: 0 for k in nodes}
+    for i, j, _ in kept:
+        degree[i] += 1
+        degree[j] += 1
+    # only spanning-forest pairs may exceed the cap, and a forest adds at most N - 1 pairs
+    assert len(kept) <= 40 * 3 // 2 + 39
+    assert sum(d > 3 for d in degree.values()) <= 2
+    # each capture's best partner is kept (it is a maximum spanning forest's pair or fits the cap first)
+    for k in nodes:
+        best = max((p for p in pairs if k in p[:2]), key=lambda p: p[2])
+        assert best in kept
+    # the result does not depend on the input's order; None keeps everything
+    shuffled = [pairs[m] for m in rng.permutation(len(pairs))]
+    assert sorted(sparse_pairs(shuffled, 3)) == sorted(kept)
+    assert sorted(sparse_pairs(pairs, None)) == sorted(pairs)
+    # a larger cap keeps a superset here
+    assert set(kept) <= set(sparse_pairs(pairs, 5))
+
+
+def test_candidate_pairs_max_partners_and_groups():
+    rng = np.random.default_rng(4)
+    poses = _grid_session(8, 6, 0.12, rng)  # dense: every capture sees many others
+    ids = list(poses)
+    full = candidate_pairs(poses, D435_640, PairsConfig(max_partners=None))
+    capped = candidate_pairs(poses, D435_640, PairsConfig(max_partners=2))
+    assert set(capped) < set(full) and len(capped) < 0.6 * len(full)
+    assert _components(capped, ids) == _components(full, ids)
+    # groups (stations): no pair across them, and the within-group pairs are those of each group alone
+    groups = {cid: ("a" if k < 24 else "b") for k, cid in enumerate(ids)}
+    grouped = candidate_pairs(poses, D435_640, PairsConfig(max_partners=None), groups=groups)
+    assert grouped and all(groups[i] == groups[j] for i, j, _ in grouped)
+    assert set(grouped) == {p for p in full if groups[p[0]] == groups[p[1]]}

@@ -59,6 +59,13 @@ class PairsConfig(_Section):
     max_neighbours: int = Field(
         6, ge=1, description="Each capture proposes at most this many partners (best overlap first): edges grow as N."
     )
+    max_partners: int | None = Field(
+        4, ge=1, description="After the proposals, each capture keeps at most this many ICP partners (count): first a "
+        "spanning forest of the proposed pairs by predicted overlap (so every capture the proposals connect stays "
+        "connected), then the remaining pairs by overlap while both captures have fewer partners. Pairs grow as N "
+        "with a smaller constant; views of one wall patch from many captures add little the graph does not have. "
+        "None = every proposed pair.",
+    )
     depth_tolerance: float = Field(
         0.5, gt=0, description="A footprint sample counts as seen by the other camera when its depth there is within "
         "this fraction of that camera's viewing depth."

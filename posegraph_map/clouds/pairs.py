@@ -6,7 +6,8 @@ fractions "footprint of one that the other camera sees inside its image, at a de
 consistent with its own viewing depth" (larger: a near capture inside a far one is a
 good pair). A KD-tree on the look-at points keeps this linear in the number of captures;
 each capture proposes at most ``max_neighbours`` partners, plus its neighbour in capture
-order, so the edge count grows as N.
+order; then each keeps at most ``max_partners`` of them (a spanning forest by overlap first,
+``sparse_pairs``), so the edge count grows as N.
 """
 
 from __future__ import annotations
@@ -103,12 +104,15 @@ def candidate_pairs(
     intrinsics: CameraIntrinsics,
     config: CloudConfig | PairsConfig | None = None,
     median_depth_m: Mapping[int, float] | Sequence[float] | None = None,
+    groups: Mapping[int, object] | Sequence[object] | None = None,
 ) -> list[tuple[int, int, float]]:
     """Pairs (i, j, predicted_overlap) worth an ICP attempt, i before j in capture order.
 
     ``T_world_camera`` is the nominal (arm-prior) camera pose per capture id (a dict) or
     per index (a list); capture order is the dict's or list's order. ``median_depth_m``
-    gives each capture's viewing depth (missing or NaN: ``typical_depth_m``).
+    gives each capture's viewing depth (missing or NaN: ``typical_depth_m``). With
+    ``groups`` (a label per capture id or index, e.g. its station) only pairs within a group
+    are kept, before ``max_partners`` thins them (``sparse_pairs``).
     """
     cfg = _pairs_section(config)
     ids, poses = _as_arrays(T_world_camera)
@@ -159,9 +163,55 @@ def candidate_pairs(
     sequential = (b == a + 1) & (overlap >= cfg.min_sequential_overlap)
     chosen.update((int(x), int(y)) for x, y in zip(a[sequential], b[sequential]))
     lookup = {(int(x), int(y)): float(o) for x, y, o in zip(a, b, overlap)}
-    out = [(ids[x], ids[y], lookup[(x, y)]) for x, y in sorted(chosen)]
-    log.info("candidate pairs: %d of %d tested (%d captures)", len(out), len(a), n)
+    if groups is not None:
+        label = [groups[cid] for cid in ids] if isinstance(groups, Mapping) else list(groups)
+        chosen = {(x, y) for x, y in chosen if label[x] == label[y]}
+    proposed = len(chosen)
+    kept = sparse_pairs([(x, y, lookup[(x, y)]) for x, y in chosen], cfg.max_partners)
+    out = [(ids[x], ids[y], o) for x, y, o in sorted(kept)]
+    log.info("candidate pairs: %d of %d proposed, %d tested (%d captures)", len(out), proposed, len(a), n)
     return out
+
+
+def sparse_pairs(pairs: Sequence[tuple[int, int, float]], max_partners: int | None) -> list[tuple[int, int, float]]:
+    """At most ``max_partners`` partners a capture, the pairs of largest predicted overlap first, connectivity kept.
+
+    First a maximum spanning forest of ``pairs`` (Kruskal, by overlap: every pair that joins two
+    components not yet joined), so whatever the pairs connect stays connected whatever the cap;
+    then the remaining pairs by decreasing overlap while both captures have fewer than
+    ``max_partners``. Ties break by capture order, so the result does not depend on the input's
+    order. ``None`` keeps every pair.
+    """
+    if max_partners is None:
+        return list(pairs)
+    order = sorted(pairs, key=lambda p: (-p[2], p[0], p[1]))
+    parent: dict[int, int] = {}
+
+    def root(k: int) -> int:
+        parent.setdefault(k, k)
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    degree: dict[int, int] = {}
+    kept: list[tuple[int, int, float]] = []
+    rest: list[tuple[int, int, float]] = []
+    for p in order:
+        ra, rb = root(p[0]), root(p[1])
+        if ra != rb:
+            parent[ra] = rb
+            kept.append(p)
+            degree[p[0]] = degree.get(p[0], 0) + 1
+            degree[p[1]] = degree.get(p[1], 0) + 1
+        else:
+            rest.append(p)
+    for p in rest:
+        if degree.get(p[0], 0) < max_partners and degree.get(p[1], 0) < max_partners:
+            kept.append(p)
+            degree[p[0]] = degree.get(p[0], 0) + 1
+            degree[p[1]] = degree.get(p[1], 0) + 1
+    return kept
 
 
 def _pairs_section(config: CloudConfig | PairsConfig | None) -> PairsConfig:

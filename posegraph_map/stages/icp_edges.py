@@ -44,12 +44,12 @@ def icp_edges(
         for c in session.captures if c.id in clouds
     }
     depths = {cid: clouds[cid].median_depth_m for cid in clouds}
-    pairs = candidate_pairs(poses, session.camera, config.clouds, median_depth_m=depths)
+    groups = None
     if config.stations.enabled and len(session.stations) > 1:
         # the graph joins stations by one factor per station pair (stages/graph.py drops the
         # capture edges across stations): registering those pairs would be work thrown away
-        station_of = {c.id: c.station for c in session.captures}
-        pairs = [p for p in pairs if station_of[p[0]] == station_of[p[1]]]
+        groups = {c.id: c.station for c in session.captures}
+    pairs = candidate_pairs(poses, session.camera, config.clouds, median_depth_m=depths, groups=groups)
     with progress.stage("ICP edges", total=len(pairs)) as advance:
         done_before = [0]
 
