@@ -7,7 +7,10 @@ a pickle and reads it back on the next call, so several settings or two checkout
 clouds), then ``stages.icp_edges.icp_edges`` on one process (``workers=1``): the CPU seconds are the
 stage's own, without the pool. ``--max-partners`` overrides ``clouds.pairs.max_partners`` (``none``:
 every proposed pair, the behaviour before the cap). ``--edges OUT.pkl`` writes the edges, e.g. to
-compare two checkouts' edges bit for bit (``--compare A.pkl B.pkl``).
+compare two checkouts' edges bit for bit (``--compare A.pkl B.pkl``). ``--pairs-only`` skips the
+front-end and ICP and counts the pairs the stage would register with and without the cap, each
+capture's viewing depth the median of its depth image as the front-end computes it (cheap on the
+1000-capture session: it reads the depth images only).
 """
 
 from __future__ import annotations
@@ -68,6 +71,38 @@ def icp_stage(session_dir: Path, front, max_partners: int | None | str = "defaul
     return out
 
 
+def pair_counts(session_dir: Path, max_partners: int | None | str = "default") -> dict:
+    """Pairs proposed (no cap) and kept (the cap) from the arm priors and each depth image's median depth."""
+    import numpy as np
+
+    from posegraph_map.clouds.pairs import candidate_pairs
+    from posegraph_map.config import PipelineConfig
+    from posegraph_map.depth_codes import valid_depth_median
+    from posegraph_map.geometry import compose_T_world_camera
+    from posegraph_map.session import load_session
+    from posegraph_map.stages.arm_priors import arm_priors
+
+    session = load_session(session_dir)
+    over = {} if max_partners == "default" else {"clouds": {"pairs": {"max_partners": max_partners}}}
+    cfg = PipelineConfig.model_validate(over)
+    prep = cfg.clouds.prepare
+    depth = {}
+    for c in session.captures:
+        d = session.decode_images(c, *session.read_image_bytes(c))[1]
+        m = valid_depth_median(d[:: prep.stride_px, :: prep.stride_px], session.camera.depth_scale, prep.min_range_m,
+                               prep.max_range_m)
+        if np.isfinite(m):
+            depth[c.id] = m
+    priors = arm_priors(session, cfg)
+    poses = {c.id: compose_T_world_camera(session.stations[c.station].T_world_base, priors.T_base_hand[c.id],
+                                          session.T_hand_camera) for c in session.captures if c.id in depth}
+    groups = {c.id: c.station for c in session.captures} if cfg.stations.enabled and len(session.stations) > 1 else None
+    uncapped = cfg.clouds.model_copy(update={"pairs": cfg.clouds.pairs.model_copy(update={"max_partners": None})})
+    return {"captures_with_depth": len(depth), "max_partners": cfg.clouds.pairs.max_partners,
+            "proposed": len(candidate_pairs(poses, session.camera, uncapped, depth, groups=groups)),
+            "kept": len(candidate_pairs(poses, session.camera, cfg.clouds, depth, groups=groups))}
+
+
 def compare(a_path: Path, b_path: Path) -> str:
     """How two ``--edges`` pickles differ: pairs only in one, and the largest change of the common edges."""
     import numpy as np
@@ -89,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-partners", default="default", help="clouds.pairs.max_partners for this run ('none': no cap)")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="print the N functions with the most own time")
     ap.add_argument("--edges", type=Path, default=None, help="write the edges to this pickle")
+    ap.add_argument("--pairs-only", action="store_true", help="count the pairs with and without the cap, no ICP")
     ap.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A", "B"), help="compare two --edges pickles")
     args = ap.parse_args(argv)
     if args.compare:
@@ -98,6 +134,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("SESSION is required unless --compare")
     mp = args.max_partners
     mp = None if mp.lower() == "none" else (mp if mp == "default" else int(mp))
+    if args.pairs_only:
+        c = pair_counts(args.session, mp)
+        print(f"session {args.session}: {c['captures_with_depth']} captures with depth, {c['proposed']} pairs proposed, "
+              f"{c['kept']} kept with max_partners {c['max_partners']}")
+        return 0
     res = icp_stage(args.session, front_end(args.session, args.workers, args.front_end), mp, args.cprofile)
     print(f"session {args.session}: ICP stage on 1 process, max_partners {mp}: {res['pairs_tried']} pairs tried, "
           f"{res['edges_kept']} edges kept, {res['cpu_s']:.2f} CPU s ({res['wall_s']:.2f} s wall), "
