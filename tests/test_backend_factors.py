@@ -225,3 +225,47 @@ def test_camera_model_point_factor_jacobians_and_the_first_order_sensor_model():
     exact = gtsam.Values()
     exact.insert(1, p_true), exact.insert(2, np.array([s, f, k1]))
     assert np.linalg.norm(factor.unwhitenedError(exact)) < 1e-5
+
+
+def _cut_with_plane(ray: np.ndarray, n: np.ndarray, p_on_plane: np.ndarray) -> np.ndarray:
+    """The point where the ray through the camera centre along ``ray`` meets the plane through p with normal n."""
+    return ray * float(n @ p_on_plane) / float(n @ ray)
+
+
+def test_a_colour_pixel_error_moves_a_code_seen_obliquely_along_its_surface_as_the_cut_columns_predict():
+    """The QR point is the colour ray cut with the depth surface (qr.locate): a focal, distortion or principal-point
+    error moves it along the surface. At 60 degrees incidence the same-depth columns miss half of that move; the
+    columns cut with the code's normal (factors.surface_cut) predict it to second order, both ways round."""
+    from posegraph_map.backend.factors import camera_model_columns, surface_cut
+
+    names = ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
+    p_true = np.array([0.55, -0.12, 0.9])  # a far code off to the side
+    tilt = np.radians(60.0)
+    r = p_true / np.linalg.norm(p_true)
+    u = np.cross(r, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    n = -(np.cos(tilt) * r + np.sin(tilt) * u)  # towards the camera, 60 degrees from the ray
+    np.testing.assert_allclose(np.degrees(np.arccos(abs(n @ r))), 60.0)
+    k = np.array([0.004, 0.01, 0.0025, -0.002, 0.001])
+    # the measured ray: the true direction (at z = 1) moved as the same-depth columns move the point at z = 1
+    ray_m = p_true / p_true[2] + camera_model_columns(p_true / p_true[2], names) @ k
+    p_measured = _cut_with_plane(ray_m, n, p_true)
+    moved = np.linalg.norm(p_measured - p_true)
+    assert moved > 4e-3
+    same_depth = p_true + camera_model_columns(p_measured, names) @ k
+    cut = p_true + camera_model_columns(p_measured, names, normal_camera=n) @ k
+    assert np.linalg.norm(same_depth - p_measured) > 0.4 * moved  # misses about half of it
+    assert np.linalg.norm(cut - p_measured) < 0.05 * moved  # second order
+    assert abs(n @ (cut - p_true)) < 1e-4  # on the surface
+    # a code facing the camera: the cut is the identity on sideways moves, and the normal's sign does not matter
+    facing = np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(surface_cut(p_true, facing) @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0] - p_true * 0.0, atol=1e-15)
+    np.testing.assert_allclose(camera_model_columns(p_true, names, facing), camera_model_columns(p_true, names), atol=1e-15)
+    np.testing.assert_allclose(surface_cut(p_true, n), surface_cut(p_true, -n), atol=1e-15)
+    # the depth scale moves the surface, not the ray: its column is never cut
+    all_names = ("depth_scale_error",) + names
+    np.testing.assert_allclose(camera_model_columns(p_true, all_names, n)[:, 0], -p_true, atol=1e-15)
+    # grazing views are cut as at the floor's angle, not blown up
+    grazing = np.cross(p_true, [0.0, 1.0, 0.0])
+    grazing /= np.linalg.norm(grazing)
+    assert np.linalg.norm(surface_cut(p_true, grazing), 2) < 1.5 / 0.2

@@ -317,3 +317,37 @@ def test_a_solve_without_covariances_has_the_same_estimates_and_no_map_covarianc
     assert all(np.isnan(lm.cov_world).all() for lm in cheap.landmarks)
     assert all(np.isfinite(lm.cov_world).all() for lm in result.landmarks)
     assert cheap.scale_free is None and result.scale_free is not None
+
+
+def test_a_code_seen_from_two_stations_carries_each_stations_own_error_into_the_station_link():
+    """Each station's views of a shared code share that station's within-station error (arm, hand-eye and camera
+    model remainders), which no number of views averages away. Planted as one 2 mm offset per code and station
+    (the same for all of station 1's views of it): on one landmark the codes claim station 1's pose to a fraction
+    of that and its NEES is far beyond chi2(6); with each station placing the code separately, tied to the
+    landmark with 2 mm (``shared_code_station_sigma_m``), the reported covariance covers the error."""
+    import dataclasses
+
+    fast = dict(variance_components=False, outlier_refit_rounds=0, camera_model=False, consider_sensor_errors=False)
+    nees = {0.0: [], 0.002: []}
+    for seed in (1, 2, 3, 4):
+        scene = make_scene(seed=seed, n_stations=2, captures_per_station=12, n_landmarks=8, icp_neighbours=0,
+                           arm_sigma_translation_m=2e-4, arm_sigma_rotation_rad=np.radians(0.02), qr_sigma_at_half_metre_m=1e-4)
+        rng = np.random.default_rng(100 + seed)
+        station_of = {c.id: c.station for c in scene.captures}
+        offset = {text: rng.normal(0.0, 0.002, 3) for text in scene.truth_landmarks}  # world, per code, station 1
+        qr = [o if station_of[o.capture_id] == 0 else dataclasses.replace(
+            o, p_camera=o.p_camera + invert(scene.truth_T_world_camera[o.capture_id])[:3, :3] @ offset[o.text])
+            for o in scene.qr]
+        shared = {o.text for o in qr if station_of[o.capture_id] == 0} & {o.text for o in qr if station_of[o.capture_id] == 1}
+        assert shared
+        for sigma in nees:
+            result = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, qr, [],
+                                  BackendConfig(**fast, shared_code_station_sigma_m=sigma))
+            xi = se3_log(invert(scene.truth_T_world_base[1]) @ result.T_world_base[1])
+            nees[sigma].append(float(xi @ np.linalg.solve(result.cov_world_base[1], xi)))
+            assert ("shared_code_station" in result.residuals) == (sigma > 0)
+            if sigma > 0:
+                assert result.residuals["shared_code_station"]["count"] == 2 * len(shared)
+                assert sorted(lm.text for lm in result.landmarks) == sorted(scene.truth_landmarks.keys() & {o.text for o in qr})
+    assert min(nees[0.0]) > 16.8  # the 99 % quantile of chi2(6): overconfident on every seed
+    assert np.mean(nees[0.002]) < 8.0 and max(nees[0.002]) < 16.8

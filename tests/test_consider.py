@@ -87,3 +87,33 @@ def test_a_planted_depth_scale_error_moves_the_landmarks_as_the_sensitivity_pred
     assert np.all(np.diag(clean.landmarks[0].cov_world) > np.diag(plain.landmarks[0].cov_world))
     assert np.max(z2) < 3.0  # ... and the reported covariance covers it
     assert clean.sensor_consider["parameters"]["depth_scale_error"] == 0.004
+
+
+def test_qr_point_columns_cut_with_an_oblique_surface_both_ways():
+    """With the code's normal the QR point is the colour ray cut with the surface: a pixel-side error moves it along
+    the surface (factors.surface_cut), the colour-depth registration moves the surface under a fixed ray. Checked by
+    cutting the perturbed ray / the moved plane exactly; facing the camera the columns are the old ones."""
+    p = np.array([0.4, -0.1, 0.8])
+    r = p / np.linalg.norm(p)
+    u = np.cross(r, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    n = -(np.cos(np.radians(55.0)) * r + np.sin(np.radians(55.0)) * u)  # towards the camera, 55 degrees from the ray
+    cols = consider.qr_point_columns(p, n)
+    eps = 1e-6
+    # principal point x: the ray (at z = 1) turns by eps; cut with the same plane
+    ray = p / p[2] + np.array([eps, 0.0, 0.0])
+    moved = ray * (n @ p) / (n @ ray)
+    np.testing.assert_allclose((moved - p) / eps, cols[:, 3], rtol=1e-4, atol=1e-9)
+    assert abs(n @ cols[:, 3]) < 1e-9  # along the surface
+    # registration: depth seen from T_camera_depth = Exp(xi) but registered as if from the colour camera shows the
+    # surface moved by Exp(xi)^-1 (to first order p -> p - omega x p - t); the colour ray through p stays
+    for k in range(6):
+        xi = np.zeros(6)
+        xi[k] = eps
+        T = gtsam.Pose3.Expmap(-xi).matrix()
+        n_moved, p_moved = T[:3, :3] @ n, T[:3, :3] @ p + T[:3, 3]
+        cut = r * (n_moved @ p_moved) / (n_moved @ r)
+        np.testing.assert_allclose((cut - p) / eps, cols[:, 6 + k], rtol=1e-4, atol=1e-8)
+    # the depth scale is never cut; a code facing the camera keeps the same-depth columns
+    np.testing.assert_allclose(cols[:, 0], -p)
+    np.testing.assert_allclose(consider.qr_point_columns(p, np.array([0.0, 0.0, -1.0])), consider.qr_point_columns(p), atol=1e-15)

@@ -80,6 +80,11 @@ class BackendConfig(_Section):
         "points alone disagrees with the ICP edges, which carry the same scale (measured wrong on the as-built "
         "simulator); backend.depth_scale estimates it for every depth measurement instead, and then it is left out here."
     )
+    camera_model_surface_cut: bool = Field(
+        True, description="A QR point is its colour ray cut with the depth surface: the camera model's pixel-side "
+        "errors move it along the code's surface (factors.surface_cut), not sideways at the same depth; false = the "
+        "same-depth columns (what a code facing the camera sees; seen obliquely from afar they miss half the error)."
+    )
     camera_model_drop_undetermined: tuple[str, ...] = Field(
         ("registration_roll_rad",), description="Camera-model parameters dropped (and the graph solved again without "
         "them) when their posterior sigma stays above observability_ratio of the prior: the colour-depth roll is told "
@@ -136,6 +141,15 @@ class BackendConfig(_Section):
     )
     consider_sigma_registration_m: float = Field(
         0.0005, gt=0, description="1-sigma per axis of the colour-depth registration offset (metres)."
+    )
+    shared_code_station_sigma_m: float = Field(
+        0.0015, ge=0, description="A code decoded from several stations is placed by each station's data separately and "
+        "each placement tied to the one landmark with this 1-sigma (metres, per axis): the station's within-station "
+        "error there (arm model, hand-eye and camera model remainders), which every view of the code from that station "
+        "shares and no number of views averages away. The same budget as a station-pair factor's floor "
+        "(stations.min_sigma_translation_m): both are two stations' views of one patch of wall. Not estimated from the "
+        "ties' residuals: the relative station pose absorbs what the codes of a pair share, so the residuals show almost "
+        "nothing (a variance component drove it to 0 on large seed 1). 0 = every observation on the one landmark."
     )
     # --- data association
     association_split_distance_m: float = Field(

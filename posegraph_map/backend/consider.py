@@ -28,7 +28,9 @@ error would cause). The measurement models, to first order, for a camera-frame p
 * colour-depth registration ``xi = (omega, t)`` (depth seen from ``T_camera_depth = Exp(xi)``):
   the clouds are in the depth frame, so an ICP edge measures ``Exp(-xi) T Exp(xi)`` (right
   tangent ``(I - Ad(T^-1)) xi``); a QR point is the colour ray cut with the depth surface,
-  which moves along the ray by ``-(t_z + omega_x y - omega_y x) p / z`` (surface facing the camera).
+  which moves along the ray by ``-(t_z + omega_x y - omega_y x) p / z`` (surface facing the camera;
+  with the code's normal ``n``: ``-p n . (omega x p + t) / (n . p)``, and the pixel-side columns
+  above cut with the surface too, ``factors.surface_cut``).
 
 The parameters the camera model estimates (``config.camera_model``) are not considered again.
 """
@@ -85,8 +87,16 @@ class ConsiderSigmas:
         return self.registration_translation_m
 
 
-def qr_point_columns(p_camera: np.ndarray) -> np.ndarray:
-    """3 x len(PARAMETERS): how a measured camera-frame QR point moves per unit of each sensor error."""
+def qr_point_columns(p_camera: np.ndarray, normal_camera: np.ndarray | None = None) -> np.ndarray:
+    """3 x len(PARAMETERS): how a measured camera-frame QR point moves per unit of each sensor error.
+
+    Without ``normal_camera`` the code's surface faces the camera (the module docstring's models);
+    with it the point is cut with the surface through it: the pixel-side columns (focal lengths,
+    principal point, k1) through ``factors.surface_cut``, and the registration moves the depth
+    surface by ``omega x p + t``, which moves the cut along the ray by ``-p n . (omega x p + t) / (n . p)``.
+    """
+    from posegraph_map.backend.factors import MIN_CUT_COSINE, surface_cut
+
     x, y, z = (float(v) for v in p_camera)
     p = np.array([x, y, z])
     r2 = (x * x + y * y) / (z * z)
@@ -97,9 +107,19 @@ def qr_point_columns(p_camera: np.ndarray) -> np.ndarray:
     cols[0, 3] = z
     cols[1, 4] = z
     cols[:, 5] = (r2 * x, r2 * y, 0.0)
-    cols[:, 6] = -(y / z) * p
-    cols[:, 7] = (x / z) * p
-    cols[:, 11] = -p / z
+    if normal_camera is None:
+        cols[:, 6] = -(y / z) * p
+        cols[:, 7] = (x / z) * p
+        cols[:, 11] = -p / z
+        return cols
+    cols[:, 1:6] = surface_cut(p, normal_camera) @ cols[:, 1:6]
+    n = np.asarray(normal_camera, float) / np.linalg.norm(normal_camera)
+    n_p = float(n @ p)
+    floor = MIN_CUT_COSINE * float(np.linalg.norm(p))
+    n_p = n_p if abs(n_p) >= floor else (floor if n_p >= 0 else -floor)
+    for k, e in enumerate(np.eye(3)):
+        cols[:, 6 + k] = -p * float(n @ np.cross(e, p)) / n_p
+        cols[:, 9 + k] = -p * float(n @ e) / n_p
     return cols
 
 
@@ -137,8 +157,8 @@ def sensitivities(
 ):
     """n x k: change of the estimate (tangent of every variable) per unit of each considered parameter.
 
-    ``rows_qr``: (first whitened row, auxiliary point key, measured p_camera) of each QR point
-    factor; ``rows_icp``: (first row, key of camera j, T_i_j) of each ICP edge. The whitened
+    ``rows_qr``: (first whitened row, auxiliary point key, measured p_camera[, the code's surface
+    normal in the camera or None]) of each QR point factor; ``rows_icp``: (first row, key of camera j, T_i_j) of each ICP edge. The whitened
     change of a measurement is read off the factor's own Jacobian block (robust weights
     included): ``e = q - z`` and ``e = Log(T_meas^-1 C_i^-1 C_j)`` both move by minus the
     measurement change through the block of ``q`` / ``C_j``.
@@ -150,9 +170,10 @@ def sensitivities(
     idx = [PARAMETERS.index(n) for n in names]
     D = np.zeros((A.shape[0], len(idx)))
     A = A.tocsr()
-    for r0, key, p in rows_qr:
+    for row in rows_qr:
+        r0, key, p = row[:3]
         B = A[r0:r0 + 3, columns[key]].toarray()
-        D[r0:r0 + 3] = -B @ qr_point_columns(p)[:, idx]
+        D[r0:r0 + 3] = -B @ qr_point_columns(p, row[3] if len(row) > 3 else None)[:, idx]
     for r0, key, T in rows_icp:
         B = A[r0:r0 + 6, columns[key]].toarray()
         D[r0:r0 + 6] = -B @ icp_columns(T)[:, idx]

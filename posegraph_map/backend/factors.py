@@ -190,7 +190,37 @@ CAMERA_MODEL_PARAMETERS = ("depth_scale_error", "focal_scale_error", "radial_k1"
 CAMERA_MODEL_CHOICES = CAMERA_MODEL_PARAMETERS + ("principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
 
 
-def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS) -> np.ndarray:
+# a surface seen more obliquely than this (angle between the code's normal and the ray, cos) is cut as at this
+# angle: the first-order cut grows as 1 / cos and no code is decoded beyond about 75 degrees
+MIN_CUT_COSINE = 0.2
+
+
+def surface_cut(p_camera: np.ndarray, normal_camera: np.ndarray | None) -> np.ndarray:
+    """3x3 map of a colour ray's change onto the measured point's change: ``I - p n^T / (n . p)``.
+
+    A QR point is the colour ray through the code's centre pixel cut with the depth surface
+    (``qr.locate``). A pixel-side error (focal length, distortion, principal point, the colour
+    camera's turn) moves the ray; read at the same depth it would move the point by ``d`` (the
+    columns below), but the point stays on the surface: it moves by ``d`` plus the share of the
+    ray that brings it back onto the plane through ``p`` with normal ``n``. For a surface facing
+    the camera (``n`` along the optical axis) and a lateral ``d`` that is ``d`` itself; for a
+    surface seen at incidence ``theta`` it grows as ``1 / cos(theta)`` (at 60 degrees a 5 mm
+    lateral error is a 10 mm error along the wall). ``normal_camera`` None: the identity.
+    """
+    p = np.asarray(p_camera, dtype=float)
+    if normal_camera is None:
+        return np.eye(3)
+    n = np.asarray(normal_camera, dtype=float)
+    n = n / np.linalg.norm(n)
+    n_p = float(n @ p)
+    floor = MIN_CUT_COSINE * float(np.linalg.norm(p))
+    if abs(n_p) < floor:
+        n_p = floor if n_p >= 0 else -floor
+    return np.eye(3) - np.outer(p, n) / n_p
+
+
+def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS,
+                         normal_camera: np.ndarray | None = None) -> np.ndarray:
     """3 x k: how a camera-frame point measured from colour pixel + depth moves per unit of each sensor error.
 
     With the pixel of the true point ``p`` read through the stated intrinsics, a depth scale
@@ -210,13 +240,23 @@ def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_M
     ``Rz(rho)^T p``: ``rho (y, -x, 0)``. Unlike the turns about x and y, no principal-point
     shift can mimic it, so the QR points tell it apart from the depth camera's roll that the
     ICP edges hold.
+
+    These are the changes at the same depth. With the code's ``normal_camera`` every column but
+    the depth scale's (which moves the surface, not the ray) is cut with the surface
+    (``surface_cut``): on a code seen obliquely from afar the change along the ray is larger
+    than the sideways one (on ``large`` seed 1, the far views at 50-67 degrees were 10-20 mm off
+    along the wall, and the same-depth columns could correct only about half of it).
     """
     x, y, z = (float(v) for v in p_camera)
     r2 = (x * x + y * y) / (z * z)
     cols = {"depth_scale_error": (-x, -y, -z), "focal_scale_error": (x, y, 0.0), "radial_k1": (r2 * x, r2 * y, 0.0),
             "principal_point_x_rad": (z, 0.0, 0.0), "principal_point_y_rad": (0.0, z, 0.0),
             "registration_roll_rad": (y, -x, 0.0)}
-    return np.array([cols[n] for n in names], dtype=float).T
+    K = np.array([cols[n] for n in names], dtype=float).T
+    if normal_camera is not None:
+        pixel_side = [k for k, n in enumerate(names) if n != "depth_scale_error"]
+        K[:, pixel_side] = surface_cut(p_camera, normal_camera) @ K[:, pixel_side]
+    return K
 
 
 def _camera_model_point_error(p_measured: np.ndarray, K: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
@@ -230,11 +270,16 @@ def _camera_model_point_error(p_measured: np.ndarray, K: np.ndarray, this: gtsam
 
 
 def camera_model_point_factor(
-    noise: gtsam.noiseModel.Base, aux_key: int, model_key: int, p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS
+    noise: gtsam.noiseModel.Base, aux_key: int, model_key: int, p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS,
+    normal_camera: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
-    """The QR centre measurement of ``qr_point_factors`` with the shared camera-model correction: keys (q, k)."""
+    """The QR centre measurement of ``qr_point_factors`` with the shared camera-model correction: keys (q, k).
+
+    ``normal_camera``: the code's surface normal, so that pixel-side errors move the point along the surface
+    (``camera_model_columns``)."""
     p = np.asarray(p_camera, dtype=float)
-    return gtsam.CustomFactor(noise, [aux_key, model_key], partial(_camera_model_point_error, p, camera_model_columns(p, names)))
+    K = camera_model_columns(p, names, normal_camera)
+    return gtsam.CustomFactor(noise, [aux_key, model_key], partial(_camera_model_point_error, p, K))
 
 
 # --------------------------------------------------------------------------- station prior in the sensor world (depth_scale.py)

@@ -167,16 +167,24 @@ def _point_residual(camera_key: int, landmark_key: int, p_measured: np.ndarray):
     return residual
 
 
-def _point_residual_camera_model(camera_key: int, landmark_key: int, p_measured: np.ndarray, names=CAMERA_MODEL_PARAMETERS):
+def _point_residual_camera_model(camera_key: int, landmark_key: int, p_measured: np.ndarray, names=CAMERA_MODEL_PARAMETERS,
+                                 normal_camera: np.ndarray | None = None):
     from posegraph_map.backend.factors import camera_model_columns
 
-    Kp = camera_model_columns(p_measured, tuple(names))
+    Kp = camera_model_columns(p_measured, tuple(names), normal_camera)
 
     def residual(values: gtsam.Values) -> np.ndarray:
         predicted = values.atPose3(camera_key).transformTo(values.atPoint3(landmark_key))
         return predicted + Kp @ values.atVector(K) - p_measured
 
     return residual
+
+
+def _surface_normal(obs, config: BackendConfig) -> np.ndarray | None:
+    """The code's surface normal in the camera, when the camera model cuts its columns with the surface."""
+    if not config.camera_model_surface_cut or obs.normal_camera is None:
+        return None
+    return np.asarray(obs.normal_camera, float)
 
 
 def camera_model_names(config: BackendConfig, depth_scale_estimated: bool) -> tuple[str, ...]:
@@ -204,6 +212,11 @@ def S(station_id: int) -> int:
 
 def L(landmark_index: int) -> int:
     return gtsam.symbol("l", landmark_index)
+
+
+def station_landmark_key(landmark_index: int, station_id: int) -> int:
+    """A shared code as one station's data place it (``shared_code_station_sigma_m``): an 'l' key past every landmark."""
+    return gtsam.symbol("l", 1_000_000 * (1 + station_id) + landmark_index)
 
 
 def Q(observation_index: int) -> int:
@@ -320,19 +333,31 @@ def _build(
 
     # landmarks
     floor = config.qr_min_sigma_m**2 * np.eye(3)
+    station_of = {cap.id: cap.station for cap in captures}
     for j, group in enumerate(groups):
         values.insert(L(j), group.p_world_init)
         if group.bearing_only:
             noise = gtsam.noiseModel.Isotropic.Sigma(3, group.prior_sigma_m or config.bearing_landmark_prior_sigma_m)
             prior = gtsam.PriorFactorPoint3(L(j), group.p_world_init, noise)
             add(_Record("landmark_prior", prior, noise, 3, {"landmark": group.key}))
+        seen_from = sorted({station_of[qr[i].capture_id] for i in group.observation_indices if qr[i].capture_id in station_of})
+        per_station = {}
+        if config.shared_code_station_sigma_m > 0 and len(seen_from) > 1 and not group.bearing_only:
+            for sid in seen_from:
+                key = station_landmark_key(j, sid)
+                values.insert(key, group.p_world_init)
+                noise = gtsam.noiseModel.Isotropic.Sigma(3, config.shared_code_station_sigma_m)
+                add(_Record("shared_code_station", gtsam.BetweenFactorPoint3(L(j), key, np.zeros(3), noise), noise, 3,
+                            {"landmark": group.key, "station": sid}))
+                per_station[sid] = key
         for index in group.observation_indices:
             obs = qr[index]
+            lm_key = per_station.get(station_of.get(obs.capture_id), L(j))
             ids = {"capture": obs.capture_id, "observation": index, "landmark": group.key}
             if obs.bearing_only or obs.p_camera is None:
                 base = gtsam.noiseModel.Isotropic.Sigma(2, float(np.hypot(obs.bearing_sigma_rad, config.bearing_min_sigma_rad)))
                 factor = gtsam.BearingFactor3D(
-                    C(obs.capture_id), L(j), gtsam.Unit3(np.asarray(obs.ray_camera, float)),
+                    C(obs.capture_id), lm_key, gtsam.Unit3(np.asarray(obs.ray_camera, float)),
                     robust(base, config.robust_kernel, config.qr_robust_k),
                 )
                 add(_Record("qr_bearing", factor, base, 2, ids, robust_k=config.qr_robust_k,
@@ -346,16 +371,17 @@ def _build(
                 p_measured = np.asarray(obs.p_camera, float)
                 values.insert(Q(index), p_measured)  # at the measurement: robust kernels see small errors at the start
                 tie, factor, base = qr_point_factors(
-                    Q(index), C(obs.capture_id), L(j), p_measured, cov, config.qr_tie_sigma_m, config.robust_kernel, config.qr_robust_k
+                    Q(index), C(obs.capture_id), lm_key, p_measured, cov, config.qr_tie_sigma_m, config.robust_kernel, config.qr_robust_k
                 )
                 graph.add(tie)
-                residual = _point_residual(C(obs.capture_id), L(j), p_measured)
+                residual = _point_residual(C(obs.capture_id), lm_key, p_measured)
                 make = None
                 if camera_model:
                     make = partial(camera_model_point_factor, aux_key=Q(index), model_key=K, p_camera=p_measured,
-                                   names=camera_names)
+                                   names=camera_names, normal_camera=_surface_normal(obs, config))
                     factor = make(robust(base, config.robust_kernel, config.qr_robust_k))
-                    residual = _point_residual_camera_model(C(obs.capture_id), L(j), p_measured, camera_names)
+                    residual = _point_residual_camera_model(C(obs.capture_id), lm_key, p_measured, camera_names,
+                                                            _surface_normal(obs, config))
                 add(_Record("qr_point", factor, base, 3, ids, residual, robust_k=config.qr_robust_k, rebuild=make,
                             components=(("qr_point", (0, 1, 2), 3.0),)))
 
@@ -1190,7 +1216,7 @@ def _consider_sensor_errors(system: _Linearised, values, records, qr, edges, con
     for rec in records:
         if rec.type == "qr_point":
             k = rec.ids["observation"]
-            rows_qr.append((int(offsets[rec.index]), Q(k), np.asarray(qr[k].p_camera, float)))
+            rows_qr.append((int(offsets[rec.index]), Q(k), np.asarray(qr[k].p_camera, float), _surface_normal(qr[k], config)))
         elif rec.type == "icp":
             e = edges[rec.ids["edge"]]
             rows_icp.append((int(offsets[rec.index]), C(e.j), np.asarray(e.T_i_j, float)))
@@ -1330,6 +1356,10 @@ def _scale_free_frame(system: _Linearised, values, marginals, considered: _Consi
     for j, lm in enumerate(landmarks):
         if values.exists(L(j)):
             g[columns[L(j)]] = np.asarray(lm.p_world, float) - origin
+    for key in values.keys():  # a shared code as each station places it (station_landmark_key)
+        sym = gtsam.Symbol(key)
+        if sym.chr() == ord("l") and sym.index() >= 1_000_000:
+            g[columns[key]] = np.asarray(values.atPoint3(key), float) - origin
     g[columns[H]] = ident.scale_generator_hand_eye(values.atPose3(H).matrix())
     u = system.normal.solve(f)  # Sigma f
     S_ = None if considered is None else considered.S
