@@ -47,11 +47,15 @@ def solve_graph(
         edges = [e for e in edges if station_of.get(e.i) == station_of.get(e.j)]
     station_edges: list = []
     last_call: dict = {}
+    # the solves before the station pairs exist serve the within-station poses and the pairs' starting estimate:
+    # there a shared code keeps one landmark (with no pair factor beside them the codes are all that joins the
+    # stations, and a start far off moves the submap registration); the final solve places it per station
+    backend = {"config": config.backend.model_copy(update={"shared_code_station_sigma_m": 0.0}) if multi else config.backend}
 
     def solve(T_base_hand: dict[int, np.ndarray], arm_model=None, variance_scales=None, covariances: bool = True):
         last_call.update(T_base_hand=dict(T_base_hand), arm_model=arm_model, variance_scales=variance_scales)
         captures = [CaptureInput(c.id, c.station, T_base_hand[c.id], priors.cov_hand[c.id]) for c in session.captures]
-        return refine_graph(captures, stations, session.T_hand_camera, observations, edges, config.backend,
+        return refine_graph(captures, stations, session.T_hand_camera, observations, edges, backend["config"],
                             arm_model=arm_model, variance_scales=variance_scales, station_edges=station_edges,
                             covariances=covariances)
 
@@ -75,7 +79,8 @@ def solve_graph(
             links = link_stations(clouds, sensor_world_poses(graph.T_world_camera, graph.depth_scale),
                                   sensor_world_poses(graph.T_world_base, graph.depth_scale), station_of, config.stations)
             station_edges.extend(links.edges)
-            if station_edges or not graph.covariances:
+            backend["config"] = config.backend
+            if station_edges or not graph.covariances or config.backend.shared_code_station_sigma_m > 0:
                 graph = solve(**last_call)
             determine_pairs(links, graph.T_world_base, graph.landmarks, station_of, config.stations)
     return SolvedGraph(graph, observations, calibration, links)
