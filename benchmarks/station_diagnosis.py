@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     np.set_printoptions(precision=2, suppress=True, linewidth=160)
     print(f"identifiable: QR RMSE {gz['qr_rmse_mm']:.2f} mm, camera median {gz['camera_position_median_mm']:.2f} mm")
     print_scale_free(codes, truth, g.T_world_camera, fixed.T_world_base, station_of)
+    print_station_nees(g, truth, codes, fixed.T_world_base, gz)
     print("station: error rotation mrad (base x, y, z), translation mm | sigma | camera median mm in base, in world")
     for sid in sorted(g.T_world_base):
         T_est = G @ g.T_world_base[sid] @ invert(E)
@@ -156,6 +157,24 @@ def print_scale_free(codes, truth, T_est: dict, T_world_base_fixed: np.ndarray, 
     print("  mean camera error after the scale, per station (mm, fixed base axes x, y, z):")
     for k, (m, n) in per_station.items():
         print(f"    {k}: {m[0]:+6.1f} {m[1]:+6.1f} {m[2]:+6.1f}  ({n} cameras)")
+
+
+def print_station_nees(g, truth, codes, T_world_base_fixed: np.ndarray, gz: dict) -> None:
+    """Every moving station's NEES against its reported covariance (``evaluation.station_accuracy``; 6 = honest), in
+    the identifiable frame and in the scale-free one (with the scale-free frame's covariances), as report.json has."""
+    from posegraph_map import evaluation as ev
+
+    T_true = {k: st.T_world_base for k, st in truth.stations.items()}
+    a = ev.station_accuracy(g.T_world_base, g.cov_world_base, T_true, T_world_base_fixed,
+                            gz["removed_rotation_about_base_z_deg"], gz["removed_shift_along_base_z_mm"])
+    sf = ev.without_unobservable_scale(codes, truth.qr_codes, g.T_world_camera, truth.T_world_camera, T_world_base_fixed)
+    cov = g.scale_free.cov_world_base if getattr(g, "scale_free", None) is not None else g.cov_world_base
+    b = ev.station_accuracy(g.T_world_base, cov, T_true, T_world_base_fixed, sf["removed_rotation_about_base_z_deg"],
+                            sf["removed_shift_along_base_z_mm"], removed_scale_percent=sf["removed_scale_percent"])
+    if a and b:
+        per_station = ", ".join(f"{k}: {v['nees']:.0f}" for k, v in b["per_station"].items())
+        print(f"station NEES mean (6 = honest): identifiable {a['nees_mean']:.1f}, scale-free {b['nees_mean']:.1f} "
+              f"(scale-free per station {per_station})")
 
 
 def with_true_depth_scale(session, folder: Path):
