@@ -47,6 +47,30 @@ def test_code_commit_names_this_checkout():
     assert c == "?" or len(c.split("+")[0]) >= 7
 
 
+def test_code_commit_is_dirty_for_code_but_not_for_the_benchmark_markdown(tmp_path):
+    import shutil
+    import subprocess
+
+    import pytest
+
+    from benchmarks.multistation import code_commit
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t.invalid"]
+    subprocess.run(git[:3] + ["init", "-q"], check=True)
+    (tmp_path / "BENCHMARKS.md").write_text("a\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    subprocess.run(git + ["add", "."], check=True)
+    subprocess.run(git + ["commit", "-qm", "c"], check=True)
+    clean = code_commit(tmp_path)
+    assert len(clean) >= 7 and "+" not in clean
+    (tmp_path / "BENCHMARKS.md").write_text("b\n")  # a table the benchmark rewrote
+    assert code_commit(tmp_path) == clean
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert code_commit(tmp_path) == clean + "+dirty"
+
+
 def test_write_section_replaces_only_its_part(tmp_path):
     md = tmp_path / "B.md"
     md.write_text(f"# Benchmarks\n\nbefore\n\n{BEGIN}\nold\n{END}\n\nafter\n")
