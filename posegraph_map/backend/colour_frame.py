@@ -73,6 +73,14 @@ class ColourHandEye:
     def hand_eye(self, T_hand_depth: np.ndarray) -> np.ndarray:
         return np.asarray(T_hand_depth, float) @ self.T_depth_colour
 
+    def tangent_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(J_h, J_k)``: the colour pose's right tangent is ``J_h xi_depth + J_k dk`` (``composed_covariance``)."""
+        return tangent_maps(self.T_depth_colour, self.G)
+
+    def registration_covariance(self, cov_model: np.ndarray) -> np.ndarray:
+        """3x3 covariance of the registration's rotation vector for a camera-model covariance ``cov_model``."""
+        return registration_covariance(self.G, cov_model, self.split_variance_rad2)
+
     def covariance(self, cov_depth: np.ndarray, cov_depth_model: np.ndarray, cov_model: np.ndarray,
                    considered_depth: np.ndarray | None = None, considered_model: np.ndarray | None = None) -> np.ndarray:
         """6x6 covariance of ``T_hand_colour`` in its right tangent (rotation first).
@@ -82,18 +90,41 @@ class ColourHandEye:
         ``considered_*``: the considered errors' responses of both, each column scaled by its sigma
         (6 x m, k x m), whose cross terms the map adds.
         """
-        R = self.T_depth_colour[:3, :3]
-        J_h = np.zeros((6, 6))
-        J_h[:3, :3] = J_h[3:, 3:] = R.T  # Ad(R^-1) of a pure rotation
-        J_k = np.zeros((6, self.G.shape[1]))
-        J_k[:3] = self.G
-        cross = J_h @ cov_depth_model @ J_k.T
-        cov = J_h @ cov_depth @ J_h.T + cross + cross.T + J_k @ cov_model @ J_k.T
+        J_h, J_k = self.tangent_maps()
+        considered = None
         if considered_depth is not None and considered_model is not None:
-            a, b = J_h @ considered_depth, J_k @ considered_model
-            cov = cov + a @ b.T + b @ a.T + b @ b.T
-        cov[:3, :3] += np.diag(self.split_variance_rad2)
-        return 0.5 * (cov + cov.T)
+            considered = (J_h @ considered_depth, J_k @ considered_model)
+        return composed_covariance(J_h, J_k, cov_depth, cov_depth_model, cov_model, self.split_variance_rad2, considered)
+
+
+def tangent_maps(T_depth_colour: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(J_h, J_k)`` of ``T_x_colour = T_x_depth T_depth_colour(k)``: to first order its right tangent is
+    ``Ad(T_depth_colour^-1) xi_depth + [G; 0] dk`` (``k`` the camera model, ``G`` its map to the registration's
+    rotation vector)."""
+    J_k = np.zeros((6, G.shape[1]))
+    J_k[:3] = G
+    return adjoint(invert(np.asarray(T_depth_colour, float))), J_k
+
+
+def composed_covariance(J_h: np.ndarray, J_k: np.ndarray, cov_depth: np.ndarray, cov_depth_model: np.ndarray,
+                        cov_model: np.ndarray, split_variance_rad2: np.ndarray,
+                        considered: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """6x6 covariance of a colour pose (right tangent, rotation first) from its depth pose's ``cov_depth``, their
+    cross covariance with the camera model ``cov_depth_model`` (6 x k) and the model's ``cov_model``; ``considered``
+    ``(a, b)``: the considered errors' responses of both already through ``J_h`` and ``J_k``, whose cross terms the
+    map adds; the split's variance on the rotation block."""
+    cross = J_h @ np.asarray(cov_depth_model, float) @ J_k.T
+    cov = J_h @ np.asarray(cov_depth, float) @ J_h.T + cross + cross.T + J_k @ cov_model @ J_k.T
+    if considered is not None:
+        a, b = considered
+        cov = cov + a @ b.T + b @ a.T + b @ b.T
+    cov[:3, :3] += np.diag(split_variance_rad2)
+    return 0.5 * (cov + cov.T)
+
+
+def registration_covariance(G: np.ndarray, cov_model: np.ndarray, split_variance_rad2: np.ndarray) -> np.ndarray:
+    """3x3 covariance of the registration's rotation vector: the camera model's through ``G`` plus the split's."""
+    return G @ cov_model @ G.T + np.diag(split_variance_rad2)
 
 
 def colour_hand_eye(names, values: np.ndarray, sigma_principal_point_rad: float, sigma_registration_rad: float) -> ColourHandEye:
@@ -166,15 +197,10 @@ class ColourCameraTerms:
 
     def covariance(self, capture: int, cov_world_depth: np.ndarray, T_depth_colour: np.ndarray) -> np.ndarray:
         """6x6 covariance of the colour pose of ``capture`` (right tangent, rotation first)."""
-        J_h = adjoint(invert(np.asarray(T_depth_colour, float)))
-        J_k = np.zeros((6, self.G.shape[1]))
-        J_k[:3] = self.G
-        cross = J_h @ np.asarray(self.cross[capture], float) @ J_k.T
-        cov = J_h @ np.asarray(cov_world_depth, float) @ J_h.T + cross + cross.T + J_k @ self.cov_model @ J_k.T
-        cov[:3, :3] += np.diag(self.split_variance_rad2)
-        return 0.5 * (cov + cov.T)
+        J_h, J_k = tangent_maps(T_depth_colour, self.G)
+        return composed_covariance(J_h, J_k, cov_world_depth, self.cross[capture], self.cov_model, self.split_variance_rad2)
 
     def covariances(self, cov_world_depth: dict[int, np.ndarray], T_depth_colour: np.ndarray) -> dict[int, np.ndarray]:
-        own = self.G @ self.cov_model @ self.G.T + np.diag(self.split_variance_rad2)  # a camera without its cross terms
+        own = registration_covariance(self.G, self.cov_model, self.split_variance_rad2)  # a camera without its cross terms
         return {cid: self.covariance(cid, c, T_depth_colour) if cid in self.cross else
                 colour_camera_covariance(c, T_depth_colour, own) for cid, c in cov_world_depth.items()}

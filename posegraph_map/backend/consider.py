@@ -95,7 +95,7 @@ def qr_point_columns(p_camera: np.ndarray, normal_camera: np.ndarray | None = No
     principal point, k1) through ``factors.surface_cut``, and the registration moves the depth
     surface by ``omega x p + t``, which moves the cut along the ray by ``-p n . (omega x p + t) / (n . p)``.
     """
-    from posegraph_map.backend.factors import MIN_CUT_COSINE, surface_cut
+    from posegraph_map.backend.factors import cut_plane, surface_cut
 
     x, y, z = (float(v) for v in p_camera)
     p = np.array([x, y, z])
@@ -113,10 +113,7 @@ def qr_point_columns(p_camera: np.ndarray, normal_camera: np.ndarray | None = No
         cols[:, 11] = -p / z
         return cols
     cols[:, 1:6] = surface_cut(p, normal_camera) @ cols[:, 1:6]
-    n = np.asarray(normal_camera, float) / np.linalg.norm(normal_camera)
-    n_p = float(n @ p)
-    floor = MIN_CUT_COSINE * float(np.linalg.norm(p))
-    n_p = n_p if abs(n_p) >= floor else (floor if n_p >= 0 else -floor)
+    n, n_p = cut_plane(p, normal_camera)
     for k, e in enumerate(np.eye(3)):
         cols[:, 6 + k] = -p * float(n @ np.cross(e, p)) / n_p
         cols[:, 9 + k] = -p * float(n @ e) / n_p

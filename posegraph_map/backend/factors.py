@@ -210,13 +210,21 @@ def surface_cut(p_camera: np.ndarray, normal_camera: np.ndarray | None) -> np.nd
     p = np.asarray(p_camera, dtype=float)
     if normal_camera is None:
         return np.eye(3)
+    n, n_p = cut_plane(p, normal_camera)
+    return np.eye(3) - np.outer(p, n) / n_p
+
+
+def cut_plane(p_camera: np.ndarray, normal_camera: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(n, n . p)``: the surface's unit normal and the cut's denominator, kept at least ``MIN_CUT_COSINE |p|`` in
+    size (a surface seen edge-on would make the cut unbounded)."""
+    p = np.asarray(p_camera, dtype=float)
     n = np.asarray(normal_camera, dtype=float)
     n = n / np.linalg.norm(n)
     n_p = float(n @ p)
     floor = MIN_CUT_COSINE * float(np.linalg.norm(p))
     if abs(n_p) < floor:
         n_p = floor if n_p >= 0 else -floor
-    return np.eye(3) - np.outer(p, n) / n_p
+    return n, n_p
 
 
 def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_MODEL_PARAMETERS,

@@ -214,9 +214,18 @@ def L(landmark_index: int) -> int:
     return gtsam.symbol("l", landmark_index)
 
 
+_STATION_LANDMARK_STRIDE = 1_000_000  # landmark indices stay below it
+
+
 def station_landmark_key(landmark_index: int, station_id: int) -> int:
     """A shared code as one station's data place it (``shared_code_station_sigma_m``): an 'l' key past every landmark."""
-    return gtsam.symbol("l", 1_000_000 * (1 + station_id) + landmark_index)
+    return gtsam.symbol("l", _STATION_LANDMARK_STRIDE * (1 + station_id) + landmark_index)
+
+
+def is_station_landmark_key(key: int) -> bool:
+    """Whether ``key`` is a ``station_landmark_key``."""
+    sym = gtsam.Symbol(key)
+    return sym.chr() == ord("l") and sym.index() >= _STATION_LANDMARK_STRIDE
 
 
 def Q(observation_index: int) -> int:
@@ -953,8 +962,8 @@ def refine_graph(
         # covariance); benchmarks.consider_check reads it
         per_unit = considered.S[considered.columns[H]]
         if colour is not None:
-            R = colour[0].T_depth_colour[:3, :3]
-            per_unit = np.vstack([R.T @ per_unit[:3] + colour[0].G @ considered.S[considered.columns[K]], R.T @ per_unit[3:]])
+            J_h, J_k = colour[0].tangent_maps()
+            per_unit = J_h @ per_unit + J_k @ considered.S[considered.columns[K]]
         consider_report["hand_eye_error_per_unit"] = {
             n: [float(v) for v in per_unit[:, j]] for j, n in enumerate(considered.names)}
     # the colour poses' correlations with the registration (colour_frame.ColourCameraTerms); in metres only, so not
@@ -990,7 +999,7 @@ def refine_graph(
         T_hand_camera = colour_he.hand_eye(T_hand_camera)
         cov_hand_eye = colour_he.covariance(cov_hand_eye, *extra)
         T_depth_colour = colour_he.T_depth_colour
-        cov_depth_colour = colour_he.G @ extra[1] @ colour_he.G.T + np.diag(colour_he.split_variance_rad2)
+        cov_depth_colour = colour_he.registration_covariance(extra[1])
         observability["colour_depth_registration"] = {
             "rotation_rad": [float(v) for v in colour_he.rotation_vector_rad],
             "sigma_rad": [float(v) for v in np.sqrt(np.clip(np.diag(cov_depth_colour), 0, None))],
@@ -1356,9 +1365,8 @@ def _scale_free_frame(system: _Linearised, values, marginals, considered: _Consi
     for j, lm in enumerate(landmarks):
         if values.exists(L(j)):
             g[columns[L(j)]] = np.asarray(lm.p_world, float) - origin
-    for key in values.keys():  # a shared code as each station places it (station_landmark_key)
-        sym = gtsam.Symbol(key)
-        if sym.chr() == ord("l") and sym.index() >= 1_000_000:
+    for key in values.keys():  # a shared code as each station places it
+        if is_station_landmark_key(key):
             g[columns[key]] = np.asarray(values.atPoint3(key), float) - origin
     g[columns[H]] = ident.scale_generator_hand_eye(values.atPose3(H).matrix())
     u = system.normal.solve(f)  # Sigma f

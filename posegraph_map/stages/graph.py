@@ -80,7 +80,8 @@ def solve_graph(
                                   sensor_world_poses(graph.T_world_base, graph.depth_scale), station_of, config.stations)
             station_edges.extend(links.edges)
             backend["config"] = config.backend
-            if station_edges or not graph.covariances or config.backend.shared_code_station_sigma_m > 0:
-                graph = solve(**last_call)
+            # always solved again: with the station pairs, with the shared codes placed per station, and with the
+            # covariances the solves above skipped
+            graph = solve(**last_call)
             determine_pairs(links, graph.T_world_base, graph.landmarks, station_of, config.stations)
     return SolvedGraph(graph, observations, calibration, links)
