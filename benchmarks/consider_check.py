@@ -60,21 +60,13 @@ def predicted_error(per_unit: dict[str, list[float]], planted: dict[str, float])
 
 def check(session_dir: Path, out_dir: Path) -> dict:
     """Error, prediction and sigma (6-vectors, rotation first: rad, m) of one run's hand-eye, per camera axis."""
-    from posegraph_map.evaluation import identifiable_hand_eye
+    from benchmarks.hand_eye_diagnosis import read_hand_eye, true_identifiable_hand_eye
     from posegraph_map.geometry import invert, se3_log
-    from posegraph_map.kinematics import load_arm
     from posegraph_map.session import load_session
 
     session = load_session(session_dir, check_files=False)
-    he_true = yaml.safe_load((session_dir / "truth" / "hand_eye.yaml").read_text())
-    X_true = np.eye(4)
-    X_true[:3, :3], X_true[:3, 3] = np.asarray(he_true["rotation"], float), np.asarray(he_true["translation"], float)
-    X_id = identifiable_hand_eye(X_true, session.load_arm(), load_arm(session_dir / "truth" / "arm_true.yaml"))
-    if X_id is None:
-        raise ValueError(f"{session_dir}: the identifiable hand-eye depends on the joints")
-    he = yaml.safe_load((out_dir / "hand_eye.yaml").read_text())
-    X = np.eye(4)
-    X[:3, :3], X[:3, 3] = np.asarray(he["rotation"], float), np.asarray(he["translation"], float)
+    X_id = true_identifiable_hand_eye(session_dir, session)
+    X, he = read_hand_eye(out_dir / "hand_eye.yaml")
     report = json.loads((out_dir / "report.json").read_text())
     per_unit = (report.get("sensor_consider") or {}).get("hand_eye_error_per_unit")
     if not per_unit:

@@ -50,20 +50,32 @@ def _pose(data: dict) -> np.ndarray:
     return T
 
 
-def diagnose(session_dir: Path, out_dir: Path) -> dict:
-    """Per-axis rotation errors (rad) of OUT's hand-eye against the colour and the depth identifiable hand-eye."""
-    from posegraph_map.evaluation import identifiable_hand_eye
-    from posegraph_map.geometry import invert, rotvec_from_matrix
-    from posegraph_map.kinematics import load_arm
-    from posegraph_map.session import load_session
+def read_hand_eye(path: Path) -> tuple[np.ndarray, dict]:
+    """A hand_eye.yaml's ``T_hand_camera`` and the whole file (covariance and all)."""
+    data = yaml.safe_load(Path(path).read_text())
+    return _pose(data), data
 
-    session = load_session(session_dir, check_files=False)
-    X_true = _pose(yaml.safe_load((session_dir / "truth" / "hand_eye.yaml").read_text()))
+
+def true_identifiable_hand_eye(session_dir: Path, session) -> np.ndarray:
+    """The simulated session's identifiable hand-eye (``evaluation.identifiable_hand_eye`` of truth/)."""
+    from posegraph_map.evaluation import identifiable_hand_eye
+    from posegraph_map.kinematics import load_arm
+
+    X_true, _ = read_hand_eye(session_dir / "truth" / "hand_eye.yaml")
     X_id = identifiable_hand_eye(X_true, session.load_arm(), load_arm(session_dir / "truth" / "arm_true.yaml"))
     if X_id is None:
         raise ValueError(f"{session_dir}: the identifiable hand-eye depends on the joints")
-    he = yaml.safe_load((out_dir / "hand_eye.yaml").read_text())
-    X = _pose(he)
+    return X_id
+
+
+def diagnose(session_dir: Path, out_dir: Path) -> dict:
+    """Per-axis rotation errors (rad) of OUT's hand-eye against the colour and the depth identifiable hand-eye."""
+    from posegraph_map.geometry import invert, rotvec_from_matrix
+    from posegraph_map.session import load_session
+
+    session = load_session(session_dir, check_files=False)
+    X_id = true_identifiable_hand_eye(session_dir, session)
+    X, he = read_hand_eye(out_dir / "hand_eye.yaml")
     sensor = yaml.safe_load((session_dir / "truth" / "sensor_errors.yaml").read_text())
     R_cd = np.asarray(sensor["T_camera_depth"]["rotation"], float)
     registration = rotvec_from_matrix(R_cd)

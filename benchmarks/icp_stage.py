@@ -88,7 +88,7 @@ def pair_counts(session_dir: Path, max_partners: int | None | str = "default") -
     prep = cfg.clouds.prepare
     depth = {}
     for c in session.captures:
-        d = session.decode_images(c, *session.read_image_bytes(c))[1]
+        d = session.read_depth(c)
         m = valid_depth_median(d[:: prep.stride_px, :: prep.stride_px], session.camera.depth_scale, prep.min_range_m,
                                prep.max_range_m)
         if np.isfinite(m):
