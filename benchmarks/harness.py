@@ -77,6 +77,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
     from benchmarks import baselines as bl
     from benchmarks.metrics import evaluate
     from benchmarks.opencv_handeye import ALL_METHODS
+    from posegraph_map import evaluation as ev
     from posegraph_map.config import PipelineConfig
     from posegraph_map.pipeline import refine
     from posegraph_map.session import load_session, load_truth
@@ -104,8 +105,10 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
         outcomes.append(bl.multiway_outcome(full, front_s))
     for ab in ablations if ablations is not None else tuple(bl.ABLATIONS):
         outcomes.append(bl.ablation_outcome(full, ab, front_s))
-    rows = [evaluate(o, truth, session) for o in outcomes]
     g = full.graph
+    # the hand-eye directions the motion cannot determine, as the full graph reports them: one frame for every row
+    held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
+    rows = [evaluate(o, truth, session, held) for o in outcomes]
     ours_codes = outcomes[0].codes
     honesty = graph_sigma_consistency(session, truth, ours_codes, g)  # as report.json scores it
     calib = full.arm_calibration or {}

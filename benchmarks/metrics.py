@@ -10,13 +10,15 @@ from posegraph_map.session import Truth
 from benchmarks.baselines import MethodOutcome
 
 
-def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
+def evaluate(outcome: MethodOutcome, truth: Truth, session=None, held: "ev.HeldHandEye | None" = None) -> dict:
     """Flat row of figures (mm, deg, s) for one method; NaN where a method has no answer.
 
     With the ``session``, also the figures no method can beat: after removing the fixed base's
     unobservable z rotation and shift (``gauge_free_*``), and the hand-eye error against the
     identifiable hand-eye (``identifiable_hand_eye_*``), and with the common length scale no scan
     separates removed as well (``scale_free_*``, ``removed_scale_percent``); see ``posegraph_map.evaluation``.
+    ``held``: the hand-eye directions the estimator held because the motion cannot determine them
+    (``evaluation.HeldHandEye``, the same for every method), removed in those frames too.
     """
     nan = float("nan")
     row: dict = {"method": outcome.name, "family": outcome.family, "seconds": outcome.seconds, "error": outcome.error}
@@ -47,11 +49,13 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
     extra = {}
     if session is not None:
         X = outcome.T_hand_camera if outcome.T_hand_camera is not None else session.T_hand_camera
-        extra = ev.identifiable_accuracy(session, truth, outcome.codes, outcome.T_world_camera, X, outcome.map_points)
+        extra = ev.identifiable_accuracy(session, truth, outcome.codes, outcome.T_world_camera, X, outcome.map_points,
+                                         held=held)
     g, he = extra.get("without_unobservable_base_z", {}), extra.get("hand_eye_identifiable", {})
     row.update(gauge_free_qr_rmse_mm=g.get("qr_rmse_mm", nan), gauge_free_camera_median_mm=g.get("camera_position_median_mm", nan),
                gauge_free_map_p95_mm=g.get("map_p95_mm", nan), identifiable_hand_eye_mm=he.get("translation_mm", nan),
                identifiable_hand_eye_deg=he.get("rotation_deg", nan),
+               held_hand_eye=_held_label(he.get("held", [])),
                gauge_free_wall_within_10mm=g.get("map_wall_within_10mm_fraction", nan),
                gauge_rotation_deg=g.get("removed_rotation_about_base_z_deg", nan),
                gauge_shift_mm=g.get("removed_shift_along_base_z_mm", nan))
@@ -62,6 +66,15 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None) -> dict:
                removed_scale_percent=sf.get("removed_scale_percent", nan))
     row["detail"] = outcome.detail
     return row
+
+
+def _held_label(names: list[str]) -> str:
+    """Short name of the held hand-eye directions: "translation" when they are the three translations, else a count."""
+    if not names:
+        return ""
+    if len(names) == 3 and all(n.startswith("translation along") for n in names):
+        return "translation"
+    return f"{len(names)} direction" + ("s" if len(names) > 1 else "")
 
 
 def ratio(a: float, b: float) -> float:

@@ -573,6 +573,10 @@ def per_seed_section(results: dict) -> list[str]:
           "common length scale about the fixed base's origin as well (`without_unobservable_scale`: scaling the world, "
           "the arm and the hand-eye by s and the depth camera by 1/s changes no measurement; README, 'The scale-free "
           "frame'); scale removed = how much too large the map was. Hand-eye against the identifiable hand-eye. "
+          "Where the motion leaves hand-eye directions unobservable (`degenerate`: the hand never turns) and the "
+          "estimator held them at the nominal, both frames also remove those directions' coordinates, fitted to the "
+          "cameras with the gauge (the same directions for every method: `evaluation.HeldHandEye`; README, 'The "
+          "identifiable frame'), and the hand-eye is scored without its held coordinates (`held` in the cell). "
           "Sigma consistency: mean (error / sigma)² per axis x / y / z, in the identifiable frame (the base-z "
           "gauge as planted, i.e. the true joint-1 offset and d1, not fitted to the errors being judged; where the "
           "motion leaves hand-eye directions unobservable, `degenerate`, with them held: `held` = an axis held fixed, "
@@ -632,7 +636,8 @@ def _seed_row(scenario: str, seed, ours: dict, paper: dict | None, k: float, k_s
             f"{_f(g(paper, 'gauge_free_qr_rmse_mm'), 2)} / {_f(g(paper, 'scale_free_qr_rmse_mm'), 2)}" if paper else "–",
             f"{_f(k, 1)} / {_f(k_sf, 1)}",
             f"{_f(ours['gauge_free_camera_median_mm'], 2)} / {_f(g(ours, 'scale_free_camera_median_mm'), 2)}",
-            f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}",
+            f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}"
+            + (f" ({ours['held_hand_eye']} held)" if ours.get("held_hand_eye") else ""),
             f"{_f(ours['gauge_free_map_p95_mm'], 2)} / {_f(g(ours, 'scale_free_map_p95_mm'), 2)}",
             _percent(g(ours, "scale_free_wall_within_10mm")), _f(g(ours, "removed_scale_percent"), 3)]
 

@@ -195,6 +195,56 @@ def moved_pose(S_world: np.ndarray, T: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class HeldHandEye:
+    """The hand-eye directions an estimator reported it could not determine from this motion and held at the nominal.
+
+    ``c = functionals^T xi`` are the held coordinates of a hand-eye error ``xi`` (the right tangent of the
+    hand-eye as it is compared, i.e. the colour camera's, rotation first); ``generator`` (6 x k,
+    ``functionals^T generator = I``) is the hand-eye change per unit of them. The camera is
+    ``T_world_hand T_hand_camera``, so moving the hand-eye by ``exp(generator c)`` moves every camera
+    by the same ``exp(generator c)`` in its own tangent: by ``R_world_camera generator_t c`` in the world. With
+    one hand orientation in every capture that is one world translation for all of them, and no
+    measurement (QR, ICP) changes: the codes and the map move with the cameras. The identifiable frame
+    (``without_base_z_gauge``, ``without_unobservable_scale``, ``identifiable_accuracy``) fits
+    ``c`` to the camera positions with the base-z gauge, as it fits the gauge, and removes it from
+    cameras, codes and map; the hand-eye is scored with its held coordinates removed. The directions
+    are the estimator's (``from_frame``), the same for every method scored.
+    """
+
+    names: tuple[str, ...]
+    functionals: np.ndarray  # 6 x k
+
+    @property
+    def generator(self) -> np.ndarray:
+        """6 x k: the least-norm hand-eye change per unit of the held coordinates (``F (F^T F)^-1``)."""
+        F = self.functionals
+        return F @ np.linalg.inv(F.T @ F)
+
+    @classmethod
+    def from_frame(cls, frame, T_depth_colour: np.ndarray | None = None) -> "HeldHandEye | None":
+        """From a graph's ``backend.identifiable.IdentifiableFrame`` (None: nothing held): its functionals, given in the
+        graph's depth-camera hand-eye tangent, turned into the colour hand-eye's (``xi_depth = Ad(T_depth_colour) xi_colour``,
+        as ``T_hand_depth exp(xi_depth) T_depth_colour = T_hand_colour exp(xi_colour)``)."""
+        from posegraph_map.geometry import adjoint
+
+        if frame is None or frame.functionals is None or np.size(frame.functionals) == 0:
+            return None
+        D = np.eye(4) if T_depth_colour is None else np.asarray(T_depth_colour, float)
+        return cls(tuple(frame.directions), adjoint(D).T @ np.asarray(frame.functionals, float))
+
+    def removed_from(self, xi: np.ndarray) -> np.ndarray:
+        """A hand-eye error (tangent) with its held coordinates removed: ``xi - generator functionals^T xi``."""
+        return np.asarray(xi, float) - self.generator @ (self.functionals.T @ np.asarray(xi, float))
+
+
+HELD_RANK_FRACTION = 0.01
+"""A combination of the held coordinates that moves the cameras, beyond what the gauge does, by less than this
+fraction of what the most effective one does is left to the gauge (truncated SVD): a held direction that moves every
+camera along the base's z axis is the gauge's shift, up to the hand's few-millidegree turns, and fitting it apart
+would fit noise (a 5 mm held error there changes the cameras' residuals by 0.05 mm)."""
+
+
 def fit_base_similarity(C_base: np.ndarray, C_true_base: np.ndarray, with_scale: bool) -> BaseSimilarity:
     """The base-z rotation and shift (and, ``with_scale``, one scale about the base's origin) that best move the
     estimated camera positions ``C_base`` onto the true ones (Nx3, fixed base frame, metres), least squares."""
@@ -216,6 +266,7 @@ def _moved(x: np.ndarray, A: np.ndarray) -> np.ndarray:
 def without_base_z_gauge(
     estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
     T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: "Path | WallTruth | None" = None,
+    held: HeldHandEye | None = None,
 ) -> dict:
     """QR RMSE, camera median and map distances (mm) after removing the two degrees of freedom no scan can observe.
 
@@ -225,13 +276,19 @@ def without_base_z_gauge(
     that rotation (deg) and shift (mm) to the camera positions (many, and free of labelling
     mistakes), applies it to cameras and codes, and reports what is left: the part of the
     error the data could have fixed.
+
+    ``held``: hand-eye directions the estimator held at the nominal because this motion cannot
+    determine them (``HeldHandEye``); their coordinates are fitted with the gauge and removed as
+    well (``removed_held_hand_eye``).
     """
-    return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=False)
+    return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=False,
+                    held=held)
 
 
 def without_unobservable_scale(
     estimated: list[MappedCode], truth: list[QRTruth], T_est: dict[int, np.ndarray], T_true: dict[int, np.ndarray],
     T_world_base_fixed: np.ndarray, map_points_world: np.ndarray | None = None, wall_ply: "Path | WallTruth | None" = None,
+    held: HeldHandEye | None = None,
 ) -> dict:
     """As ``without_base_z_gauge``, with one more degree of freedom removed: a common length scale about the fixed base.
 
@@ -241,12 +298,72 @@ def without_unobservable_scale(
     reads the same numbers. Only the priors (the arm's nominal lengths, the stated depth unit)
     hold the map's overall scale. This fits the base-z rotation, shift and that scale to the
     camera positions at once and reports what is left, with ``removed_scale_percent`` (how much
-    too large the map was).
+    too large the map was). ``held``: as ``without_base_z_gauge``.
     """
-    return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=True)
+    return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=True,
+                    held=held)
 
 
-def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale: bool) -> dict:
+def held_camera_shifts(held: HeldHandEye, T_est: dict[int, np.ndarray], ids: list[int], R_frame_world: np.ndarray) -> np.ndarray:
+    """N x 3 x k: each camera's position change (in the frame ``R_frame_world`` turns the world into) per unit of the
+    held hand-eye coordinates: ``R_world_camera generator_t`` (a camera moves by ``exp(generator c)`` in its own
+    tangent, the right tangent of ``T_world_camera``: rotation first, so its position by ``R v``)."""
+    Gt = held.generator[3:]
+    return np.stack([R_frame_world @ T_est[i][:3, :3] @ Gt for i in ids])
+
+
+def rigid_follow(C: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(omega, v, centre)``: the small rigid motion ``p -> p + omega x (p - centre) + v`` that best moves the points
+    ``C`` (Nx3) by ``D`` (Nx3), least squares (least norm where the cameras do not fix a rotation, e.g. all on a line).
+
+    What a map built from those cameras does when they move: exact when ``D`` is one translation
+    (one hand orientation in every capture), to first order otherwise.
+    """
+    from posegraph_map.geometry import skew
+
+    centre = C.mean(axis=0)
+    A = np.concatenate([np.concatenate([-skew(c - centre), np.eye(3)], axis=1) for c in C])  # omega x r = -[r]x omega
+    sol = np.linalg.lstsq(A, D.reshape(-1), rcond=1e-9)[0]
+    return sol[:3], sol[3:], centre
+
+
+def _follow(points: np.ndarray, motion) -> np.ndarray:
+    omega, v, centre = motion
+    return points + np.cross(omega, points - centre) + v
+
+
+def _fit_with_held(C: np.ndarray, Ct: np.ndarray, J: np.ndarray, with_scale: bool) -> np.ndarray:
+    """``[rotation, shift, (log scale), c...]``: the gauge (and scale) fitted together with the held coordinates ``c``
+    (cameras at ``C + J c`` before the gauge), least squares (Gauss-Newton; the model is linear but for the small
+    rotation and scale). Where ``c`` and the gauge move the cameras alike (a held direction along the base's z axis,
+    as the gauge's shift), the gauge keeps that share: ``c`` is fitted to what the gauge cannot do, by a
+    truncated SVD (``HELD_RANK_FRACTION``): ``c`` has no part along what the gauge could do as well."""
+    n = 3 if with_scale else 2
+    k = J.shape[2]
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        return (_moved(x[:n], C + J @ x[n:]) - Ct).ravel()
+
+    x = np.zeros(n + k)
+    for _ in range(8):
+        r = residual(x)
+        eps = 1e-7
+        A = np.column_stack([(residual(x + eps * e) - residual(x - eps * e)) / (2 * eps) for e in np.eye(n + k)])
+        Ag, Ac = A[:, :n], A[:, n:]
+        Q = np.linalg.qr(Ag)[0]
+        Pc = Ac - Q @ (Q.T @ Ac)  # what c does that the gauge cannot
+        rhs = -(r - Q @ (Q.T @ r)) + Pc @ x[n:]  # for the new c itself: none along the dropped combinations
+        c = np.linalg.pinv(Pc, rcond=HELD_RANK_FRACTION) @ rhs
+        dg = np.linalg.lstsq(Ag, -(r + Ac @ (c - x[n:])), rcond=None)[0]
+        step = np.concatenate([dg, c - x[n:]])
+        x = x + step
+        if np.max(np.abs(step)) < 1e-12:
+            break
+    return x
+
+
+def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale: bool,
+             held: HeldHandEye | None = None) -> dict:
     pairs = match_codes(estimated, truth)
     ids = sorted(set(T_est) & set(T_true))
     if not pairs or not ids:
@@ -256,14 +373,37 @@ def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_wor
     Pt = transform_points(to_base, np.array([t.center_world for _, t in pairs]))
     C = transform_points(to_base, np.array([T_est[i][:3, 3] for i in ids]))
     Ct = transform_points(to_base, np.array([T_true[i][:3, 3] for i in ids]))
-    fit = fit_base_similarity(C, Ct, with_scale)
-    x = np.array([fit.rotation_rad, fit.shift_m] + ([np.log(fit.scale)] if with_scale else []))
+    held_out: dict = {}
+    follow = None
+    if held is None:
+        fit = fit_base_similarity(C, Ct, with_scale)
+        x = np.array([fit.rotation_rad, fit.shift_m] + ([np.log(fit.scale)] if with_scale else []))
+    else:  # the held hand-eye coordinates fitted with the gauge; cameras moved by them, codes and map follow rigidly
+        J = held_camera_shifts(held, T_est, ids, to_base[:3, :3])
+        xc = _fit_with_held(C, Ct, J, with_scale)
+        n = 3 if with_scale else 2
+        x, c = xc[:n], xc[n:]
+        fit = BaseSimilarity(float(x[0]), float(x[1]), float(np.exp(x[2])) if with_scale else 1.0)
+        D = J @ c
+        follow = rigid_follow(C, D)
+        C, P = C + D, _follow(P, follow)
+        removed = held.generator @ c
+        gauge_only = _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale)
+        held_out = {"held_hand_eye_directions": list(held.names),
+                    # nothing hidden: the same frame without the held directions removed (as before they were)
+                    "with_held_hand_eye": {k_: gauge_only[k_] for k_ in ("qr_rmse_mm", "camera_position_median_mm",
+                                                                         "map_median_mm", "map_p95_mm") if k_ in gauge_only},
+                    "removed_held_hand_eye_translation_mm": [float(v * 1e3) for v in removed[3:]],
+                    "removed_held_hand_eye_rotation_deg": [float(np.degrees(v)) for v in removed[:3]]}
     qr = np.linalg.norm(_moved(x, P) - Pt, axis=1) * 1e3
     cam = np.linalg.norm(_moved(x, C) - Ct, axis=1) * 1e3
     extra = {}
     wall_given = isinstance(wall_ply, WallTruth) or (wall_ply is not None and Path(wall_ply).is_file())
     if map_points_world is not None and len(map_points_world) and wall_given:
-        M = transform_points(T_world_base_fixed, _moved(x, transform_points(to_base, map_points_world)))
+        M_base = transform_points(to_base, map_points_world)
+        if follow is not None:
+            M_base = _follow(M_base, follow)
+        M = transform_points(T_world_base_fixed, _moved(x, M_base))
         m = map_accuracy(M, wall_ply if isinstance(wall_ply, WallTruth) else Path(wall_ply))
         extra = {"map_median_mm": m["median_mm"], "map_p95_mm": m["p95_mm"],
                  "map_wall_within_10mm_fraction": m["wall_within_10mm_fraction"]}
@@ -276,6 +416,7 @@ def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_wor
     }
     if with_scale:
         out["removed_scale_percent"] = fit.removed_scale_percent
+    out.update(held_out)
     return out
 
 
@@ -296,23 +437,26 @@ def identifiable_hand_eye(T_hand_camera_true: np.ndarray, arm_nominal, arm_true)
 
 def identifiable_accuracy(
     session, truth, codes: list[MappedCode], T_world_camera: dict[int, np.ndarray], T_hand_camera: np.ndarray,
-    map_points_world: np.ndarray | None = None, wall: "WallTruth | None" = None,
+    map_points_world: np.ndarray | None = None, wall: "WallTruth | None" = None, held: HeldHandEye | None = None,
 ) -> dict:
     """The figures a method could have reached: ``without_unobservable_base_z``, ``without_unobservable_scale``
     (the common length scale removed as well) and ``hand_eye_identifiable``.
 
     Each key is present only when it can be computed: the gauge needs a fixed station and
     camera poses, the identifiable hand-eye needs joint columns and ``truth/arm_true.yaml``.
+    ``held`` (``HeldHandEye``: the hand-eye directions the estimator reported this motion cannot
+    determine): their coordinates are removed too, fitted to the cameras with the gauge, and the
+    hand-eye is scored with its held coordinates removed (``hand_eye_identifiable.held``).
     """
     out: dict = {}
     fixed = next((st for st in session.stations.values() if st.fixed), None)
     if fixed is not None and T_world_camera:
         wall = wall if wall is not None else truth.wall_ply if truth.wall_ply.is_file() else None
         out["without_unobservable_base_z"] = without_base_z_gauge(
-            codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall
+            codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall, held
         )
         out["without_unobservable_scale"] = without_unobservable_scale(
-            codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall
+            codes, truth.qr_codes, T_world_camera, truth.T_world_camera, fixed.T_world_base, map_points_world, wall, held
         )
     if truth.arm_yaml is not None and session.has_joints:
         from posegraph_map.kinematics import load_arm
@@ -320,7 +464,21 @@ def identifiable_accuracy(
         X_id = identifiable_hand_eye(truth.T_hand_camera, session.load_arm(), load_arm(truth.arm_yaml))
         if X_id is not None:
             out["hand_eye_identifiable"] = pose_accuracy(T_hand_camera, X_id)
+            if held is not None:
+                out["hand_eye_identifiable"] = {**pose_accuracy(held_removed_hand_eye(T_hand_camera, X_id, held), X_id),
+                                                "held": list(held.names),
+                                                "with_held_translation_mm": out["hand_eye_identifiable"]["translation_mm"],
+                                                "with_held_rotation_deg": out["hand_eye_identifiable"]["rotation_deg"]}
     return out
+
+
+def held_removed_hand_eye(T_hand_camera: np.ndarray, X_identifiable: np.ndarray, held: HeldHandEye) -> np.ndarray:
+    """The hand-eye moved along the held directions by its error there, ``X exp(generator functionals^T xi)``
+    (``xi = Log(X^-1 X_identifiable)``): what is left of its error lies in the directions the data determine."""
+    from posegraph_map.geometry import se3_exp, se3_log
+
+    xi = se3_log(invert(T_hand_camera) @ X_identifiable)
+    return T_hand_camera @ se3_exp(xi - held.removed_from(xi))
 
 
 # --------------------------------------------------------------------------- sigma consistency

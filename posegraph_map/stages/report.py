@@ -111,6 +111,8 @@ def accuracy(result, truth: Truth) -> dict:
     wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the four maps scored
     out = {}
     T_colour = g.T_world_colour_camera()  # the truth's cameras are the colour camera's, as hand_eye.yaml is
+    # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
+    held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
     for key, codes, T, X, pts in (("posegraph_map", ours_codes, T_colour, g.T_hand_camera, result.map_points),
                                   ("paper_method", paper_codes, paper.T_world_camera, s.T_hand_camera, paper_pts)):
         out[key] = {
@@ -118,7 +120,7 @@ def accuracy(result, truth: Truth) -> dict:
             "hand_eye": ev.pose_accuracy(X, truth.T_hand_camera),
             "cameras": ev.camera_accuracy(T, truth.T_world_camera),
             "map": ev.map_accuracy(pts, wall) if wall is not None else {},
-            **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall),
+            **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall, held),
         }
     out["posegraph_map"]["sigma_consistency"] = graph_sigma_consistency(s, truth, ours_codes, g)
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
