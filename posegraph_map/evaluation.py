@@ -201,7 +201,8 @@ class HeldHandEye:
 
     ``c = functionals^T xi`` are the held coordinates of a hand-eye error ``xi`` (the right tangent of the
     hand-eye as it is compared, i.e. the colour camera's, rotation first); ``generator`` (6 x k,
-    ``functionals^T generator = I``) is the hand-eye change per unit of them. The camera is
+    ``functionals^T generator = I``) is the hand-eye change per unit of them (the least-norm one in the
+    graph's own tangent). The camera is
     ``T_world_hand T_hand_camera``, so moving the hand-eye by ``exp(generator c)`` moves every camera
     by the same ``exp(generator c)`` in its own tangent: by ``R_world_camera generator_t c`` in the world. With
     one hand orientation in every capture that is one world translation for all of them, and no
@@ -214,24 +215,26 @@ class HeldHandEye:
 
     names: tuple[str, ...]
     functionals: np.ndarray  # 6 x k
+    generator: np.ndarray | None = None  # 6 x k; None: the least-norm one, ``F (F^T F)^-1``
 
-    @property
-    def generator(self) -> np.ndarray:
-        """6 x k: the least-norm hand-eye change per unit of the held coordinates (``F (F^T F)^-1``)."""
-        F = self.functionals
-        return F @ np.linalg.inv(F.T @ F)
+    def __post_init__(self):
+        if self.generator is None:
+            F = np.asarray(self.functionals, float)
+            object.__setattr__(self, "generator", F @ np.linalg.inv(F.T @ F))
 
     @classmethod
     def from_frame(cls, frame, T_depth_colour: np.ndarray | None = None) -> "HeldHandEye | None":
         """From a graph's ``backend.identifiable.IdentifiableFrame`` (None: nothing held): its functionals, given in the
-        graph's depth-camera hand-eye tangent, turned into the colour hand-eye's (``xi_depth = Ad(T_depth_colour) xi_colour``,
-        as ``T_hand_depth exp(xi_depth) T_depth_colour = T_hand_colour exp(xi_colour)``)."""
+        graph's depth-camera hand-eye tangent, and the least-norm change there, turned into the colour hand-eye's
+        (``xi_depth = Ad(T_depth_colour) xi_colour``, as ``T_hand_depth exp(xi_depth) T_depth_colour = T_hand_colour
+        exp(xi_colour)``): a held translation of the depth hand-eye stays a pure translation of the colour one."""
         from posegraph_map.geometry import adjoint
 
         if frame is None or frame.functionals is None or np.size(frame.functionals) == 0:
             return None
         D = np.eye(4) if T_depth_colour is None else np.asarray(T_depth_colour, float)
-        return cls(tuple(frame.directions), adjoint(D).T @ np.asarray(frame.functionals, float))
+        F = np.asarray(frame.functionals, float)
+        return cls(tuple(frame.directions), adjoint(D).T @ F, adjoint(invert(D)) @ F @ np.linalg.inv(F.T @ F))
 
     def removed_from(self, xi: np.ndarray) -> np.ndarray:
         """A hand-eye error (tangent) with its held coordinates removed: ``xi - generator functionals^T xi``."""

@@ -141,6 +141,10 @@ def test_conventions_round_trip_from_the_graphs_depth_hand_eye_to_the_colour_one
     np.testing.assert_allclose(xi_colour, adjoint(invert(D)) @ xi_depth, atol=1e-4)  # first order
     np.testing.assert_allclose(held.functionals.T @ (adjoint(invert(D)) @ xi_depth), F_depth.T @ xi_depth, atol=1e-12)
     np.testing.assert_allclose(held.functionals.T @ held.generator, np.eye(2), atol=1e-12)
+    # a held translation of the depth hand-eye is a pure translation of the colour one: no turn is removed
+    np.testing.assert_allclose(held.generator[:3], 0.0, atol=1e-15)
+    moved = X_depth @ se3_exp(np.concatenate([np.zeros(3), F_depth[3:] @ np.linalg.inv(F_depth.T @ F_depth) @ [1.0, 0.5]])) @ D
+    np.testing.assert_allclose(moved, X_depth @ D @ se3_exp(held.generator @ [1.0, 0.5]), atol=1e-12)
     np.testing.assert_allclose(held.functionals.T @ held.removed_from(xi_colour), 0.0, atol=1e-12)
     assert HeldHandEye.from_frame(None) is None
 
