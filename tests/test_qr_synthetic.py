@@ -160,7 +160,7 @@ def test_second_decoder_never_overrides_zxing_text(monkeypatch: pytest.MonkeyPat
     image = _canvas_with_codes(["TRUE-TEXT"])
     zxing_corners = read_qr(image[..., 0])[0].corners_px
 
-    def fake_opencv(gray):  # a disagreeing read at the same place, and a new code elsewhere
+    def fake_opencv(gray, flatten=None):  # a disagreeing read at the same place, and a new code elsewhere
         far = zxing_corners + np.array([600.0, 0.0])
         return [OpenCvResult("WRONG-TEXT", zxing_corners + 1.0), OpenCvResult("ONLY-OPENCV", far)]
 

@@ -36,6 +36,18 @@ class DecodeConfig(BaseModel):
     opencv_fallback: bool = Field(
         True, description="Decode with OpenCV's QRCodeDetectorAruco where zxing-cpp found nothing."
     )
+    opencv_flatten: bool = Field(
+        True, description="Run OpenCV's detector with the areas far from any dark structure replaced by their blur "
+        "(``opencv_decoder.featureless_flattened``): the same quads, its noise contours skipped; off = the whole image."
+    )
+    opencv_flat_contrast: int = Field(
+        30, ge=1, le=255, description="Dark structure for ``opencv_flatten``: a pixel (3x3 mean) this many grey levels "
+        "darker than its 31x31 mean."
+    )
+    opencv_flat_margin_px: int = Field(
+        64, ge=24, description="``opencv_flatten`` keeps the image within this many pixels of dark structure (at least "
+        "the detector's largest threshold window, 23 px, plus a finder pattern)."
+    )
     upscale_small_image_px: int = Field(
         640, ge=0, description="Images whose longer side is below this are also tried upscaled 2x (0 = never)."
     )

@@ -7,7 +7,8 @@ Stages (each timed, each can be switched off in ``QRConfig.decode``):
 2. ``mask_retry``: every decoded code is painted white and zxing-cpp runs again (a code
    next to another is often missed while both are there), also with the GlobalHistogram
    binarizer; small images are also tried upscaled 2x.
-3. ``opencv``: OpenCV's QRCodeDetectorAruco runs once on the masked image.
+3. ``opencv``: OpenCV's QRCodeDetectorAruco runs once on the masked image (its areas far from
+   any dark structure flattened first: ``opencv_decoder.featureless_flattened``).
 4. ``candidates``: quads located but not decoded (zxing-cpp's invalid results and every
    OpenCV quad) are cropped, rectified to a square, denoised and upscaled, then decoded by
    zxing-cpp again; corners map back through the homography. Then OpenCV's own texts are
@@ -209,7 +210,8 @@ def decode_image(gray: np.ndarray, config: QRConfig | None = None) -> tuple[list
     t0 = time.perf_counter()
     masked = _masked(gray, found.codes, d.mask_grow)
     # one OpenCV pass serves both: its undecoded quads are candidates, its texts the fallback
-    opencv_results = opencv_decoder.detect_and_decode(masked) if (d.opencv_candidates or d.opencv_fallback) else []
+    flatten = opencv_decoder.Flatten(d.opencv_flat_contrast, d.opencv_flat_margin_px) if d.opencv_flatten else None
+    opencv_results = opencv_decoder.detect_and_decode(masked, flatten) if (d.opencv_candidates or d.opencv_fallback) else []
     timings["opencv"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
