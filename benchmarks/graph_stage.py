@@ -7,8 +7,10 @@ The first run of a session computes its front-end and ICP edges (``--workers`` p
 front-end cache off) and pickles them into ``DIR/<session name>.pkl``; every later run reads them
 back, so only ``stages.graph.solve_graph`` (the arm self-calibration's solves, variance components,
 marginals, consider terms, the identifiable and scale-free frames, the station pairs) and what
-runs after it before fusion (``undecoded_views``, ``capture_flags``) are measured. Prints one
-JSON object: the stage's CPU and wall seconds (imports done before the clock starts), the graph's
+runs after it before fusion (``undecoded_views``, ``capture_flags``) are measured, the station submaps and
+pair registrations on ``--workers`` forked processes. Prints one
+JSON object: the stage's CPU seconds (this process and its finished workers) and wall seconds (imports
+done before the clock starts), the graph's
 own per-step timings of its last solve, and with ``--cprofile N`` the N functions with the most
 cumulative CPU time. ``--dump`` writes every number the graph stage hands on (poses, covariances of
 every frame, landmarks, variance components, arm and camera model, residuals) as a pickle;
@@ -73,6 +75,7 @@ def graph_stage(session, cfg, priors, front, edges):
 
 
 def measure(session_dir: Path, cache_dir: Path, workers: int, cprofile_top: int = 0, dump: Path | None = None) -> dict:
+    from benchmarks.monitor import cpu_s
     import gtsam  # noqa: F401  (imports outside the clock)
     import scipy.sparse.linalg  # noqa: F401
 
@@ -81,13 +84,13 @@ def measure(session_dir: Path, cache_dir: Path, workers: int, cprofile_top: int 
 
     session, cfg, priors, front, edges = cached_inputs(session_dir, cache_dir, workers)
     profile = cProfile.Profile(time.process_time) if cprofile_top else None
-    cpu, wall = time.process_time(), time.perf_counter()
+    cpu, wall = cpu_s(), time.perf_counter()
     if profile is not None:
         profile.enable()
     solved, flags = graph_stage(session, cfg, priors, front, edges)
     if profile is not None:
         profile.disable()
-    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+    cpu, wall = cpu_s() - cpu, time.perf_counter() - wall
     if dump is not None:
         dump.write_bytes(pickle.dumps(outputs(solved, flags), protocol=pickle.HIGHEST_PROTOCOL))
     out = {"session": str(session_dir), "captures": len(session.captures), "icp_edges": len(edges),
@@ -188,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.graph_stage", description=__doc__.splitlines()[0])
     ap.add_argument("session", type=Path, nargs="?")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/posegraph-map-bench/graph-stage"))
-    ap.add_argument("--workers", type=int, default=2, help="processes for the front-end and ICP of a first run")
+    ap.add_argument("--workers", type=int, default=2, help="processes for the front-end and ICP of a first run, and for "
+                    "the stage's station submaps and pair registrations")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N")
     ap.add_argument("--dump", type=Path, default=None, help="write the stage's outputs (pickle) for --compare")
     ap.add_argument("--compare", type=Path, nargs=2, metavar=("BEFORE", "AFTER"))

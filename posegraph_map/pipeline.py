@@ -68,7 +68,8 @@ def refine(
     config); ``recorder`` (a ``viz.recorder.Recorder``) watches the captures stream by during
     fusion; ``fuse_map=False`` stops after the graph (hand-eye calibration only); ``executor``
     (``posegraph_map.executors``: local processes by default, or Ray) runs the per-capture
-    front-end, the per-pair ICP and the image reading of fusion; the result does not depend on it.
+    front-end, the per-pair ICP, the station submaps and pair registrations of the graph stage and the image
+    reading of fusion; the result does not depend on it.
     ``prefetch`` names the modules to import while the front-end's workers run (default: those of
     the graph and fusion, and rerun's when recording: ``posegraph_map.prefetch``; ``()``: none).
     """
@@ -90,7 +91,7 @@ def refine(
     with timed(timings, "icp_s"):
         icp = icp_edges(session, front, priors, cfg, progress, executor)
     with timed(timings, "graph_s"):
-        solved = solve_graph(session, front, priors, icp.edges, cfg, progress)
+        solved = solve_graph(session, front, priors, icp.edges, cfg, progress, executor)
     undecoded = undecoded_views(session, solved.graph, solved.observations, cfg.expected_px_per_module)
     flags = capture_flags(priors, empty, solved.graph.warnings, undecoded)
     fused, relocation = FusedMap(), Relocation(solved.graph.landmarks)

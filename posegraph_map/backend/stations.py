@@ -251,15 +251,36 @@ def station_submaps(
     T_world_base: dict[int, np.ndarray],
     station_of: dict[int, int],
     config: StationPairsConfig | None = None,
+    executor=None,
 ) -> dict[int, Submap]:
-    """Each station's clouds moved into its base frame with the within-station poses and merged."""
+    """Each station's clouds moved into its base frame with the within-station poses and merged (one
+    ``executor`` task per station when given: the same submaps)."""
     cfg = config or StationPairsConfig()
     by_station: dict[int, list[int]] = {}
     for cid in sorted(clouds):
         if cid in T_world_camera and clouds[cid] is not None and len(clouds[cid]):
             by_station.setdefault(station_of[cid], []).append(cid)
-    out = {}
-    for sid, cids in by_station.items():
+    merge = _StationSubmap(clouds, T_world_camera, T_world_base, cfg)
+    return {s.station: s for s in _map(executor, merge, list(by_station.items()))}
+
+
+def _map(executor, fn, items: list) -> list:
+    """``fn`` over ``items`` in order: on ``executor`` (``posegraph_map.executors``) when given, else here."""
+    return [fn(item) for item in items] if executor is None else executor.map(fn, items, chunksize=1)
+
+
+@dataclass(frozen=True)
+class _StationSubmap:
+    """One station's submap from its captures (an executor's task: independent of the other stations)."""
+
+    clouds: dict[int, PreparedCloud]
+    T_world_camera: dict[int, np.ndarray]
+    T_world_base: dict[int, np.ndarray]
+    cfg: StationPairsConfig
+
+    def __call__(self, job: tuple[int, list[int]]) -> Submap:
+        sid, cids = job
+        clouds, T_world_camera, T_world_base, cfg = self.clouds, self.T_world_camera, self.T_world_base, self.cfg
         T_base_world = invert(T_world_base[sid])
         pts, nrm, col, wts = [], [], [], []
         with_colors = all(clouds[c].colors is not None for c in cids)
@@ -278,8 +299,7 @@ def station_submaps(
             N = smoothed_normals(P, N, cfg.submap_normal_radius_m)
         Pc, Nc, _ = _voxel_merge(P, N, None, cfg.coarse_cell_m)
         cloud = PreparedCloud(P.astype(np.float32), N.astype(np.float32), C)
-        out[sid] = Submap(sid, cloud, Pc, Nc, cids)
-    return out
+        return Submap(sid, cloud, Pc, Nc, cids)
 
 
 # --------------------------------------------------------------------------- pairs
@@ -612,15 +632,31 @@ def register_station_pair(
     )
 
 
+@dataclass(frozen=True)
+class _PairRegistration:
+    """One overlapping pair registered (an executor's task: independent of the other pairs)."""
+
+    submaps: dict[int, Submap]
+    T_world_base: dict[int, np.ndarray]
+    cfg: StationPairsConfig
+
+    def __call__(self, pair: tuple[int, int, float]) -> StationEdge | None:
+        a, b, area = pair
+        return register_station_pair(self.submaps[a], self.submaps[b], invert(self.T_world_base[a]) @ self.T_world_base[b],
+                                     area, self.cfg)
+
+
 def register_stations(
-    submaps: dict[int, Submap], T_world_base: dict[int, np.ndarray], config: StationPairsConfig | None = None
+    submaps: dict[int, Submap], T_world_base: dict[int, np.ndarray], config: StationPairsConfig | None = None,
+    executor=None,
 ) -> tuple[list[StationEdge], list[tuple[int, int, float]]]:
-    """Every overlapping pair registered: (edges, pairs tried as (a, b, area))."""
+    """Every overlapping pair registered: (edges, pairs tried as (a, b, area)); one ``executor`` task per pair
+    when given (the same edges, in the same order)."""
     cfg = config or StationPairsConfig()
     pairs = overlapping_pairs(submaps, T_world_base, cfg)
     edges = []
-    for a, b, area in pairs:
-        e = register_station_pair(submaps[a], submaps[b], invert(T_world_base[a]) @ T_world_base[b], area, cfg)
+    registered = _map(executor, _PairRegistration(submaps, T_world_base, cfg), pairs)
+    for (a, b, area), e in zip(pairs, registered):
         if e is not None:
             edges.append(e)
             log.info("station pair %d-%d: %.2f m^2 shared, rank %d, fitness %.2f, RMSE %.1f mm%s", a, b, area, e.rank,
@@ -729,16 +765,19 @@ def trunc_rank(info: np.ndarray, length_m: float, threshold: float = 3e-3) -> in
 
 def link_stations(
     clouds: dict[int, PreparedCloud], T_world_camera: dict[int, np.ndarray], T_world_base: dict[int, np.ndarray],
-    station_of: dict[int, int], config: StationPairsConfig | None = None,
+    station_of: dict[int, int], config: StationPairsConfig | None = None, executor=None,
 ) -> StationLinks:
-    """Submaps from the within-station solve, their overlaps, one registered factor per pair."""
+    """Submaps from the within-station solve, their overlaps, one registered factor per pair.
+
+    ``executor`` (``posegraph_map.executors``; None: this process) builds the stations' submaps and
+    registers the pairs as independent tasks; the links do not depend on it."""
     import time
 
     cfg = config or StationPairsConfig()
     t = time.perf_counter()
-    submaps = station_submaps(clouds, T_world_camera, T_world_base, station_of, cfg)
+    submaps = station_submaps(clouds, T_world_camera, T_world_base, station_of, cfg, executor)
     t_sub = time.perf_counter() - t
-    edges, pairs = register_stations(submaps, T_world_base, cfg)
+    edges, pairs = register_stations(submaps, T_world_base, cfg, executor)
     timings = {"submaps_s": t_sub, "registration_s": time.perf_counter() - t - t_sub}
     texture: list[dict] = []
     if cfg.texture.enabled:

@@ -1,0 +1,65 @@
+"""The station submaps and pair registrations on an executor's forked workers: the same links as in this process."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from posegraph_map.backend.stations import StationPairsConfig, link_stations
+from posegraph_map.clouds.prepare import PreparedCloud
+from posegraph_map.executors import LocalExecutor
+from posegraph_map.geometry import invert, make_T, matrix_from_rotvec, transform_points
+
+
+def _arc_wall_scene(stations: int = 4, seed: int = 3):
+    """Stations 1.1 m apart in front of a wall that curves (radius 2 m) beyond x = 0; each sees 2 m of it,
+    its base estimate a few mm / mrad off the truth (the registration has something to correct)."""
+    rng = np.random.default_rng(seed)
+    clouds, T_wc, T_wb, station_of = {}, {}, {}, {}
+    for k in range(stations):
+        T_true = make_T(matrix_from_rotvec([0, 0, np.radians(1.5 * k)]), [1.1 * k - 1.5, 0.01 * k, 0.0])
+        s = np.arange(1.1 * k - 2.5, 1.1 * k - 0.5, 0.012)
+        z = np.arange(-0.4, 1.4, 0.012)
+        S, Z = (a.ravel() for a in np.meshgrid(s, z))
+        x, y, nx, ny = S.copy(), np.full_like(S, 0.6), np.zeros_like(S), np.full_like(S, -1.0)
+        arc = S > 0
+        t = S[arc] / 2.0
+        x[arc], y[arc] = 2.0 * np.sin(t), 0.6 - 2.0 + 2.0 * np.cos(t)
+        nx[arc], ny[arc] = -np.sin(t), -np.cos(t)
+        P = np.stack([x, y, Z], axis=1) + rng.normal(0, 0.0007, (len(S), 3))
+        N = np.stack([nx, ny, np.zeros_like(S)], axis=1)
+        T_bw = invert(T_true)
+        clouds[k] = PreparedCloud(transform_points(T_bw, P).astype(np.float32), (N @ T_bw[:3, :3].T).astype(np.float32))
+        T_wb[k] = T_true @ make_T(matrix_from_rotvec(rng.normal(0, 0.002, 3)), rng.normal(0, 0.004, 3)) if k else T_true
+        T_wc[k], station_of[k] = T_wb[k], k  # the "camera" is the base: the cloud is given in the base frame
+    return clouds, T_wc, T_wb, station_of
+
+
+class _Counting(LocalExecutor):
+    """A local executor that forks even for a few items, and counts the items it was given."""
+
+    def __init__(self) -> None:
+        super().__init__(workers=2, min_parallel=1)
+        self.items = 0
+
+    def map(self, fn, items, chunksize=None, on_done=None, alongside=None):
+        items = list(items)
+        self.items += len(items)
+        return super().map(fn, items, chunksize, on_done, alongside)
+
+
+def test_forked_station_links_equal_the_serial_ones_bit_for_bit() -> None:
+    clouds, T_wc, T_wb, station_of = _arc_wall_scene()
+    cfg = StationPairsConfig()
+    serial = link_stations(clouds, T_wc, T_wb, station_of, cfg)
+    executor = _Counting()
+    forked = link_stations(clouds, T_wc, T_wb, station_of, cfg, executor)
+    assert len(serial.edges) >= 3  # the neighbours along the wall register
+    assert executor.items == 4 + len(serial.overlaps)  # one task per station's submap, one per overlapping pair
+    assert forked.overlaps == serial.overlaps
+    assert [(e.a, e.b) for e in forked.edges] == [(e.a, e.b) for e in serial.edges]
+    for f, s in zip(forked.edges, serial.edges):
+        assert np.array_equal(f.T_a_b, s.T_a_b)
+        assert np.array_equal(f.information, s.information)
+        assert np.array_equal(f.null_basis, s.null_basis)
+        assert (f.rank, f.fitness, f.inlier_rmse_m, f.global_registration) == (s.rank, s.fitness, s.inlier_rmse_m,
+                                                                               s.global_registration)
