@@ -6,6 +6,7 @@ headline figure X then has its ``paper_method_X`` counterpart in ``report["truth
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -98,30 +99,57 @@ def identifiable_summary(frame) -> dict | None:
     }
 
 
-def accuracy(result, truth: Truth) -> dict:
-    """posegraph-map and the paper's method against the truth, side by side."""
-    from posegraph_map import evaluation as ev
-    from posegraph_map.paper_method import merged_cloud, paper_method
+METHODS = ("posegraph_map", "paper_method")
 
-    g, s = result.graph, result.session
-    paper = paper_method(s, result.front_end)
-    ours_codes = [ev.MappedCode(l.text, l.p_world, l.cov_world, l.key) for l in g.landmarks]
-    paper_codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
-    paper_pts, _ = merged_cloud(result.front_end, paper.T_world_camera, 200_000)
-    wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the four maps scored
-    out = {}
-    T_colour = g.T_world_colour_camera()  # the truth's cameras are the colour camera's, as hand_eye.yaml is
-    # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
-    held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
-    for key, codes, T, X, pts in (("posegraph_map", ours_codes, T_colour, g.T_hand_camera, result.map_points),
-                                  ("paper_method", paper_codes, paper.T_world_camera, s.T_hand_camera, paper_pts)):
-        out[key] = {
+
+@dataclass(frozen=True)
+class _MethodScore:
+    """One method's figures against the truth (the paper's method computed here too): a task of its own, as the two
+    methods' scores do not depend on each other (each loads the wall: a forked task does not share Open3D's scene)."""
+
+    result: object  # pipeline.RunResult
+    truth: Truth
+
+    def __call__(self, key: str) -> dict:
+        from posegraph_map import evaluation as ev
+        from posegraph_map.paper_method import merged_cloud, paper_method
+
+        result, truth = self.result, self.truth
+        g, s = result.graph, result.session
+        if key == "posegraph_map":
+            codes = _mapped_codes(g)
+            T, X, pts = g.T_world_colour_camera(), g.T_hand_camera, result.map_points  # the truth's cameras are the colour camera's, as hand_eye.yaml is
+        else:
+            paper = paper_method(s, result.front_end)
+            codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
+            T, X, pts = paper.T_world_camera, s.T_hand_camera, merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
+        wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the method's maps
+        # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
+        held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
+        return {
             "qr": ev.qr_accuracy(codes, truth.qr_codes),
             "hand_eye": ev.pose_accuracy(X, truth.T_hand_camera),
             "cameras": ev.camera_accuracy(T, truth.T_world_camera),
             "map": ev.map_accuracy(pts, wall) if wall is not None else {},
             **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall, held),
         }
+
+
+def _mapped_codes(graph) -> list:
+    from posegraph_map import evaluation as ev
+
+    return [ev.MappedCode(l.text, l.p_world, l.cov_world, l.key) for l in graph.landmarks]
+
+
+def accuracy(result, truth: Truth) -> dict:
+    """posegraph-map and the paper's method against the truth, side by side (the two methods scored at once, on two
+    forked processes when ``config.workers`` allows: the same figures)."""
+    from posegraph_map.executors import LocalExecutor
+
+    g, s = result.graph, result.session
+    ours_codes = _mapped_codes(g)
+    executor = LocalExecutor(min(len(METHODS), result.config.workers), min_parallel=len(METHODS))
+    out = dict(zip(METHODS, executor.map(_MethodScore(result, truth), METHODS, chunksize=1)))
     out["posegraph_map"]["sigma_consistency"] = graph_sigma_consistency(s, truth, ours_codes, g)
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
                   "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},

@@ -1,0 +1,41 @@
+"""report.json's accuracy: the two methods scored on two forked processes give the figures of one process."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def small_paper_run(tmp_path_factory):
+    from posegraph_map.pipeline import run
+    from posegraph_map.simulator import simulate
+    from posegraph_map.simulator.config import load_scenario
+
+    base = tmp_path_factory.mktemp("report-parallel")
+    data = load_scenario("paper").model_dump(mode="json")
+    data["name"] = "paper-small"
+    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 40]
+    data["captures"]["far_per_station"] = 6
+    data["imaging"]["resolution"] = "640x480"
+    (base / "paper-small.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    simulate(base / "paper-small.yaml", base / "session", seed=5)
+    return base / "session", run(base / "session", base / "out")
+
+
+def test_parallel_accuracy_equals_the_serial_one(small_paper_run):
+    from posegraph_map.session import load_truth
+    from posegraph_map.stages.report import accuracy, json_default
+
+    session, result = small_paper_run
+    assert result.config.workers >= 2
+    truth = load_truth(session)
+    forked = accuracy(result, truth)
+    serial = accuracy(result.__class__(**{**result.__dict__, "config": result.config.model_copy(update={"workers": 1})}),
+                      truth)
+    assert forked["posegraph_map"]["map"]["points"] > 0 and forked["paper_method"]["qr"]["codes_found"] > 0
+    assert json.dumps(forked, default=json_default, sort_keys=True) == json.dumps(serial, default=json_default, sort_keys=True)
