@@ -131,7 +131,8 @@ def run_front_end(
     worker = FrontEndWorker(session, config, cache_context(session, config) if cache is not None else None)
     with progress.stage("front-end: QR codes and clouds", total=n) as advance:
         try:
-            results = executor.map(worker, range(n), on_done=advance, alongside=alongside)
+            # one capture a task: the last worker to finish waits for one capture, not for a chunk of several
+            results = executor.map(worker, range(n), chunksize=1, on_done=advance, alongside=alongside)
         except BrokenProcessPool:
             log.warning("a front-end worker process died; finishing the captures in this process")
             results = [worker(k) for k in range(n)]
