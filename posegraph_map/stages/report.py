@@ -118,11 +118,13 @@ class _MethodScore:
         g, s = result.graph, result.session
         if key == "posegraph_map":
             codes = _mapped_codes(g)
-            T, X, pts = g.T_world_colour_camera(), g.T_hand_camera, result.map_points  # the truth's cameras are the colour camera's, as hand_eye.yaml is
+            # the truth's cameras are the colour camera's, as hand_eye.yaml is
+            T, X, pts = g.T_world_colour_camera(), g.T_hand_camera, result.map_points
         else:
             paper = paper_method(s, result.front_end)
             codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
-            T, X, pts = paper.T_world_camera, s.T_hand_camera, merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
+            T, X = paper.T_world_camera, s.T_hand_camera
+            pts = merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
         wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the method's maps
         # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
         held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
