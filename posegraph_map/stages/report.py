@@ -6,6 +6,7 @@ headline figure X then has its ``paper_method_X`` counterpart in ``report["truth
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -150,7 +151,10 @@ def accuracy(result, truth: Truth) -> dict:
 
     g, s = result.graph, result.session
     ours_codes = _mapped_codes(g)
-    executor = LocalExecutor(min(len(METHODS), result.config.workers), min_parallel=len(METHODS))
+    # not forked beside a Ray driver (its client threads are no state to copy into a child)
+    ray = sys.modules.get("ray")
+    workers = 1 if ray is not None and ray.is_initialized() else min(len(METHODS), result.config.workers)
+    executor = LocalExecutor(workers, min_parallel=len(METHODS))
     out = dict(zip(METHODS, executor.map(_MethodScore(result, truth), METHODS, chunksize=1)))
     out["posegraph_map"]["sigma_consistency"] = graph_sigma_consistency(s, truth, ours_codes, g)
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
