@@ -47,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-stations", action="store_true", help="stations.enabled = false (capture edges across stations)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/posegraph-map-bench/station-diagnosis"))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--pair-information", action="store_true",
+                    help="per pair factor: the information the true wall shape gives in its weakest directions beside the "
+                         "measured one and the normal-noise model's, and the submaps' normal errors (truth/wall.ply)")
     ap.add_argument("--true-depth-scale", action="store_true",
                     help="diagnosis: use the simulated camera's true depth scale (truth/sensor_errors.yaml)")
     args = ap.parse_args(argv)
@@ -110,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             for lam, v in zip(vals, vecs.T):
                 if lam > 1e-9:
                     print(f"      direction {v} sigma {1e3 / np.sqrt(lam):.2f} error {float(v @ xi) * 1e3:.2f}")
+        if args.pair_information:
+            print_pair_information(session, front, g, links, truth, T_true, E, config=cfg)
         for p in links.pairs:
             print(f"  pair {p.a}-{p.b}: {p.overlap_m2:.2f} m^2, rank {p.geometry_rank}, shared {p.shared_codes}, "
                   f"undetermined {p.undetermined}")
@@ -175,6 +180,93 @@ def print_station_nees(g, truth, codes, T_world_base_fixed: np.ndarray, gz: dict
         per_station = ", ".join(f"{k}: {v['nees']:.0f}" for k, v in b["per_station"].items())
         print(f"station NEES mean (6 = honest): identifiable {a['nees_mean']:.1f}, scale-free {b['nees_mean']:.1f} "
               f"(scale-free per station {per_station})")
+
+
+def true_wall_normals(wall_ply: Path, points_world: np.ndarray) -> np.ndarray:
+    """Unit normals (N x 3, world) of the true wall mesh's faces nearest to ``points_world``."""
+    import open3d as o3d
+
+    mesh = o3d.t.io.read_triangle_mesh(str(wall_ply))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    ans = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points_world, np.float32)))
+    n = ans["primitive_normals"].numpy().astype(np.float64)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def pair_information_rows(sub_a, sub_b, T_a_b: np.ndarray, T_world_a_true: np.ndarray, wall_ply: Path, config) -> dict:
+    """What one station pair's registration sees against the truth, at ``T_a_b`` (the factor's estimate).
+
+    The overlap as ``register_station_pair`` crops and matches it; each match's true wall normal (``T_world_a_true``:
+    base a of the estimate in the world of the truth); the submaps' normal errors; and, in the directions the true
+    wall shape constrains least (the vertical shift projected out), the information that shape gives (the measured
+    points with the true normals) beside the information measured and the normal-noise model subtracted from it.
+    """
+    from posegraph_map.backend import stations as st
+    from posegraph_map.clouds import information as inf
+    from posegraph_map.clouds.registration import _match
+    from posegraph_map.geometry import invert, transform_points
+
+    cfg = config.stations
+    icp_cfg = st._icp_config(cfg)
+    reg = icp_cfg.registration
+    src = st._crop(sub_b.cloud, transform_points(invert(T_a_b), sub_a.cloud.points.astype(np.float64)), cfg.crop_margin_m)
+    tgt = st._crop(sub_a.cloud, transform_points(T_a_b, src.points.astype(np.float64)), cfg.crop_margin_m)
+    tree = st.cKDTree(tgt.points.astype(np.float64))
+    c = _match(tree, tgt, src.points.astype(np.float64), src.normals.astype(np.float64), T_a_b, reg.max_correspondence_end_m,
+               float(np.cos(reg.max_normal_angle_rad)), reg.huber_m)
+    p = src.points[c.src_idx].astype(np.float64)
+    q = tgt.points[c.tgt_idx].astype(np.float64)
+    n_i = tgt.normals[c.tgt_idx].astype(np.float64)
+    n_j = src.normals[c.src_idx].astype(np.float64) @ T_a_b[:3, :3].T
+    n_true = true_wall_normals(wall_ply, transform_points(T_world_a_true, q)) @ T_world_a_true[:3, :3]
+    n_true *= np.sign(np.einsum("ij,ij->i", n_true, n_i))[:, None]
+    dominant = np.median(n_true, axis=0)
+    dominant /= np.linalg.norm(dominant)
+    curved = np.degrees(np.arccos(np.clip(n_true @ dominant, -1, 1))) > 2.0
+
+    def angle_deg(n):
+        return np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, n_true)), -1, 1)))
+
+    J, w, sigma, factor = inf._residual_statistics(T_a_b, p, q, n_i, icp_cfg.information, cfg.submap_voxel_m, c.weights)
+    scale = 1.0 / sigma**2 / factor
+    H = (J * w[:, None]).T @ J
+    bias = inf.calibrated_noise_information(H, T_a_b, p, n_i, n_j, w) * scale
+    J_geo = inf.point_to_plane_jacobians(T_a_b, p, n_true)
+    H_geo = (J_geo * w[:, None]).T @ J_geo * scale
+    H = H * scale
+    D = inf.scale_matrix(inf._characteristic_length(p, icp_cfg.information))
+    B = np.eye(6)[:, :5]  # every direction but the vertical shift (base z), which no vertical wall constrains
+    vals, vecs = np.linalg.eigh(B.T @ D @ H_geo @ D @ B)
+    weakest = []
+    for lam, v in list(zip(vals, (B @ vecs).T))[:2]:
+        weakest.append((v, float(lam), float(v @ D @ H @ D @ v), float(v @ D @ bias @ D @ v)))
+    return {"matches": len(p), "curved_fraction": float(curved.mean()), "normal_error_a_deg": float(np.median(angle_deg(n_i))),
+            "normal_error_b_deg": float(np.median(angle_deg(n_j))),
+            "normal_error_a_curved_deg": float(np.median(angle_deg(n_i)[curved])) if curved.any() else float("nan"),
+            "normal_error_b_curved_deg": float(np.median(angle_deg(n_j)[curved])) if curved.any() else float("nan"),
+            "plane_rms_b_crop_mm": st.overlap_plane(src.points)[2] * 1e3, "plane_rms_matches_mm": st.overlap_plane(q)[2] * 1e3,
+            "weakest": weakest}
+
+
+def print_pair_information(session, front, g, links, truth, T_true: dict, E: np.ndarray, config) -> None:
+    """``pair_information_rows`` for every pair factor, on submaps rebuilt from the final within-station poses."""
+    from posegraph_map.backend.depth_scale import sensor_world_poses
+    from posegraph_map.backend.stations import station_submaps
+
+    station_of = {c.id: c.station for c in session.captures}
+    clouds = {cid: fe.cloud for cid, fe in front.items() if fe.cloud is not None}
+    subs = station_submaps(clouds, sensor_world_poses(g.T_world_camera, g.depth_scale),
+                           sensor_world_poses(g.T_world_base, g.depth_scale), station_of, config.stations)
+    print("pair information against the true wall (at each factor's estimate; information in its scaled tangent):")
+    for e in links.edges:
+        r = pair_information_rows(subs[e.a], subs[e.b], e.T_a_b, T_true[e.a] @ E, truth.wall_ply, config)
+        print(f"  {e.a}-{e.b}: {r['matches']} matches, {r['curved_fraction'] * 100:.0f} % on curved wall; overlap plane RMS "
+              f"{r['plane_rms_b_crop_mm']:.1f} mm (b's crop) / {r['plane_rms_matches_mm']:.1f} mm (matches); normal error "
+              f"median a {r['normal_error_a_deg']:.2f} deg, b {r['normal_error_b_deg']:.2f} deg (on the curved matches "
+              f"{r['normal_error_a_curved_deg']:.2f} / {r['normal_error_b_curved_deg']:.2f})")
+        for v, geo, measured, noise in r["weakest"]:
+            print(f"      direction {v}: true shape {geo:.3g}, measured {measured:.3g}, noise model {noise:.3g}")
 
 
 def with_true_depth_scale(session, folder: Path):
