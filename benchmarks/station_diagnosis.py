@@ -5,6 +5,7 @@
     python -m benchmarks.station_diagnosis /tmp/three --no-icp-edges       # without the capture ICP edges
     python -m benchmarks.station_diagnosis /tmp/three --no-stations        # capture edges across stations instead
     python -m benchmarks.station_diagnosis /tmp/three --true-depth-scale   # the camera's true depth scale (truth/)
+    python -m benchmarks.station_diagnosis /tmp/three --pair-information   # each pair's weak directions vs the true wall
 
 Prints, in the identifiable frame (the fixed base's unobservable z rotation / shift removed):
 every station's pose error in its own base axes (x along the wall, y into it, z up) beside its
@@ -18,7 +19,10 @@ seed 1: the chain's height). The front-end and the ICP
 edges are cached in ``--cache`` (reruns solve only the graph). ``--true-depth-scale`` replaces
 session.yaml's depth scale by the simulated camera's (``truth/sensor_errors.yaml``): a diagnosis
 of what that common-mode error (which a scan cannot determine) costs the pair factors, never a
-result of the method.
+result of the method. ``--pair-information`` rebuilds the submaps from the final within-station
+poses and gives, per pair factor at its estimate, what the true wall shape (``truth/wall.ply``)
+puts in its two least constrained directions beside what was measured and the normal-noise
+model the registration subtracts (``pair_information_rows``).
 """
 
 from __future__ import annotations
