@@ -201,28 +201,42 @@ def true_wall_normals(wall_ply: Path, points_world: np.ndarray) -> np.ndarray:
 def pair_information_rows(sub_a, sub_b, T_a_b: np.ndarray, T_world_a_true: np.ndarray, wall_ply: Path, config) -> dict:
     """What one station pair's registration sees against the truth, at ``T_a_b`` (the factor's estimate).
 
-    The overlap as ``register_station_pair`` crops and matches it; each match's true wall normal (``T_world_a_true``:
-    base a of the estimate in the world of the truth); the submaps' normal errors; and, in the directions the true
-    wall shape constrains least (the vertical shift projected out), the information that shape gives (the measured
-    points with the true normals) beside the information measured and the normal-noise model subtracted from it.
+    The overlap cropped and matched as the pair registration's final step does (crop margin, final gate, normal
+    agreement, Huber weights); each match's true wall normal (``T_world_a_true``: base a of the estimate in the world
+    of the truth); the submaps' normal errors; and, in the directions the true wall shape constrains least (the
+    vertical shift left out), the information that shape gives (the measured points with the true normals) beside the
+    information measured and the normal-noise model subtracted from it (``calibrated_noise_information``).
     """
-    from posegraph_map.backend import stations as st
-    from posegraph_map.clouds import information as inf
-    from posegraph_map.clouds.registration import _match
+    from scipy.spatial import cKDTree
+
+    from posegraph_map.backend.stations import overlap_plane
+    from posegraph_map.clouds.config import CloudConfig
+    from posegraph_map.clouds.information import (
+        calibrated_noise_information, debiased_edge_information, point_to_plane_jacobians, scale_matrix,
+    )
     from posegraph_map.geometry import invert, transform_points
 
-    cfg = config.stations
-    icp_cfg = st._icp_config(cfg)
-    reg = icp_cfg.registration
-    src = st._crop(sub_b.cloud, transform_points(invert(T_a_b), sub_a.cloud.points.astype(np.float64)), cfg.crop_margin_m)
-    tgt = st._crop(sub_a.cloud, transform_points(T_a_b, src.points.astype(np.float64)), cfg.crop_margin_m)
-    tree = st.cKDTree(tgt.points.astype(np.float64))
-    c = _match(tree, tgt, src.points.astype(np.float64), src.normals.astype(np.float64), T_a_b, reg.max_correspondence_end_m,
-               float(np.cos(reg.max_normal_angle_rad)), reg.huber_m)
-    p = src.points[c.src_idx].astype(np.float64)
-    q = tgt.points[c.tgt_idx].astype(np.float64)
-    n_i = tgt.normals[c.tgt_idx].astype(np.float64)
-    n_j = src.normals[c.src_idx].astype(np.float64) @ T_a_b[:3, :3].T
+    cfg, reg = config.stations, CloudConfig().registration
+
+    def crop(points: np.ndarray, near: np.ndarray) -> np.ndarray:
+        d, _ = cKDTree(near).query(points, k=1, distance_upper_bound=cfg.crop_margin_m)
+        return np.isfinite(d)
+
+    Pa, Na = sub_a.cloud.points.astype(np.float64), sub_a.cloud.normals.astype(np.float64)
+    Pb, Nb = sub_b.cloud.points.astype(np.float64), sub_b.cloud.normals.astype(np.float64)
+    keep_b = crop(Pb, transform_points(invert(T_a_b), Pa))
+    Pb, Nb = Pb[keep_b], Nb[keep_b]
+    keep_a = crop(Pa, transform_points(T_a_b, Pb))
+    Pa, Na = Pa[keep_a], Na[keep_a]
+    dist, idx = cKDTree(Pa).query(transform_points(T_a_b, Pb), k=1, distance_upper_bound=cfg.icp_end_gate_m)
+    ok = np.isfinite(dist)
+    p, q, n_i = Pb[ok], Pa[idx[ok]], Na[idx[ok]]
+    n_j = Nb[ok] @ T_a_b[:3, :3].T
+    agree = np.abs(np.einsum("ij,ij->i", n_i, n_j)) > np.cos(reg.max_normal_angle_rad)
+    p, q, n_i, n_j = p[agree], q[agree], n_i[agree], n_j[agree]
+    r = np.abs(np.einsum("ij,ij->i", n_i, transform_points(T_a_b, p) - q))
+    w = np.where(r <= reg.huber_m, 1.0, reg.huber_m / np.maximum(r, 1e-12))
+
     n_true = true_wall_normals(wall_ply, transform_points(T_world_a_true, q)) @ T_world_a_true[:3, :3]
     n_true *= np.sign(np.einsum("ij,ij->i", n_true, n_i))[:, None]
     dominant = np.median(n_true, axis=0)
@@ -232,14 +246,16 @@ def pair_information_rows(sub_a, sub_b, T_a_b: np.ndarray, T_world_a_true: np.nd
     def angle_deg(n):
         return np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n, n_true)), -1, 1)))
 
-    J, w, sigma, factor = inf._residual_statistics(T_a_b, p, q, n_i, icp_cfg.information, cfg.submap_voxel_m, c.weights)
-    scale = 1.0 / sigma**2 / factor
+    # the measured information's whitening (residual sigma, correlated-noise factor) and length, as the pair factor's
+    edge = debiased_edge_information(T_a_b, p, q, n_i, n_j @ T_a_b[:3, :3], CloudConfig().information, cfg.submap_voxel_m, w)
+    scale = 1.0 / edge.sigma_residual_m**2 / edge.sample_factor
+    J = point_to_plane_jacobians(T_a_b, p, n_i)
     H = (J * w[:, None]).T @ J
-    bias = inf.calibrated_noise_information(H, T_a_b, p, n_i, n_j, w) * scale
-    J_geo = inf.point_to_plane_jacobians(T_a_b, p, n_true)
+    bias = calibrated_noise_information(H, T_a_b, p, n_i, n_j, w) * scale
+    J_geo = point_to_plane_jacobians(T_a_b, p, n_true)
     H_geo = (J_geo * w[:, None]).T @ J_geo * scale
     H = H * scale
-    D = inf.scale_matrix(inf._characteristic_length(p, icp_cfg.information))
+    D = scale_matrix(edge.truncated.length_m)
     B = np.eye(6)[:, :5]  # every direction but the vertical shift (base z), which no vertical wall constrains
     vals, vecs = np.linalg.eigh(B.T @ D @ H_geo @ D @ B)
     weakest = []
@@ -249,7 +265,7 @@ def pair_information_rows(sub_a, sub_b, T_a_b: np.ndarray, T_world_a_true: np.nd
             "normal_error_b_deg": float(np.median(angle_deg(n_j))),
             "normal_error_a_curved_deg": float(np.median(angle_deg(n_i)[curved])) if curved.any() else float("nan"),
             "normal_error_b_curved_deg": float(np.median(angle_deg(n_j)[curved])) if curved.any() else float("nan"),
-            "plane_rms_b_crop_mm": st.overlap_plane(src.points)[2] * 1e3, "plane_rms_matches_mm": st.overlap_plane(q)[2] * 1e3,
+            "plane_rms_b_crop_mm": overlap_plane(Pb)[2] * 1e3, "plane_rms_matches_mm": overlap_plane(q)[2] * 1e3,
             "weakest": weakest}
 
 
