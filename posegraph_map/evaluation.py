@@ -243,7 +243,8 @@ class HeldHandEye:
 
 HELD_RANK_FRACTION = 0.01
 """A combination of the held coordinates that moves the cameras, beyond what the gauge does, by less than this
-fraction of what the most effective one does is left to the gauge (truncated SVD): a held direction that moves every
+fraction of what the most effective one does before the gauge's share is taken out (``||Ac||_2``, the unprojected
+size) is left to the gauge (truncated SVD): a held direction that moves every
 camera along the base's z axis is the gauge's shift, up to the hand's few-millidegree turns, and fitting it apart
 would fit noise (a 5 mm held error there changes the cameras' residuals by 0.05 mm)."""
 
@@ -356,13 +357,22 @@ def _fit_with_held(C: np.ndarray, Ct: np.ndarray, J: np.ndarray, with_scale: boo
         Q = np.linalg.qr(Ag)[0]
         Pc = Ac - Q @ (Q.T @ Ac)  # what c does that the gauge cannot
         rhs = -(r - Q @ (Q.T @ r)) + Pc @ x[n:]  # for the new c itself: none along the dropped combinations
-        c = np.linalg.pinv(Pc, rcond=HELD_RANK_FRACTION) @ rhs
+        c = _truncated_solve(Pc, rhs, HELD_RANK_FRACTION * np.linalg.norm(Ac, 2))
         dg = np.linalg.lstsq(Ag, -(r + Ac @ (c - x[n:])), rcond=None)[0]
         step = np.concatenate([dg, c - x[n:]])
         x = x + step
         if np.max(np.abs(step)) < 1e-12:
             break
     return x
+
+
+def _truncated_solve(A: np.ndarray, b: np.ndarray, floor: float) -> np.ndarray:
+    """Least-norm least squares ``A x = b`` with the singular values of ``A`` below ``floor`` (an absolute size)
+    dropped: the held coordinates' projection is truncated against what they do unprojected (``||Ac||``), not against
+    its own largest singular value, which is itself ~0 when every held direction is gauge-like."""
+    U, s, Vt = np.linalg.svd(A, full_matrices=False)
+    keep = s > floor
+    return Vt[keep].T @ ((U[:, keep].T @ b) / s[keep])
 
 
 def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale: bool,

@@ -182,3 +182,23 @@ def test_the_estimators_own_frame_on_a_pure_translation_scene_removes_the_plante
     oracle = without_base_z_gauge(oracle_codes, truth, oracle_cams, scene.truth_T_world_camera, T_wb)
     assert abs(out["qr_rmse_mm"] - oracle["qr_rmse_mm"]) < 0.15
     assert abs(out["camera_position_median_mm"] - oracle["camera_position_median_mm"]) < 0.15
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 1e-5 * 180 / np.pi, 1e-3 * 180 / np.pi, 0.05])
+def test_a_held_direction_along_the_base_z_axis_is_left_to_the_gauge_and_not_fitted_to_the_cameras_noise(turn_deg):
+    """Camera y is the base's z axis here: holding it alone gives the fit a direction the gauge's shift already has
+    (up to the hand's small turns). The held coordinate must not be fitted to 0.3 mm camera noise (review item 1:
+    the truncation was relative to the projected singular values alone, and this removed ~390 m)."""
+    rng = np.random.default_rng(26)
+    T_wb, codes, hands, X = _wall(rng, turn_rad=np.radians(turn_deg))
+    cams_true = {i: T @ X for i, T in hands.items()}
+    cams_est = {i: make_T(T[:3, :3], T[:3, 3] + rng.normal(0, 3e-4, 3)) for i, T in cams_true.items()}
+    est = [MappedCode(c.text, c.center_world + rng.normal(0, 3e-4, 3)) for c in codes]
+    held_y = HeldHandEye(TRANSLATION_NAMES[1:2], _translation_functionals((1,)))
+    plain = without_base_z_gauge(est, codes, cams_est, cams_true, T_wb)
+    for frame in (without_base_z_gauge, without_unobservable_scale):
+        out = frame(est, codes, cams_est, cams_true, T_wb, held=held_y)
+        assert np.linalg.norm(out["removed_held_hand_eye_translation_mm"]) < 1.0
+        assert abs(out["removed_shift_along_base_z_mm"]) < 1.0
+        # nothing fitted to the noise: the cameras' figure is the gauge's own, not below it
+        assert out["camera_position_median_mm"] > 0.9 * plain["camera_position_median_mm"]
