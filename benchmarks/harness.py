@@ -107,7 +107,7 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
         outcomes.append(bl.ablation_outcome(full, ab, front_s))
     g = full.graph
     # the hand-eye directions the motion cannot determine, as the full graph reports them: one frame for every row
-    held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
+    held = ev.HeldHandEye.from_graph(g)
     rows = [evaluate(o, truth, session, held) for o in outcomes]
     ours_codes = outcomes[0].codes
     honesty = graph_sigma_consistency(session, truth, ours_codes, g)  # as report.json scores it

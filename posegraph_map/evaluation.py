@@ -216,6 +216,8 @@ class HeldHandEye:
     names: tuple[str, ...]
     functionals: np.ndarray  # 6 x k
     generator: np.ndarray | None = None  # 6 x k; None: the least-norm one, ``F (F^T F)^-1``
+    ratios: tuple[float, ...] = ()  # each direction's posterior / prior sigma in the unlocked graph (() not known)
+    kept: tuple[tuple[str, float], ...] = ()  # directions the graph held but too determined to remove (name, ratio)
 
     def __post_init__(self):
         if self.generator is None:
@@ -236,9 +238,57 @@ class HeldHandEye:
         F = np.asarray(frame.functionals, float)
         return cls(tuple(frame.directions), adjoint(D).T @ F, adjoint(invert(D)) @ F @ np.linalg.inv(F.T @ F))
 
+    @classmethod
+    def from_graph(cls, g) -> "HeldHandEye | None":
+        """From a ``GraphResult``: the directions it held (``from_frame``) whose posterior / prior sigma ratio in the
+        unlocked graph is at least ``HELD_RATIO_MIN``; the others are scored as estimated (``kept``). None: nothing to
+        remove."""
+        frame = g.identifiable
+        if frame is None or frame.functionals is None or np.size(frame.functionals) == 0:
+            return None
+        F = np.asarray(frame.functionals, float)
+        obs = g.hand_eye_observability or {}
+        threshold = obs.get("threshold_ratio")
+        # the graph held the eigen-directions above its threshold, in eigh's (ascending) order: F's columns
+        ratios = [float(r) for r in obs.get("eigen_ratios", []) if threshold is None or r > threshold]
+        if len(ratios) != F.shape[1]:
+            return cls.from_frame(frame, g.T_depth_colour)  # ratios unknown: every held direction removed
+        names = list(frame.directions) if len(frame.directions) == F.shape[1] else [_held_name(f) for f in F.T]
+        keep = [j for j, r in enumerate(ratios) if r >= HELD_RATIO_MIN]
+        if len(keep) < F.shape[1]:
+            names = [_held_name(f) for f in F.T]  # the frame names the span; a part of it needs each column's name
+        kept = tuple((names[j], ratios[j]) for j in range(F.shape[1]) if j not in keep)
+        if not keep:
+            return None
+        from posegraph_map.backend.identifiable import IdentifiableFrame
+
+        sub = IdentifiableFrame([names[j] for j in keep], F[:, keep], np.zeros((6, 6)), np.zeros((6, len(keep))))
+        held = cls.from_frame(sub, g.T_depth_colour)
+        return cls(held.names, held.functionals, held.generator, tuple(ratios[j] for j in keep), kept)
+
+    def described(self) -> list[dict]:
+        """The directions removed, each with its posterior / prior sigma ratio (None: not known), for report.json."""
+        r = list(self.ratios) if len(self.ratios) == len(self.names) else [None] * len(self.names)
+        return [{"name": n, "posterior_over_prior_sigma": v} for n, v in zip(self.names, r)]
+
     def removed_from(self, xi: np.ndarray) -> np.ndarray:
         """A hand-eye error (tangent) with its held coordinates removed: ``xi - generator functionals^T xi``."""
         return np.asarray(xi, float) - self.generator @ (self.functionals.T @ np.asarray(xi, float))
+
+
+HELD_RATIO_MIN = 0.95
+"""A held hand-eye direction is removed from the scored figures only when its posterior / prior sigma ratio ``r`` in
+the unlocked graph is at least this. Chosen a priori, not fitted: the data's information there is ``1/r^2 - 1`` of the
+prior's, so at 0.95 the data could have removed at most ``1 - r^2`` ~ 10 % of a prior-sized error along it; what the
+frame forgives is then (nearly) all inseparable. The graph's own threshold to hold a direction (``observability_ratio``
+0.5) lets the data carry up to 3x the prior's information: 75 % of such an error would be separable, and scored."""
+
+
+def _held_name(f: np.ndarray) -> str:
+    """A readable name of one held functional (its dominant tangent axes, as the graph names its directions)."""
+    from posegraph_map.backend.graph import _direction_name
+
+    return _direction_name(np.asarray(f, float))
 
 
 HELD_RANK_FRACTION = 0.01
@@ -402,7 +452,8 @@ def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_wor
         C, P = C + D, _follow(P, follow)
         removed = held.generator @ c
         gauge_only = _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale)
-        held_out = {"held_hand_eye_directions": list(held.names),
+        held_out = {"held_hand_eye_directions": held.described(),
+                    "held_hand_eye_kept": [{"name": n, "posterior_over_prior_sigma": r} for n, r in held.kept],
                     # nothing hidden: the same frame without the held directions removed (as before they were)
                     "with_held_hand_eye": {k_: gauge_only[k_] for k_ in ("qr_rmse_mm", "camera_position_median_mm",
                                                                          "map_median_mm", "map_p95_mm") if k_ in gauge_only},

@@ -59,7 +59,7 @@ def test_a_planted_hand_eye_translation_on_a_hand_that_never_turns_is_removed_wi
     assert plain["camera_position_median_mm"] > 1.5 and plain["qr_rmse_mm"] > 1.5  # the gauge alone cannot remove it
     assert out["camera_position_median_mm"] < 0.05
     assert out["qr_rmse_mm"] < 1.5 * 0.3 * np.sqrt(3)  # the codes' own noise is all that is left
-    assert out["held_hand_eye_directions"] == list(TRANSLATION_NAMES)
+    assert [d["name"] for d in out["held_hand_eye_directions"]] == list(TRANSLATION_NAMES)
     # what was removed is the planted offset, up to its share along the base's z axis, which the gauge's shift keeps
     R_wc = cams_est[0][:3, :3]  # every camera's, the hand never turns
     removed_world = R_wc @ np.array(out["removed_held_hand_eye_translation_mm"]) * 1e-3
@@ -162,8 +162,9 @@ def test_the_estimators_own_frame_on_a_pure_translation_scene_removes_the_plante
                        arm_sigma_translation_m=2e-4, arm_sigma_rotation_rad=np.radians(0.02))
     result = refine_graph(scene.captures, scene.stations, scene.T_hand_camera_nominal, scene.qr, scene.edges,
                           BackendConfig(variance_components=False, outlier_refit_rounds=0, camera_model=False))
-    held = HeldHandEye.from_frame(result.identifiable, getattr(result, "T_depth_colour", None))
+    held = HeldHandEye.from_graph(result)
     assert held is not None and len(held.names) == 3
+    assert len(held.ratios) == 3 and min(held.ratios) >= 0.95 and held.kept == ()
     codes = [MappedCode(lm.text, lm.p_world, lm.cov_world, lm.key) for lm in result.landmarks]
     truth = [QRTruth(t, 0.05, p, np.array([0.0, -1.0, 0.0])) for t, p in scene.truth_landmarks.items()]
     T_wb = scene.stations[0].T_world_base
@@ -202,3 +203,35 @@ def test_a_held_direction_along_the_base_z_axis_is_left_to_the_gauge_and_not_fit
         assert abs(out["removed_shift_along_base_z_mm"]) < 1.0
         # nothing fitted to the noise: the cameras' figure is the gauge's own, not below it
         assert out["camera_position_median_mm"] > 0.9 * plain["camera_position_median_mm"]
+
+
+def test_only_held_directions_the_data_left_near_their_prior_are_removed_and_their_ratios_are_recorded():
+    """The graph holds a direction once its posterior sigma is above half the prior's; the frame removes only those
+    left at >= HELD_RATIO_MIN of it (review item 2): a held x at 0.6 (the data carry 1.8x the prior's information
+    there) is scored, y and z at 0.99 are removed; report.json records each ratio."""
+    from types import SimpleNamespace
+
+    from posegraph_map.evaluation import HELD_RATIO_MIN
+
+    rng = np.random.default_rng(27)
+    T_wb, codes, hands, X = _wall(rng)
+    _, cams_true, cams_est, est = _estimate(rng, codes, hands, X, np.array([0.004, 0.0, 0.003]))
+    frame = IdentifiableFrame(list(TRANSLATION_NAMES), _translation_functionals(), np.eye(6), np.zeros((6, 3)))
+    g = SimpleNamespace(identifiable=frame, T_depth_colour=np.eye(4),
+                        hand_eye_observability={"eigen_ratios": [0.01, 0.02, 0.03, 0.6, 0.99, 0.995], "threshold_ratio": 0.5})
+    held = HeldHandEye.from_graph(g)
+    assert HELD_RATIO_MIN == 0.95
+    assert held.names == TRANSLATION_NAMES[1:] and held.ratios == (0.99, 0.995)
+    assert held.kept == ((TRANSLATION_NAMES[0], 0.6),)
+    out = without_base_z_gauge(est, codes, cams_est, cams_true, T_wb, held=held)
+    assert out["camera_position_median_mm"] > 1.5  # the 4 mm along x stays in the figures (the gauge takes a share)
+    assert out["held_hand_eye_directions"] == [{"name": n, "posterior_over_prior_sigma": r}
+                                               for n, r in zip(TRANSLATION_NAMES[1:], (0.99, 0.995))]
+    assert out["held_hand_eye_kept"] == [{"name": TRANSLATION_NAMES[0], "posterior_over_prior_sigma": 0.6}]
+    # all near 1: all removed; none near 1: nothing removed (the gauge alone)
+    g.hand_eye_observability["eigen_ratios"] = [0.01, 0.02, 0.03, 0.97, 0.99, 0.995]
+    every = HeldHandEye.from_graph(g)
+    assert every.names == TRANSLATION_NAMES
+    assert without_base_z_gauge(est, codes, cams_est, cams_true, T_wb, held=every)["camera_position_median_mm"] < 0.05
+    g.hand_eye_observability["eigen_ratios"] = [0.01, 0.02, 0.03, 0.6, 0.7, 0.8]
+    assert HeldHandEye.from_graph(g) is None

@@ -128,7 +128,7 @@ class _MethodScore:
             pts = merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
         wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the method's maps
         # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
-        held = ev.HeldHandEye.from_frame(g.identifiable, getattr(g, "T_depth_colour", None))
+        held = ev.HeldHandEye.from_graph(g)
         return {
             "qr": ev.qr_accuracy(codes, truth.qr_codes),
             "hand_eye": ev.pose_accuracy(X, truth.T_hand_camera),
