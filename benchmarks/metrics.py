@@ -53,19 +53,32 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None, held: "ev.HeldH
                                          held=held)
     g, he = extra.get("without_unobservable_base_z", {}), extra.get("hand_eye_identifiable", {})
     row.update(gauge_free_qr_rmse_mm=g.get("qr_rmse_mm", nan), gauge_free_camera_median_mm=g.get("camera_position_median_mm", nan),
-               gauge_free_map_p95_mm=g.get("map_p95_mm", nan), identifiable_hand_eye_mm=he.get("translation_mm", nan),
+               gauge_free_map_p95_mm=g.get("map_p95_mm", nan),
+               # NaN where the held directions cover the translation: not scored (``translation``: "held: not scored")
+               identifiable_hand_eye_mm=_number(he.get("translation_mm", nan)),
                identifiable_hand_eye_deg=he.get("rotation_deg", nan),
                held_hand_eye=_held_label(he.get("held", [])),
                gauge_free_wall_within_10mm=g.get("map_wall_within_10mm_fraction", nan),
                gauge_rotation_deg=g.get("removed_rotation_about_base_z_deg", nan),
-               gauge_shift_mm=g.get("removed_shift_along_base_z_mm", nan))
+               gauge_shift_mm=g.get("removed_shift_along_base_z_mm", nan),
+               gauge_free_removed_held_translation_mm=_norm_mm(g.get("removed_held_hand_eye_translation_mm")))
     sf = extra.get("without_unobservable_scale", {})
     row.update(scale_free_qr_rmse_mm=sf.get("qr_rmse_mm", nan), scale_free_camera_median_mm=sf.get("camera_position_median_mm", nan),
                scale_free_map_p95_mm=sf.get("map_p95_mm", nan),
                scale_free_wall_within_10mm=sf.get("map_wall_within_10mm_fraction", nan),
-               removed_scale_percent=sf.get("removed_scale_percent", nan))
+               removed_scale_percent=sf.get("removed_scale_percent", nan),
+               scale_free_removed_held_translation_mm=_norm_mm(sf.get("removed_held_hand_eye_translation_mm")))
     row["detail"] = outcome.detail
     return row
+
+
+def _number(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def _norm_mm(v) -> float:
+    """The norm of the held hand-eye translation a frame removed (mm), NaN when it removed none."""
+    return float(np.linalg.norm(v)) if v is not None else float("nan")
 
 
 def _held_label(names: list[str]) -> str:

@@ -63,6 +63,8 @@ def accuracy_table(rows: list[dict]) -> str:
             elif key == "method":
                 name = f"**{r['method']}**" if r["family"] == "posegraph-map" else r["method"]
                 cells.append(name + (f" (failed: {r['error'][:60]})" if r.get("error") else ""))
+            elif key == "identifiable_hand_eye_mm":
+                cells.append(_hand_eye_mm(r))
             else:
                 cells.append(_f(r.get(key), digits))
         body.append(cells)
@@ -587,8 +589,8 @@ def per_seed_section(results: dict) -> list[str]:
           "within 1.5× of that.", ""]
     header = ["scenario", "seed", "QR RMSE mm", "QR gauge-free mm", "QR scale-free mm", "paper method QR gauge-free / "
               "scale-free mm", "× paper gauge-free / scale-free", "camera median gauge-free / scale-free mm",
-              "hand-eye vs identifiable mm / °", "map p95 gauge-free / scale-free mm", "wall within 10 mm scale-free",
-              "scale removed %"]
+              "hand-eye vs identifiable mm / °", "held hand-eye translation removed gauge-free / scale-free mm",
+              "map p95 gauge-free / scale-free mm", "wall within 10 mm scale-free", "scale removed %"]
     sigma_header = ["scenario", "seed", "frame", "σ-consistency QR", "σ-consistency camera positions",
                     "σ-consistency camera rotations", "σ-consistency hand-eye translation; rotation"]
     frames = (("identifiable", "identifiable"), ("scale_free", "scale-free"))
@@ -608,9 +610,12 @@ def per_seed_section(results: dict) -> list[str]:
                 if acc.get("sigma_consistency", {}).get(name):
                     sigma_rows.append([f"`{scenario}`", seed, label, *_sigma_cells(z[name])])
         if len(keep) > 1:
-            mean = lambda key: float(np.nanmean([o.get(key, float("nan")) for o, *_ in keep]))  # noqa: E731
-            pmean = lambda key: float(np.nanmean([p.get(key, float("nan")) for _, p, *_ in keep if p]))  # noqa: E731
-            rows.append(_seed_row(scenario, "**mean**", {k_: mean(k_) for k_ in keep[0][0] if _numeric(keep[0][0][k_])},
+            mean = lambda key: _nanmean([o.get(key, float("nan")) for o, *_ in keep])  # noqa: E731
+            pmean = lambda key: _nanmean([p.get(key, float("nan")) for _, p, *_ in keep if p])  # noqa: E731
+            labels = {o.get("held_hand_eye", "") for o, *_ in keep}
+            held_label = {"held_hand_eye": labels.pop()} if len(labels) == 1 else {}  # the same held set on every seed
+            rows.append(_seed_row(scenario, "**mean**",
+                                  {**{k_: mean(k_) for k_ in keep[0][0] if _numeric(keep[0][0][k_])}, **held_label},
                                   {k_: pmean(k_) for k_ in (keep[0][1] or {}) if _numeric(keep[0][1][k_])} if keep[0][1] else None,
                                   float(np.nanmean([x[2] for x in keep])), float(np.nanmean([x[3] for x in keep]))))
             for name, label in frames:
@@ -622,6 +627,12 @@ def per_seed_section(results: dict) -> list[str]:
         if sigma_rows:
             md += [table(sigma_header, sigma_rows), ""]
     return md
+
+
+def _nanmean(values: list[float]) -> float:
+    """The mean of the finite values, NaN when there is none (a figure not scored on any seed, e.g. a held one)."""
+    v = np.asarray(values, float)
+    return float(np.mean(v[np.isfinite(v)])) if np.any(np.isfinite(v)) else float("nan")
 
 
 def _numeric(v) -> bool:
@@ -636,10 +647,19 @@ def _seed_row(scenario: str, seed, ours: dict, paper: dict | None, k: float, k_s
             f"{_f(g(paper, 'gauge_free_qr_rmse_mm'), 2)} / {_f(g(paper, 'scale_free_qr_rmse_mm'), 2)}" if paper else "–",
             f"{_f(k, 1)} / {_f(k_sf, 1)}",
             f"{_f(ours['gauge_free_camera_median_mm'], 2)} / {_f(g(ours, 'scale_free_camera_median_mm'), 2)}",
-            f"{_f(ours['identifiable_hand_eye_mm'], 2)} / {_f(ours['identifiable_hand_eye_deg'], 3)}"
+            f"{_hand_eye_mm(ours)} / {_f(ours['identifiable_hand_eye_deg'], 3)}"
             + (f" ({ours['held_hand_eye']} held)" if ours.get("held_hand_eye") else ""),
+            f"{_f(g(ours, 'gauge_free_removed_held_translation_mm'), 2)} / "
+            f"{_f(g(ours, 'scale_free_removed_held_translation_mm'), 2)}" if ours.get("held_hand_eye") else "–",
             f"{_f(ours['gauge_free_map_p95_mm'], 2)} / {_f(g(ours, 'scale_free_map_p95_mm'), 2)}",
             _percent(g(ours, "scale_free_wall_within_10mm")), _f(g(ours, "removed_scale_percent"), 3)]
+
+
+def _hand_eye_mm(row: dict) -> str:
+    """The identifiable hand-eye translation error, or ``held`` where the held directions cover the translation (not
+    scored: 0 by construction)."""
+    v = row.get("identifiable_hand_eye_mm", float("nan"))
+    return "held" if not math.isfinite(v) and row.get("held_hand_eye") == "translation" else _f(v, 2)
 
 
 def _percent(fraction: float) -> str:

@@ -271,6 +271,14 @@ class HeldHandEye:
         r = list(self.ratios) if len(self.ratios) == len(self.names) else [None] * len(self.names)
         return [{"name": n, "posterior_over_prior_sigma": v} for n, v in zip(self.names, r)]
 
+    @property
+    def holds_translation(self) -> bool:
+        """Whether the held coordinates span every hand-eye translation: what is left of a translation error after
+        removing them is then 0 by construction, not a measurement, and is not scored."""
+        Gt = np.asarray(self.generator, float)[3:]
+        s = np.linalg.svd(Gt, compute_uv=False)
+        return bool(len(s) == 3 and s[-1] > 1e-6 * s[0])
+
     def removed_from(self, xi: np.ndarray) -> np.ndarray:
         """A hand-eye error (tangent) with its held coordinates removed: ``xi - generator functionals^T xi``."""
         return np.asarray(xi, float) - self.generator @ (self.functionals.T @ np.asarray(xi, float))
@@ -529,7 +537,10 @@ def identifiable_accuracy(
         if X_id is not None:
             out["hand_eye_identifiable"] = pose_accuracy(T_hand_camera, X_id)
             if held is not None:
-                out["hand_eye_identifiable"] = {**pose_accuracy(held_removed_hand_eye(T_hand_camera, X_id, held), X_id),
+                scored = pose_accuracy(held_removed_hand_eye(T_hand_camera, X_id, held), X_id)
+                if held.holds_translation:  # nothing left to score: 0 by construction is not a met target
+                    scored = {**scored, "translation_mm": None, "translation": "held: not scored"}
+                out["hand_eye_identifiable"] = {**scored,
                                                 "held": list(held.names),
                                                 "with_held_translation_mm": out["hand_eye_identifiable"]["translation_mm"],
                                                 "with_held_rotation_deg": out["hand_eye_identifiable"]["rotation_deg"]}

@@ -227,3 +227,27 @@ def test_scaling_ratio_divides_the_big_point_by_the_small_one_and_each_by_its_fl
     small["stages"].pop("only big", None)
     assert "only big" not in ratios(big, small)  # a stage only one point has gives no ratio
     assert "time(1000) / time(100)" in format_report(big, small)
+
+
+def test_a_held_hand_eye_translation_prints_as_held_not_as_a_met_zero_and_the_removed_translation_is_tabled(tmp_path):
+    """Review items 3 and 4: where the held directions cover the translation it is not scored (NaN in the row,
+    ``held`` in the cells, in the mean too); the norm of the held translation each frame removed is in its column."""
+    out = tmp_path / "BENCH.md"
+    points = {}
+    for seed, removed in (("0", (4.9, 2.1)), ("1", (6.1, 3.0))):
+        p = _seed_point(2.0, [1.0, 1.0, 1.0])
+        p["rows"][0].update(identifiable_hand_eye_mm=float("nan"), held_hand_eye="translation",
+                            gauge_free_removed_held_translation_mm=removed[0],
+                            scale_free_removed_held_translation_mm=removed[1])
+        points[seed] = p
+    results = {"meta": {"date_utc": "now", "commit": "abc", "options": {"seed": 0, "extra_seeds": [0, 1], "seeds_only": True}},
+               "accuracy": {}, "accuracy_seeds": {"degenerate": points}}
+    rp.write_accuracy_sections(results, out, tmp_path / "docs")
+    seeds = out.read_text()
+    assert "| held / 0.050 (translation held) | 4.90 / 2.10 |" in seeds
+    assert "| held / 0.050 (translation held) | 6.10 / 3.00 |" in seeds
+    assert "| held / 0.050 (translation held) | 5.50 / 2.55 |" in seeds  # the mean row: held, and the removed mean
+    assert "0.00 / 0.050" not in seeds and "nan" not in seeds
+    # a scenario that holds nothing has no removed translation: a dash, and its hand-eye figure as before
+    table = rp.accuracy_table([{**_seed_point(2.0, [1.0])["rows"][0]}])
+    assert "| 0.50 |" in table

@@ -235,3 +235,34 @@ def test_only_held_directions_the_data_left_near_their_prior_are_removed_and_the
     assert without_base_z_gauge(est, codes, cams_est, cams_true, T_wb, held=every)["camera_position_median_mm"] < 0.05
     g.hand_eye_observability["eigen_ratios"] = [0.01, 0.02, 0.03, 0.6, 0.7, 0.8]
     assert HeldHandEye.from_graph(g) is None
+
+
+def test_a_held_translation_is_not_scored_and_the_row_gives_the_removed_translations_norm(monkeypatch):
+    """Review items 3 and 4: with every translation held, ``hand_eye_identifiable.translation_mm`` is None ("held: not
+    scored"), not a 0 that reads as a met target; the benchmark row has NaN there and the removed translation's norm."""
+    from types import SimpleNamespace
+
+    from benchmarks.metrics import _norm_mm, _number
+    from posegraph_map.evaluation import identifiable_accuracy
+
+    assert HeldHandEye(TRANSLATION_NAMES, _translation_functionals()).holds_translation
+    assert not HeldHandEye(TRANSLATION_NAMES[:2], _translation_functionals((0, 1))).holds_translation
+    X_id = make_T(Rz(np.pi), [0.0, 0.055, -0.065])
+    X_est = X_id @ se3_exp(np.array([0.0, 0.0, 0.001, 0.004, -0.002, 0.003]))
+    fake = SimpleNamespace(stations={}, has_joints=True)
+    truth = SimpleNamespace(arm_yaml="arm.yaml", T_hand_camera=X_id)
+    import posegraph_map.evaluation as ev
+    import posegraph_map.kinematics as kin
+
+    monkeypatch.setattr(ev, "identifiable_hand_eye", lambda X, arm_nominal, arm_true: X)  # no last-joint error
+    monkeypatch.setattr(kin, "load_arm", lambda path: None)
+    fake.load_arm = lambda: None
+    every = identifiable_accuracy(fake, truth, [], {}, X_est, held=HeldHandEye(TRANSLATION_NAMES, _translation_functionals()))
+    two = identifiable_accuracy(fake, truth, [], {}, X_est,
+                                held=HeldHandEye(TRANSLATION_NAMES[:2], _translation_functionals((0, 1))))
+    he = every["hand_eye_identifiable"]
+    assert he["translation_mm"] is None and he["translation"] == "held: not scored"
+    assert he["with_held_translation_mm"] > 5.0 and he["rotation_deg"] > 0.05  # the rotation is still scored
+    assert np.isnan(_number(he["translation_mm"]))
+    assert abs(two["hand_eye_identifiable"]["translation_mm"] - 3.0) < 0.05  # z's 3 mm is scored where z is not held
+    assert _norm_mm([3.0, -4.0, 0.0]) == 5.0 and np.isnan(_norm_mm(None))
