@@ -13,12 +13,19 @@ The argument: one seed's figure is the mean of ``e^2 / sigma^2`` over its items 
 hand-eye). With honest sigmas each term has mean 1; the items of one seed share the seed's common errors (one
 depth-scale draw, one registration), so a seed is worth between 1 and n independent chi-square(1) terms. With
 ``k`` of them a seed's figure is ``chi2_k / k`` and the mean of N seeds ``chi2_{Nk} / (Nk)``. ``k`` is taken
-from the spread of the per-seed figures (``var = 2 m^2 / k``, at least 1, at most the items per seed). The
+from the spread of the per-seed figures (``var = 2 m^2 / k``, at least 1, at most the items per seed: the codes
+posegraph-map found, the captures, 1 for the hand-eye; uncapped for a run's report.json, which has no counts). The
 ``chance`` is the one-sided tail ``P(chi2_{Nk} / (Nk) <= mean)`` below 1 (above it: ``>=``); ``chance_k1`` the
 same with ``k = 1`` (every item of a seed one draw: the most lenient reading). ``k`` from the spread of eight
 seeds is itself noisy and errs high, so ``chance`` alone calls about 15 % of honest axes off at 0.05
 (``tests/test_bench_sigma_seeds.py``); an axis below 0.05 in both is conservative (or overconfident) beyond
-what the seeds' draws explain (honest axes: under 5 % of the time; sigmas twice too large: over 60 %).
+what the seeds' draws explain (honest axes: under 5 % of the time; sigmas twice too large: over 60 %). As
+``k >= 1``, ``chance <= chance_k1`` wherever ``chance_k1`` is small (a mean far from 1; near 1 either can be the
+larger), so that verdict is ``chance_k1``'s alone: ``chance`` says how much less likely such a mean is if a seed's
+items were more independent draws, never whether the axis is called off.
+The tails are one-sided, with no allowance for many axes tested at once (about 30 at 0.05: one or two called
+off by chance alone), the axes are not independent (one depth-scale draw moves QR and cameras), and the figures'
+tails are heavier than chi-square (one bad seed, e.g. 8.31, moves a mean of eight by one).
 """
 
 from __future__ import annotations
@@ -93,6 +100,20 @@ def chance(values: list[float], items_per_seed: float | None = None) -> dict:
     return {"seeds": n, "mean": m, "k_per_seed": k, "chance": tail(k), "chance_k1": tail(1.0)}
 
 
+def _items_per_seed(points: dict[int, dict], what: str) -> float | None:
+    """The fewest items a seed has (``codes``: the codes posegraph-map found; ``cameras``: the captures), the cap of
+    ``k``; None when no point says (a run's report.json): ``k`` is then capped by nothing but the spread."""
+    counts = []
+    for p in points.values():
+        if what == "cameras" and p.get("captures"):
+            counts.append(float(p["captures"]))
+        elif what == "codes":
+            ours = next((r for r in p.get("rows", []) if r.get("method") == "posegraph-map"), None)
+            if ours is not None and ours.get("codes_found"):
+                counts.append(float(ours["codes_found"]))
+    return min(counts) if counts else None
+
+
 def table(points: dict[int, dict], frame: str) -> list[dict]:
     """One row per group and axis: per-seed values, mean, ``chance``."""
     rows = []
@@ -105,7 +126,7 @@ def table(points: dict[int, dict], frame: str) -> list[dict]:
                     per[s] = float(z[a])
             if len(per) < 2:
                 continue
-            items = 1 if label.startswith("hand-eye") else None
+            items = 1 if label.startswith("hand-eye") else _items_per_seed(points, "codes" if label == "QR" else "cameras")
             rows.append({"group": label, "axis": axis, "per_seed": per, **chance(list(per.values()), items)})
     return rows
 

@@ -49,3 +49,22 @@ def test_reads_the_benchmarks_points_per_seed(tmp_path):
     assert abs(rows[("QR", "x")]["mean"] - 0.3) < 1e-12
     assert ("hand-eye translation", "x") not in rows
     assert main([str(tmp_path), "--seeds", "1-2", "--split", "0"]) == 0
+
+
+def test_k_per_seed_is_capped_by_the_codes_and_cameras_a_seed_has(tmp_path):
+    """Review item 6: the docstring caps k at the items per seed; QR and cameras were uncapped (items None)."""
+    (tmp_path / "results-accuracy").mkdir()
+    for s, v in ((0, 1.0), (1, 1.001), (2, 0.999)):  # nearly no spread: k from it alone is ~1e6
+        sc = {"identifiable": {"qr_xyz": [v, v, v], "cameras": {"position_xyz": [v, v, v], "rotation_xyz": [v, v, v]}}}
+        rows = [{"method": "posegraph-map", "codes_found": 9 + s}, {"method": "paper method", "codes_found": 2}]
+        (tmp_path / "results-accuracy" / f"accuracy-paper-s{s}.json").write_text(
+            json.dumps({"sigma_consistency": sc, "captures": 20 + s, "rows": rows}))
+    rows = {(r["group"], r["axis"]): r for r in table(load_points(tmp_path, "paper", [0, 1, 2]), "identifiable")}
+    assert rows[("QR", "x")]["k_per_seed"] == 9.0  # the fewest codes posegraph-map found on a seed
+    assert rows[("camera position", "y")]["k_per_seed"] == 20.0  # the fewest captures
+    # the verdict (both tails below 0.05) is chance_k1's: where it is below 0.05, chance (k >= 1) is below it too
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        c = chance(list(rng.choice([0.2, 0.4, 3.0, 5.0]) * rng.uniform(0.5, 1.5, 8)), 25)
+        if c["chance_k1"] < 0.05:
+            assert c["chance"] <= c["chance_k1"]
