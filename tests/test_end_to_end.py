@@ -56,6 +56,11 @@ def test_every_code_is_mapped_and_beats_the_paper_method(small_paper):
     assert ours["map"]["p95_mm"] < paper["map"]["p95_mm"]
     # the reported QR sigmas are not wildly over-confident
     assert max(ours["qr"]["mean_normalised_sq_error_xyz"]) < 10.0
+    # a hand that turns holds no hand-eye direction: neither method's identifiable frame removes one
+    for method in (ours, paper):
+        for frame in ("without_unobservable_base_z", "without_unobservable_scale"):
+            assert not any(k.startswith(("held", "with_held", "removed_held")) for k in method.get(frame, {}))
+        assert "held" not in method.get("hand_eye_identifiable", {})
 
 
 def test_qr_map_rows_match_the_report(small_paper):

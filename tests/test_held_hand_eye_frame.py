@@ -266,3 +266,58 @@ def test_a_held_translation_is_not_scored_and_the_row_gives_the_removed_translat
     assert np.isnan(_number(he["translation_mm"]))
     assert abs(two["hand_eye_identifiable"]["translation_mm"] - 3.0) < 0.05  # z's 3 mm is scored where z is not held
     assert _norm_mm([3.0, -4.0, 0.0]) == 5.0 and np.isnan(_norm_mm(None))
+
+
+def test_the_report_scores_the_paper_method_in_the_same_held_frame_as_posegraph_map(monkeypatch):
+    """Review item 12: ``stages.report.accuracy`` hands the graph's held directions (``HeldHandEye.from_graph``) to
+    the identifiable frame of both methods, the same object for each."""
+    from types import SimpleNamespace
+
+    import posegraph_map.evaluation as ev
+    import posegraph_map.paper_method as pm
+    from posegraph_map.stages import report as stage
+
+    frame = IdentifiableFrame(list(TRANSLATION_NAMES), _translation_functionals(), np.eye(6), np.zeros((6, 3)))
+    g = SimpleNamespace(identifiable=frame, T_depth_colour=np.eye(4), landmarks=[], T_hand_camera=np.eye(4),
+                        hand_eye_observability={"eigen_ratios": [0.01, 0.02, 0.03, 0.97, 0.99, 0.995], "threshold_ratio": 0.5},
+                        T_world_colour_camera=lambda: {}, T_world_base={}, cov_world_base={}, scale_free=None)
+    s = SimpleNamespace(T_hand_camera=np.eye(4), stations={})
+    result = SimpleNamespace(graph=g, session=s, front_end={}, map_points=np.zeros((0, 3)))
+    truth = SimpleNamespace(wall_ply=__import__("pathlib").Path("/nonexistent.ply"), qr_codes=[], T_hand_camera=np.eye(4),
+                            T_world_camera={})
+    seen = []
+    monkeypatch.setattr(pm, "paper_method", lambda session, fe: SimpleNamespace(qr_centres={}, T_world_camera={}))
+    monkeypatch.setattr(pm, "merged_cloud", lambda fe, T, n: (np.zeros((0, 3)), None))
+    for name in ("qr_accuracy", "pose_accuracy", "camera_accuracy"):
+        monkeypatch.setattr(ev, name, lambda *a, **k: {})
+    monkeypatch.setattr(ev, "identifiable_accuracy", lambda *a: seen.append(a[-1]) or {})
+    monkeypatch.setattr(stage, "graph_sigma_consistency", lambda *a: {})
+    monkeypatch.setattr(stage, "station_accuracy", lambda *a, **k: {})
+    out = stage.accuracy(result, truth)
+    assert set(out) == {"posegraph_map", "paper_method"} and len(seen) == 2
+    assert seen[0] is seen[1] and seen[0].names == TRANSLATION_NAMES
+    g.identifiable = None  # nothing held: neither method's frame removes anything
+    seen.clear()
+    stage.accuracy(result, truth)
+    assert seen == [None, None]
+
+
+def test_a_run_that_holds_nothing_scores_exactly_as_the_gauge_alone():
+    """Review item 12: nothing held (no frame, or every held direction too determined to remove) gives the figures of
+    the frame as it was before held directions existed, key for key, in both frames."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(28)
+    T_wb, codes, hands, X = _wall(rng, turn_rad=np.radians(10.0))
+    _, cams_true, cams_est, est = _estimate(rng, codes, hands, X, np.array([0.002, -0.001, 0.001]))
+    none = SimpleNamespace(identifiable=None, T_depth_colour=np.eye(4), hand_eye_observability={})
+    frame = IdentifiableFrame(list(TRANSLATION_NAMES), _translation_functionals(), np.eye(6), np.zeros((6, 3)))
+    weak = SimpleNamespace(identifiable=frame, T_depth_colour=np.eye(4),
+                           hand_eye_observability={"eigen_ratios": [0.01, 0.02, 0.03, 0.6, 0.7, 0.8], "threshold_ratio": 0.5})
+    for g in (none, weak):
+        held = HeldHandEye.from_graph(g)
+        assert held is None
+        for fn in (without_base_z_gauge, without_unobservable_scale):
+            before = fn(est, codes, cams_est, cams_true, T_wb)  # the call as it was before held directions
+            after = fn(est, codes, cams_est, cams_true, T_wb, held=held)
+            assert after == before and not any(k.startswith(("held", "with_held", "removed_held")) for k in after)
