@@ -57,7 +57,7 @@ def evaluate(outcome: MethodOutcome, truth: Truth, session=None, held: "ev.HeldH
                # NaN where the held directions cover the translation: not scored (``translation``: "held: not scored")
                identifiable_hand_eye_mm=_number(he.get("translation_mm", nan)),
                identifiable_hand_eye_deg=he.get("rotation_deg", nan),
-               held_hand_eye=_held_label(he.get("held", [])),
+               held_hand_eye=_held_label(held) if he.get("held") else "",
                gauge_free_wall_within_10mm=g.get("map_wall_within_10mm_fraction", nan),
                gauge_rotation_deg=g.get("removed_rotation_about_base_z_deg", nan),
                gauge_shift_mm=g.get("removed_shift_along_base_z_mm", nan),
@@ -81,13 +81,11 @@ def _norm_mm(v) -> float:
     return float(np.linalg.norm(v)) if v is not None else float("nan")
 
 
-def _held_label(names: list[str]) -> str:
-    """Short name of the held hand-eye directions: "translation" when they are the three translations, else a count."""
-    if not names:
-        return ""
-    if len(names) == 3 and all(n.startswith("translation along") for n in names):
+def _held_label(held: "ev.HeldHandEye") -> str:
+    """Short name of the held hand-eye directions: "translation" when they span every translation, else a count."""
+    if held.holds_translation and len(held.names) == 3:
         return "translation"
-    return f"{len(names)} direction" + ("s" if len(names) > 1 else "")
+    return f"{len(held.names)} direction" + ("s" if len(held.names) > 1 else "")
 
 
 def ratio(a: float, b: float) -> float:

@@ -36,6 +36,7 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
     from benchmarks.baselines import multiway_outcome, paper_method_outcome, posegraph_outcome
     from benchmarks.metrics import evaluate
     from posegraph_map.config import PipelineConfig
+    from posegraph_map.evaluation import HeldHandEye
     from posegraph_map.pipeline import refine
     from posegraph_map.session import load_session, load_truth
     from posegraph_map.stages.report import accuracy
@@ -51,7 +52,8 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
     front_s = float(full.timings.get("front_end_s", 0.0))
     outcomes = [posegraph_outcome(full, "posegraph-map", "posegraph-map", total_s), paper_method_outcome(full, front_s),
                 multiway_outcome(full, front_s)]
-    rows = [evaluate(o, truth, session) for o in outcomes]
+    held = HeldHandEye.from_graph(full.graph)  # as the accuracy benchmark: one frame for every row (None: nothing held)
+    rows = [evaluate(o, truth, session, held) for o in outcomes]
     acc = accuracy(full, truth)
     links = full.station_links.as_report() if full.station_links is not None else {}
     gauge = acc["posegraph_map"].get("without_unobservable_base_z") or {}

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -55,8 +56,12 @@ def diagnose(session_dir: Path, out_dir: Path) -> dict:
     T_est = read_cameras_csv(out_dir / "cameras.csv")
     codes = _read_codes(out_dir / "qr_map.csv")
     args = (codes, truth.qr_codes, T_est, truth.T_world_camera, fixed.T_world_base)
+    report = out_dir / "report.json"  # the held hand-eye directions the run removed, as it wrote them
+    held = ev.HeldHandEye.from_json(json.loads(report.read_text()).get("accuracy", {}).get("posegraph_map", {}).get("held_hand_eye_frame")) \
+        if report.is_file() else None
     out = {"codes": len(ev.match_codes(codes, truth.qr_codes)), "cameras": len(set(T_est) & set(truth.T_world_camera)),
-           "identifiable": ev.without_base_z_gauge(*args), "identifiable_and_scale": ev.without_unobservable_scale(*args)}
+           "identifiable": ev.without_base_z_gauge(*args, held=held),
+           "identifiable_and_scale": ev.without_unobservable_scale(*args, held=held)}
     planted = session_dir / "truth" / "sensor_errors.yaml"
     if planted.is_file():
         import yaml

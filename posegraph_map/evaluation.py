@@ -266,6 +266,20 @@ class HeldHandEye:
         held = cls.from_frame(sub, g.T_depth_colour)
         return cls(held.names, held.functionals, held.generator, tuple(ratios[j] for j in keep), kept)
 
+    def as_json(self) -> dict:
+        """Everything needed to rebuild this frame from a finished run (report.json ``accuracy.held_hand_eye``)."""
+        return {"names": list(self.names), "functionals": np.asarray(self.functionals, float).tolist(),
+                "generator": np.asarray(self.generator, float).tolist(), "ratios": list(self.ratios),
+                "kept": [[n, r] for n, r in self.kept]}
+
+    @classmethod
+    def from_json(cls, d: dict | None) -> "HeldHandEye | None":
+        """The inverse of ``as_json`` (None: nothing held)."""
+        if not d:
+            return None
+        return cls(tuple(d["names"]), np.asarray(d["functionals"], float), np.asarray(d["generator"], float),
+                   tuple(d.get("ratios", ())), tuple((n, float(r)) for n, r in d.get("kept", ())))
+
     def described(self) -> list[dict]:
         """The directions removed, each with its posterior / prior sigma ratio (None: not known), for report.json."""
         r = list(self.ratios) if len(self.ratios) == len(self.names) else [None] * len(self.names)
@@ -341,7 +355,7 @@ def without_base_z_gauge(
 
     ``held``: hand-eye directions the estimator held at the nominal because this motion cannot
     determine them (``HeldHandEye``); their coordinates are fitted with the gauge and removed as
-    well (``removed_held_hand_eye``).
+    well (``removed_held_hand_eye_*``: the correction applied along them, i.e. minus the estimate's error there).
     """
     return _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_world, wall_ply, with_scale=False,
                     held=held)
@@ -463,8 +477,12 @@ def _without(estimated, truth, T_est, T_true, T_world_base_fixed, map_points_wor
         held_out = {"held_hand_eye_directions": held.described(),
                     "held_hand_eye_kept": [{"name": n, "posterior_over_prior_sigma": r} for n, r in held.kept],
                     # nothing hidden: the same frame without the held directions removed (as before they were)
-                    "with_held_hand_eye": {k_: gauge_only[k_] for k_ in ("qr_rmse_mm", "camera_position_median_mm",
-                                                                         "map_median_mm", "map_p95_mm") if k_ in gauge_only},
+                    "with_held_hand_eye": {k_: gauge_only[k_] for k_ in (
+                        "qr_rmse_mm", "camera_position_median_mm", "map_median_mm", "map_p95_mm",
+                        "map_wall_within_10mm_fraction", "removed_rotation_about_base_z_deg",
+                        "removed_shift_along_base_z_mm", "removed_scale_percent") if k_ in gauge_only},
+                    # the correction applied to the estimate's hand-eye along the held directions (minus its error
+                    # there): the estimate moved by exp(generator c) lands on what the cameras say
                     "removed_held_hand_eye_translation_mm": [float(v * 1e3) for v in removed[3:]],
                     "removed_held_hand_eye_rotation_deg": [float(np.degrees(v)) for v in removed[:3]]}
     qr = np.linalg.norm(_moved(x, P) - Pt, axis=1) * 1e3

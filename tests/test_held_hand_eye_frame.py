@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -296,9 +298,14 @@ def test_the_report_scores_the_paper_method_in_the_same_held_frame_as_posegraph_
     out = stage.accuracy(result, truth)
     assert set(out) == {"posegraph_map", "paper_method"} and len(seen) == 2
     assert seen[0] is seen[1] and seen[0].names == TRANSLATION_NAMES
+    # report.json carries the frame (review item 5): rebuilt from it, it removes the same
+    again = HeldHandEye.from_json(json.loads(json.dumps(out["posegraph_map"]["held_hand_eye_frame"])))
+    np.testing.assert_allclose(again.functionals, seen[0].functionals)
+    np.testing.assert_allclose(again.generator, seen[0].generator)
+    assert again.names == seen[0].names and again.ratios == seen[0].ratios
     g.identifiable = None  # nothing held: neither method's frame removes anything
     seen.clear()
-    stage.accuracy(result, truth)
+    assert stage.accuracy(result, truth)["posegraph_map"]["held_hand_eye_frame"] is None
     assert seen == [None, None]
 
 

@@ -147,6 +147,7 @@ def _mapped_codes(graph) -> list:
 def accuracy(result, truth: Truth) -> dict:
     """posegraph-map and the paper's method against the truth, side by side (the two methods scored at once, on two
     forked processes when ``config.workers`` allows: the same figures)."""
+    from posegraph_map import evaluation as ev
     from posegraph_map.executors import LocalExecutor
 
     g, s = result.graph, result.session
@@ -156,6 +157,9 @@ def accuracy(result, truth: Truth) -> dict:
     workers = 1 if ray is not None and ray.is_initialized() else min(len(METHODS), result.config.workers)
     executor = LocalExecutor(workers, min_parallel=len(METHODS))
     out = dict(zip(METHODS, executor.map(_MethodScore(result, truth), METHODS, chunksize=1)))
+    # the held directions removed in both methods' identifiable frames, to rebuild them from the run (None: none)
+    held = ev.HeldHandEye.from_graph(g)
+    out["posegraph_map"]["held_hand_eye_frame"] = held.as_json() if held is not None else None
     out["posegraph_map"]["sigma_consistency"] = graph_sigma_consistency(s, truth, ours_codes, g)
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
                   "paper_method": ({sid: st.T_world_base for sid, st in s.stations.items()},
