@@ -614,6 +614,9 @@ def per_seed_section(results: dict) -> list[str]:
             pmean = lambda key: _nanmean([p.get(key, float("nan")) for _, p, *_ in keep if p])  # noqa: E731
             labels = {o.get("held_hand_eye", "") for o, *_ in keep}
             held_label = {"held_hand_eye": labels.pop()} if len(labels) == 1 else {}  # the same held set on every seed
+            scored = sum(math.isfinite(o.get("identifiable_hand_eye_mm", float("nan"))) for o, *_ in keep)
+            if 0 < scored < len(keep):  # a mean over the seeds that score the translation, said so
+                held_label["hand_eye_scored_on"] = f"{scored} of {len(keep)} seeds"
             rows.append(_seed_row(scenario, "**mean**",
                                   {**{k_: mean(k_) for k_ in keep[0][0] if _numeric(keep[0][0][k_])}, **held_label},
                                   {k_: pmean(k_) for k_ in (keep[0][1] or {}) if _numeric(keep[0][1][k_])} if keep[0][1] else None,
@@ -648,9 +651,11 @@ def _seed_row(scenario: str, seed, ours: dict, paper: dict | None, k: float, k_s
             f"{_f(k, 1)} / {_f(k_sf, 1)}",
             f"{_f(ours['gauge_free_camera_median_mm'], 2)} / {_f(g(ours, 'scale_free_camera_median_mm'), 2)}",
             f"{_hand_eye_mm(ours)} / {_f(ours['identifiable_hand_eye_deg'], 3)}"
-            + (f" ({ours['held_hand_eye']} held)" if ours.get("held_hand_eye") else ""),
+            + (f" ({ours['held_hand_eye']} held)" if ours.get("held_hand_eye") else "")
+            + (f" (translation: mean of {ours['hand_eye_scored_on']}, the rest held)" if ours.get("hand_eye_scored_on") else ""),
             f"{_f(g(ours, 'gauge_free_removed_held_translation_mm'), 2)} / "
-            f"{_f(g(ours, 'scale_free_removed_held_translation_mm'), 2)}" if ours.get("held_hand_eye") else "–",
+            f"{_f(g(ours, 'scale_free_removed_held_translation_mm'), 2)}"
+            if math.isfinite(g(ours, "gauge_free_removed_held_translation_mm")) else "–",
             f"{_f(ours['gauge_free_map_p95_mm'], 2)} / {_f(g(ours, 'scale_free_map_p95_mm'), 2)}",
             _percent(g(ours, "scale_free_wall_within_10mm")), _f(g(ours, "removed_scale_percent"), 3)]
 

@@ -248,6 +248,10 @@ def test_a_held_hand_eye_translation_prints_as_held_not_as_a_met_zero_and_the_re
     assert "| held / 0.050 (translation held) | 6.10 / 3.00 |" in seeds
     assert "| held / 0.050 (translation held) | 5.50 / 2.55 |" in seeds  # the mean row: held, and the removed mean
     assert "0.00 / 0.050" not in seeds and "nan" not in seeds
+    # seeds that hold different sets: the mean of the translation says over how many seeds it is
+    points["1"]["rows"][0].update(identifiable_hand_eye_mm=6.0, held_hand_eye="1 direction")
+    rp.write_accuracy_sections(results, out, tmp_path / "docs")
+    assert "| 6.00 / 0.050 (translation: mean of 1 of 2 seeds, the rest held) | 5.50 / 2.55 |" in out.read_text()
     # a scenario that holds nothing has no removed translation: a dash, and its hand-eye figure as before
     table = rp.accuracy_table([{**_seed_point(2.0, [1.0])["rows"][0]}])
     assert "| 0.50 |" in table
