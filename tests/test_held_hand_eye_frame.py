@@ -284,7 +284,8 @@ def test_the_report_scores_the_paper_method_in_the_same_held_frame_as_posegraph_
                         hand_eye_observability={"eigen_ratios": [0.01, 0.02, 0.03, 0.97, 0.99, 0.995], "threshold_ratio": 0.5},
                         T_world_colour_camera=lambda: {}, T_world_base={}, cov_world_base={}, scale_free=None)
     s = SimpleNamespace(T_hand_camera=np.eye(4), stations={})
-    result = SimpleNamespace(graph=g, session=s, front_end={}, map_points=np.zeros((0, 3)))
+    result = SimpleNamespace(graph=g, session=s, front_end={}, map_points=np.zeros((0, 3)),
+                             config=SimpleNamespace(workers=1))  # both methods scored in this process
     truth = SimpleNamespace(wall_ply=__import__("pathlib").Path("/nonexistent.ply"), qr_codes=[], T_hand_camera=np.eye(4),
                             T_world_camera={})
     seen = []
@@ -297,7 +298,9 @@ def test_the_report_scores_the_paper_method_in_the_same_held_frame_as_posegraph_
     monkeypatch.setattr(stage, "station_accuracy", lambda *a, **k: {})
     out = stage.accuracy(result, truth)
     assert set(out) == {"posegraph_map", "paper_method"} and len(seen) == 2
-    assert seen[0] is seen[1] and seen[0].names == TRANSLATION_NAMES
+    assert seen[0].names == seen[1].names == TRANSLATION_NAMES
+    np.testing.assert_array_equal(seen[0].functionals, seen[1].functionals)
+    np.testing.assert_array_equal(seen[0].generator, seen[1].generator)
     # report.json carries the frame (review item 5): rebuilt from it, it removes the same
     again = HeldHandEye.from_json(json.loads(json.dumps(out["posegraph_map"]["held_hand_eye_frame"])))
     np.testing.assert_allclose(again.functionals, seen[0].functionals)
