@@ -46,7 +46,7 @@ from posegraph_map.backend.factors import (
 )
 from posegraph_map.datatypes import IcpEdge, QRObservation, Station
 from posegraph_map.errors import InputError
-from posegraph_map.geometry import compose_T_world_camera
+from posegraph_map.geometry import compose_T_world_camera, invert
 
 log = logging.getLogger(__name__)
 
@@ -236,6 +236,7 @@ def Q(observation_index: int) -> int:
 H = gtsam.symbol("h", 0)
 A = gtsam.symbol("a", 0)  # the shared arm-model correction (a vector)
 K = gtsam.symbol("k", 0)  # the shared camera-model correction of QR points (a vector, factors.CAMERA_MODEL_PARAMETERS)
+O = gtsam.symbol("o", 0)  # the odometry's frame (the fixed base as the station priors see it): backend.odometry_frame_free
 
 
 # --------------------------------------------------------------------------- validation
@@ -289,6 +290,7 @@ def _build(
     he_index = add(_Record("hand_eye", he_prior, he_noise, 6, {}))
 
     # stations (with the depth scale: the metric prior scaled about the map origin, depth_scale.py)
+    T_world_odometry = _odometry_frame(values, stations, config, scale_origin, add)
     for st in stations.values():
         if st.fixed:
             continue
@@ -297,12 +299,14 @@ def _build(
             max(st.sigma_rotation_rad, config.station_min_sigma), max(st.sigma_translation_m, config.station_min_sigma)
         )
         make = None
-        if scale_origin is None:
-            factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
-        else:
+        if scale_origin is not None:
             make = partial(scaled_station_prior_factor, station_key=S(st.id), model_key=A,
                            T_world_base_prior=st.T_world_base, origin=scale_origin)
             factor = make(noise)
+        elif T_world_odometry is not None:  # the prior as a pose in the odometry's frame (see _odometry_frame)
+            factor = gtsam.BetweenFactorPose3(O, S(st.id), gtsam.Pose3(invert(T_world_odometry) @ st.T_world_base), noise)
+        else:
+            factor = gtsam.PriorFactorPose3(S(st.id), gtsam.Pose3(st.T_world_base), noise)
         add(_Record("station", factor, noise, 6, {"station": st.id}, rebuild=make,
                     components=(("station_rotation", (0, 1, 2), 3.0), ("station_translation", (3, 4, 5), 3.0))))
 
@@ -411,6 +415,30 @@ def _build(
     for rec in station_pair_records(station_edges, stations, config):
         add(rec)
     return graph, values, records, he_index
+
+
+def _odometry_frame(values, stations: dict[int, Station], config: BackendConfig, scale_origin, add):
+    """The frame the station priors (the crawler's odometry) are given in, as a variable free about the fixed base's z.
+
+    The arm's rotation about its base z axis (joint 1's zero) and its shift along it are left out of the arm model as
+    the map frame's gauge (``arm_model.GAUGE_REASONS``): with the fixed station they turn and lift the whole map. But
+    they turn every station's cameras about that station's own base, so the data's map is the true one turned about the
+    fixed base, and its moving stations' positions turned with it, which the odometry's priors (in the true frame)
+    resist: the chain bends (``large`` seed 3: joint 1 off by 0.15 degrees, every station pair then 5 mm off towards
+    the wall in the identifiable frame, station NEES 18). So the priors are given relative to this frame: the fixed
+    base's pose with its rotation about base z and its shift along it free (``odometry_frame_sigma_*``, a priori;
+    the other four held), which the priors and the data then place. Returns its nominal (the fixed base's pose), or
+    None where it does not apply (off, one station, several fixed stations, the depth-scale model)."""
+    fixed = [st for st in stations.values() if st.fixed]
+    if not config.odometry_frame_free or scale_origin is not None or len(fixed) != 1 or len(stations) < 2:
+        return None
+    T = np.asarray(fixed[0].T_world_base, float)
+    values.insert(O, gtsam.Pose3(T))
+    held = 1e-6  # rad, m: the four directions the data's map frame shares with the odometry's
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([held, held, config.odometry_frame_sigma_rotation_rad, held, held,
+                                                       config.odometry_frame_sigma_translation_m]))
+    add(_Record("odometry_frame", gtsam.PriorFactorPose3(O, gtsam.Pose3(T), noise), noise, 2, {}))
+    return T
 
 
 def station_pair_records(station_edges, stations: dict[int, Station], config: BackendConfig) -> list[_Record]:
