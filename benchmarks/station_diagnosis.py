@@ -108,15 +108,26 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.median(in_base) * 1e3:.1f} {np.median(in_world) * 1e3:.1f}")
     links = g_solved.station_links
     if links is not None:
-        print("pair factors: error along each eigen-direction (rotation first) vs its claimed sigma (mm, mrad)")
+        scale = 1.0 / (1.0 + ev.without_unobservable_scale(codes, truth.qr_codes, g.T_world_camera, truth.T_world_camera,
+                                                          fixed.T_world_base)["removed_scale_percent"] / 100.0)
+        print("pair factors: error along each eigen-direction (rotation first) vs its claimed sigma (mm, mrad); "
+              "'scale-free' = the relative translation with the common scale removed")
+        totals = np.zeros(3)
         for e in links.edges:
             xi = se3_log(invert(invert(T_true[e.a]) @ T_true[e.b]) @ E @ e.T_a_b @ invert(E))
+            xs = pair_error_scale_free(T_true[e.a], T_true[e.b], e.T_a_b, E, scale)
+            chi, chi_sf = float(xi @ e.information @ xi), float(xs @ e.information @ xs)
+            totals += [chi, chi_sf, e.rank]
             print(f"  {e.a}-{e.b}: rank {e.rank}, fitness {e.fitness:.2f}, RMSE {e.inlier_rmse_m * 1e3:.1f} mm, global "
-                  f"{e.global_registration}, chi2 {float(xi @ e.information @ xi):.1f}; error {xi[:3] * 1e3} {xi[3:] * 1e3}")
+                  f"{e.global_registration}, chi2 {chi:.1f} (scale-free {chi_sf:.1f}); error {xi[:3] * 1e3} {xi[3:] * 1e3}")
             vals, vecs = np.linalg.eigh(e.information)
             for lam, v in zip(vals, vecs.T):
                 if lam > 1e-9:
-                    print(f"      direction {v} sigma {1e3 / np.sqrt(lam):.2f} error {float(v @ xi) * 1e3:.2f}")
+                    print(f"      direction {v} sigma {1e3 / np.sqrt(lam):.2f} error {float(v @ xi) * 1e3:.2f} "
+                          f"(scale-free {float(v @ xs) * 1e3:.2f})")
+        if totals[2]:
+            print(f"  all pair factors: chi2 per rank {totals[0] / totals[2]:.2f} (scale-free {totals[1] / totals[2]:.2f}; "
+                  f"1 = honest) over rank {totals[2]:.0f}")
         if args.pair_information:
             print_pair_information(session, front, g, links, truth, T_true, E, config=cfg)
         for p in links.pairs:
@@ -137,6 +148,19 @@ def main(argv: list[str] | None = None) -> int:
     for st, errs in sorted(by_stations.items()):
         print(f"codes of stations {list(st)}: {len(errs)}, RMSE {np.sqrt(np.mean(np.square(errs))) * 1e3:.1f} mm")
     return 0
+
+
+def pair_error_scale_free(T_world_a_true: np.ndarray, T_world_b_true: np.ndarray, T_a_b: np.ndarray, E: np.ndarray,
+                          scale: float) -> np.ndarray:
+    """A pair factor's error (tangent of T_a_b, rotation first) in the identifiable frame (``E`` the base-z gauge
+    removed, as for the stations) after the common length scale is removed too: the relative translation times
+    ``scale`` (``evaluation.BaseSimilarity`` scales every position about the fixed base, so a relative one by the
+    same factor; the rotation is unchanged)."""
+    from posegraph_map.geometry import invert, se3_log
+
+    T = E @ np.asarray(T_a_b, float) @ invert(E)
+    T[:3, 3] *= scale
+    return se3_log(invert(invert(T_world_a_true) @ T_world_b_true) @ T)
 
 
 def scale_free_station_errors(T_est: dict, T_true: dict, T_world_base_fixed: np.ndarray, station_of: dict) -> tuple:
