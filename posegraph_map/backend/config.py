@@ -59,16 +59,12 @@ class BackendConfig(_Section):
     )
     odometry_frame_free: bool = Field(
         True, description="With several stations, give the station priors relative to a frame that may turn about the "
-        "fixed base's z axis and shift along it (the arm's joint-1 zero and base height, which the arm model leaves to "
-        "the map's gauge, turn and lift every station's cameras about its own base; backend.graph._odometry_frame)."
+        "fixed base's z axis (the arm's joint-1 zero, which the arm model leaves to the map's gauge, turns every "
+        "station's cameras about its own base; backend.graph._odometry_frame)."
     )
     odometry_frame_sigma_rotation_rad: float = Field(
         0.01, gt=0, description="Prior 1-sigma (radians) of the odometry frame's turn about the fixed base's z: a priori, "
         "wide against the arm's joint-1 zero (a few mrad as built); the station priors and the data place it."
-    )
-    odometry_frame_sigma_translation_m: float = Field(
-        0.01, gt=0, description="Prior 1-sigma (metres) of the odometry frame's shift along the fixed base's z: a priori, "
-        "wide against the arm's base height error (millimetres as built)."
     )
     station_min_sigma: float = Field(
         1e-6, gt=0, description="Sigma (metres or radians) used when a station gives 0 for only one of its two sigmas."

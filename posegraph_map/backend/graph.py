@@ -420,24 +420,24 @@ def _build(
 def _odometry_frame(values, stations: dict[int, Station], config: BackendConfig, scale_origin, add):
     """The frame the station priors (the crawler's odometry) are given in, as a variable free about the fixed base's z.
 
-    The arm's rotation about its base z axis (joint 1's zero) and its shift along it are left out of the arm model as
-    the map frame's gauge (``arm_model.GAUGE_REASONS``): with the fixed station they turn and lift the whole map. But
-    they turn every station's cameras about that station's own base, so the data's map is the true one turned about the
-    fixed base, and its moving stations' positions turned with it, which the odometry's priors (in the true frame)
-    resist: the chain bends (``large`` seed 3: joint 1 off by 0.15 degrees, every station pair then 5 mm off towards
-    the wall in the identifiable frame, station NEES 18). So the priors are given relative to this frame: the fixed
-    base's pose with its rotation about base z and its shift along it free (``odometry_frame_sigma_*``, a priori;
-    the other four held), which the priors and the data then place. Returns its nominal (the fixed base's pose), or
-    None where it does not apply (off, one station, several fixed stations, the depth-scale model)."""
+    The arm's rotation about its base z axis (joint 1's zero) is left out of the arm model as the map frame's gauge
+    (``arm_model.GAUGE_REASONS``): with the fixed station it turns the whole map. But it turns every station's cameras
+    about that station's own base, so the data's map is the true one turned about the fixed base, its moving stations'
+    positions turned with it, which the odometry's priors (in the true frame) resist: the chain bends (``large`` seed 3:
+    joint 1 off by 0.15 degrees, every station pair then 5 mm off towards the wall in the identifiable frame, station
+    NEES 18). So the priors are given relative to this frame: the fixed base's pose with its rotation about base z free
+    (``odometry_frame_sigma_rotation_rad``, a priori; the other five held), which the priors and the data then place.
+    The arm's base height (the other gauge parameter) is not freed: it lifts every station's cameras by the same
+    vertical shift, which bends nothing. Returns the frame's nominal (the fixed base's pose), or None where it does not
+    apply (off, one station, several fixed stations, the depth-scale model)."""
     fixed = [st for st in stations.values() if st.fixed]
     if not config.odometry_frame_free or scale_origin is not None or len(fixed) != 1 or len(stations) < 2:
         return None
     T = np.asarray(fixed[0].T_world_base, float)
     values.insert(O, gtsam.Pose3(T))
-    held = 1e-6  # rad, m: the four directions the data's map frame shares with the odometry's
-    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([held, held, config.odometry_frame_sigma_rotation_rad, held, held,
-                                                       config.odometry_frame_sigma_translation_m]))
-    add(_Record("odometry_frame", gtsam.PriorFactorPose3(O, gtsam.Pose3(T), noise), noise, 2, {}))
+    held = 1e-6  # rad, m: the five directions the data's map frame shares with the odometry's
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([held, held, config.odometry_frame_sigma_rotation_rad, held, held, held]))
+    add(_Record("odometry_frame", gtsam.PriorFactorPose3(O, gtsam.Pose3(T), noise), noise, 1, {}))
     return T
 
 
