@@ -42,11 +42,20 @@ class DecodeConfig(BaseModel):
     )
     opencv_flat_contrast: int = Field(
         30, ge=1, le=255, description="Dark structure for ``opencv_flatten``: a pixel (3x3 mean) this many grey levels "
-        "darker than its 31x31 mean."
+        "darker than its 31x31 mean at most (the cap of the noise-scaled threshold)."
+    )
+    opencv_flat_noise_sigmas: float = Field(
+        5.0, ge=0.0, description="``opencv_flatten``'s dark-structure threshold: this many times the image's own pixel "
+        "noise (``opencv_decoder.pixel_noise_sigma``), between ``opencv_flat_min_contrast`` and ``opencv_flat_contrast``."
+    )
+    opencv_flat_min_contrast: int = Field(
+        8, ge=1, le=255, description="Floor of that threshold (OpenCV's own binarisation is 7 grey levels below its "
+        "window's mean: a module it can see is kept)."
     )
     opencv_flat_margin_px: int = Field(
         64, ge=24, description="``opencv_flatten`` keeps the image within this many pixels of dark structure (at least "
-        "the detector's largest threshold window, 23 px, plus a finder pattern)."
+        "the detector's largest threshold window, 23 px, plus a finder pattern), or 5 modules of the largest "
+        "undecoded zxing candidate if wider."
     )
     upscale_small_image_px: int = Field(
         640, ge=0, description="Images whose longer side is below this are also tried upscaled 2x (0 = never)."

@@ -30,7 +30,7 @@ import numpy as np
 from posegraph_map.datatypes import CameraIntrinsics, QRObservation
 import posegraph_map.qr.opencv_decoder as opencv_decoder
 import posegraph_map.qr.zxing_decoder as zxing_decoder
-from posegraph_map.qr.config import QRConfig
+from posegraph_map.qr.config import DecodeConfig, QRConfig
 from posegraph_map.qr.corners import is_convex, quad_area_px, quad_center, quads_overlap, refine_corners_by_edges
 from posegraph_map.qr.locate import locate_code
 
@@ -178,6 +178,17 @@ def _rectify_and_decode(gray: np.ndarray, quad: np.ndarray, found: _Collector, c
     return False
 
 
+def _flatten(d: DecodeConfig, candidates: list[np.ndarray]) -> opencv_decoder.Flatten:
+    """``opencv_flatten``'s settings; the margin at least 5 modules of the largest candidate quad zxing
+    located (a side over 21 modules, the smallest version: the widest module it can have)."""
+    margin = d.opencv_flat_margin_px
+    for quad in candidates:
+        side = max(float(np.linalg.norm(quad[i] - quad[(i + 1) % 4])) for i in range(4))
+        if np.isfinite(side):
+            margin = max(margin, int(np.ceil(5.0 * side / 21.0)))
+    return opencv_decoder.Flatten(d.opencv_flat_contrast, margin, d.opencv_flat_noise_sigmas, d.opencv_flat_min_contrast)
+
+
 def decode_image(gray: np.ndarray, config: QRConfig | None = None) -> tuple[list[Code2D], dict[str, float]]:
     """Stages 1-4 on a uint8 grayscale image: the decoded codes (raw corners) and timings."""
     cfg = config or QRConfig()
@@ -210,7 +221,7 @@ def decode_image(gray: np.ndarray, config: QRConfig | None = None) -> tuple[list
     t0 = time.perf_counter()
     masked = _masked(gray, found.codes, d.mask_grow)
     # one OpenCV pass serves both: its undecoded quads are candidates, its texts the fallback
-    flatten = opencv_decoder.Flatten(d.opencv_flat_contrast, d.opencv_flat_margin_px) if d.opencv_flatten else None
+    flatten = _flatten(d, found.candidates) if d.opencv_flatten else None
     opencv_results = opencv_decoder.detect_and_decode(masked, flatten) if (d.opencv_candidates or d.opencv_fallback) else []
     timings["opencv"] = time.perf_counter() - t0
 
