@@ -6,7 +6,7 @@
 
 ``run`` is ``posegraph-map run`` end to end (every output written to a temporary folder, then
 deleted) with wall-clock time and peak RSS per stage; ``floor`` only reads every colour and
-depth image and runs the QR decoder on it, on as many worker processes: the least any
+depth image and runs zxing-cpp once on it (the pipeline's settings), on as many worker processes: the least any
 pipeline over these images must spend; ``accuracy`` runs every method side by side
 (``harness.run_accuracy``).
 """
@@ -29,17 +29,24 @@ from benchmarks.monitor import MemorySampler, StageProgress, cpu_s, maxrss_mb
 
 @dataclass(frozen=True)
 class _FloorWorker:
-    """Reads one capture's images and decodes its colour image (``session`` without its captures list)."""
+    """Reads one capture's images and runs zxing-cpp once on its colour image, with the pipeline's own
+    zxing settings (``session`` without its captures list): issue 16's floor. Not the whole QR cascade
+    (``qr.detect.decode_image``: zxing again on the masked image, OpenCV, the candidates), which is the
+    front-end's own work and was, until this was mended, counted in the floor."""
 
     session: object
 
     def __call__(self, capture) -> int:
-        from posegraph_map.qr.detect import decode_image, to_gray
+        from posegraph_map.qr.config import QRConfig
+        from posegraph_map.qr.detect import to_gray
+        from posegraph_map.qr.zxing_decoder import read_qr
 
         color = self.session.read_color(capture)
         self.session.read_depth(capture)
-        codes, _ = decode_image(to_gray(color))
-        return len(codes)
+        d = QRConfig().decode
+        results = read_qr(to_gray(color), text_mode=d.text_mode, try_rotate=d.try_rotate,
+                          try_downscale=d.try_downscale, try_invert=d.try_invert)
+        return sum(r.valid for r in results)
 
 
 def measure_floor(session_dir: Path, workers: int) -> dict:
