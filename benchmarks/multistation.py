@@ -76,14 +76,14 @@ def measure(scenario: str, seed: int, cache: Path, resolution: str | None, worke
 
 def code_commit(repo: Path = REPO) -> str:
     """The commit of the code measured (short hash, ``+dirty`` with uncommitted changes to anything but the markdown
-    files, which the benchmarks themselves rewrite), or '?' outside git."""
+    files and the plots under docs/benchmarks/, which the benchmarks themselves rewrite), or '?' outside git."""
     import subprocess
 
     try:
         head = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                               check=True, timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                ":(exclude)*.md"], capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+                                ":(exclude)*.md", ":(exclude)docs/benchmarks/*.png"], capture_output=True, text=True, check=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "?"
     return head + ("+dirty" if dirty else "")

@@ -61,11 +61,14 @@ def test_code_commit_is_dirty_for_code_but_not_for_the_benchmark_markdown(tmp_pa
     subprocess.run(git[:3] + ["init", "-q"], check=True)
     (tmp_path / "BENCHMARKS.md").write_text("a\n")
     (tmp_path / "code.py").write_text("x = 1\n")
+    (tmp_path / "docs" / "benchmarks").mkdir(parents=True)
+    (tmp_path / "docs" / "benchmarks" / "accuracy-paper.png").write_bytes(b"png1")
     subprocess.run(git + ["add", "."], check=True)
     subprocess.run(git + ["commit", "-qm", "c"], check=True)
     clean = code_commit(tmp_path)
     assert len(clean) >= 7 and "+" not in clean
     (tmp_path / "BENCHMARKS.md").write_text("b\n")  # a table the benchmark rewrote
+    (tmp_path / "docs" / "benchmarks" / "accuracy-paper.png").write_bytes(b"png2")  # and its plot
     assert code_commit(tmp_path) == clean
     (tmp_path / "code.py").write_text("x = 2\n")
     assert code_commit(tmp_path) == clean + "+dirty"
