@@ -111,7 +111,10 @@ class PipelineConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    workers: int = Field(2, ge=1, description="Processes for the per-capture front-end and for ICP (the machine has 2 cores).")
+    workers: int = Field(
+        2, ge=1, description="Local processes (executor local) for the per-capture front-end, the ICP pairs, the station submaps "
+        "and station-pair registrations, and the two methods' scores of report.json's accuracy (the machine has 2 cores)."
+    )
     use_qr_factors: bool = Field(True, description="Add QR landmark factors (ablation switch).")
     use_icp_edges: bool = Field(True, description="Add ICP edges between overlapping captures (ablation switch).")
     expected_px_per_module: float = Field(

@@ -21,6 +21,7 @@ the local executor runs it in this process, as the stages always did.
 from __future__ import annotations
 
 import contextlib
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol
@@ -118,6 +119,18 @@ def ray_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def ray_driver_running() -> bool:
+    """True when this process is a Ray driver (``ray.init`` ran and not shut down); never imports ray itself."""
+    ray = sys.modules.get("ray")
+    return ray is not None and ray.is_initialized()
+
+
+def default_local_executor(workers: int, min_parallel: int = 4) -> LocalExecutor:
+    """The stages' executor when none is given: ``workers`` forked processes, but this process alone beside a
+    running Ray driver (its client threads are no state to copy into a child: a fork there can hang or crash)."""
+    return LocalExecutor(1 if ray_driver_running() else workers, min_parallel=min_parallel)
 
 
 def _ray_chunk(fn: Callable, chunk: list) -> list:

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from posegraph_map.backend.stations import StationPairsConfig, link_stations
 from posegraph_map.clouds.prepare import PreparedCloud
-from posegraph_map.executors import LocalExecutor
+from posegraph_map.executors import LocalExecutor, RayExecutor, default_local_executor, ray_available
 from posegraph_map.geometry import invert, make_T, matrix_from_rotvec, transform_points
 
 
@@ -55,11 +56,73 @@ def test_forked_station_links_equal_the_serial_ones_bit_for_bit() -> None:
     forked = link_stations(clouds, T_wc, T_wb, station_of, cfg, executor)
     assert len(serial.edges) >= 3  # the neighbours along the wall register
     assert executor.items == 4 + len(serial.overlaps)  # one task per station's submap, one per overlapping pair
-    assert forked.overlaps == serial.overlaps
-    assert [(e.a, e.b) for e in forked.edges] == [(e.a, e.b) for e in serial.edges]
-    for f, s in zip(forked.edges, serial.edges):
+    _assert_same_links(forked, serial)
+
+
+def _assert_same_links(got, serial) -> None:
+    assert got.overlaps == serial.overlaps
+    assert [(e.a, e.b) for e in got.edges] == [(e.a, e.b) for e in serial.edges]
+    for f, s in zip(got.edges, serial.edges):
         assert np.array_equal(f.T_a_b, s.T_a_b)
         assert np.array_equal(f.information, s.information)
         assert np.array_equal(f.null_basis, s.null_basis)
         assert (f.rank, f.fitness, f.inlier_rmse_m, f.global_registration) == (s.rank, s.fitness, s.inlier_rmse_m,
                                                                                s.global_registration)
+
+
+class _CountingRay(RayExecutor):
+    """A local Ray (started here, stopped by ``close``) that counts the items of each map."""
+
+    def __init__(self, num_cpus: int) -> None:
+        super().__init__(num_cpus=num_cpus)
+        self.maps: list[int] = []
+
+    def map(self, fn, items, chunksize=None, on_done=None, alongside=None):
+        items = list(items)
+        self.maps.append(len(items))
+        return super().map(fn, items, chunksize, on_done, alongside)
+
+
+@pytest.mark.skipif(not ray_available(), reason="ray is not installed (pip install 'posegraph-map[ray]')")
+def test_station_links_on_a_local_ray_equal_the_serial_ones_bit_for_bit() -> None:
+    clouds, T_wc, T_wb, station_of = _arc_wall_scene()
+    cfg = StationPairsConfig()
+    serial = link_stations(clouds, T_wc, T_wb, station_of, cfg)
+    import ray
+
+    assert not ray.is_initialized()  # a Ray this test starts and stops (the executors' tests stop theirs)
+    assert default_local_executor(2).workers == 2
+    executor = _CountingRay(num_cpus=2)
+    try:
+        on_ray = link_stations(clouds, T_wc, T_wb, station_of, cfg, executor)
+        beside_ray = default_local_executor(2)  # what the graph stage and the report use without an executor
+    finally:
+        executor.close()
+    assert not ray.is_initialized()
+    assert beside_ray.workers == 1  # no fork beside a running Ray driver
+    assert len(serial.edges) >= 3
+    assert executor.maps == [4, len(serial.overlaps)]  # the submaps, then the pairs, each on Ray tasks
+    _assert_same_links(on_ray, serial)
+
+
+def test_graph_stage_without_an_executor_does_not_fork_beside_a_ray_driver(monkeypatch) -> None:
+    """stages.graph (and the report) take their default executor from ``default_local_executor``: with a Ray driver
+    running (here a stand-in module reporting itself initialised) it runs in this process and never forks."""
+    import sys
+    import types
+
+    from posegraph_map import workers
+
+    class _NoFork(workers.WorkerPool):
+        def __init__(self, *a, **k):
+            raise AssertionError("forked beside a Ray driver")
+
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(is_initialized=lambda: True))
+    monkeypatch.setattr("posegraph_map.executors.WorkerPool", _NoFork)
+    clouds, T_wc, T_wb, station_of = _arc_wall_scene()
+    cfg = StationPairsConfig()
+    ex = default_local_executor(2)
+    assert ex.workers == 1
+    assert link_stations(clouds, T_wc, T_wb, station_of, cfg, ex).overlaps  # ran here
+    monkeypatch.delitem(sys.modules, "ray")
+    assert default_local_executor(2).workers == 2

@@ -37,7 +37,8 @@ def solve_graph(
     executor=None,
 ) -> SolvedGraph:
     """Refine every pose, the hand-eye and the QR landmarks (``backend.graph.refine_graph``); ``executor``
-    (``posegraph_map.executors``, default ``config.workers`` forked processes) builds the station submaps and
+    (``posegraph_map.executors``, default ``config.workers`` forked processes, or this process beside a running Ray
+    driver: ``executors.default_local_executor``) builds the station submaps and
     registers the station pairs, each an independent task (the result does not depend on it)."""
     from posegraph_map.backend.graph import CaptureInput, refine_graph
 
@@ -79,11 +80,11 @@ def solve_graph(
 
             clouds = {cid: fe.cloud for cid, fe in front.items() if fe.cloud is not None}
             # the raw clouds fit the poses of the world the depth camera sees (depth_scale.py; metric when not estimated)
-            from posegraph_map.executors import LocalExecutor
+            from posegraph_map.executors import default_local_executor
 
             links = link_stations(clouds, sensor_world_poses(graph.T_world_camera, graph.depth_scale),
                                   sensor_world_poses(graph.T_world_base, graph.depth_scale), station_of, config.stations,
-                                  executor or LocalExecutor(config.workers))
+                                  executor or default_local_executor(config.workers))
             station_edges.extend(links.edges)
             backend["config"] = config.backend
             # always solved again: with the station pairs, with the shared codes placed per station, and with the

@@ -6,7 +6,6 @@ headline figure X then has its ``paper_method_X`` counterpart in ``report["truth
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -148,14 +147,12 @@ def accuracy(result, truth: Truth) -> dict:
     """posegraph-map and the paper's method against the truth, side by side (the two methods scored at once, on two
     forked processes when ``config.workers`` allows: the same figures)."""
     from posegraph_map import evaluation as ev
-    from posegraph_map.executors import LocalExecutor
+    from posegraph_map.executors import default_local_executor
 
     g, s = result.graph, result.session
     ours_codes = _mapped_codes(g)
     # not forked beside a Ray driver (its client threads are no state to copy into a child)
-    ray = sys.modules.get("ray")
-    workers = 1 if ray is not None and ray.is_initialized() else min(len(METHODS), result.config.workers)
-    executor = LocalExecutor(workers, min_parallel=len(METHODS))
+    executor = default_local_executor(min(len(METHODS), result.config.workers), min_parallel=len(METHODS))
     out = dict(zip(METHODS, executor.map(_MethodScore(result, truth), METHODS, chunksize=1)))
     # the held directions removed in both methods' identifiable frames, to rebuild them from the run (None: none)
     held = ev.HeldHandEye.from_graph(g)
