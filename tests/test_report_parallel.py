@@ -27,9 +27,14 @@ def small_paper_run(tmp_path_factory):
     return base / "session", run(base / "session", base / "out")
 
 
-def test_parallel_accuracy_equals_the_serial_one(small_paper_run):
+def test_parallel_accuracy_equals_the_serial_one(small_paper_run, monkeypatch):
+    from posegraph_map import evaluation as ev
     from posegraph_map.session import load_truth
     from posegraph_map.stages.report import accuracy, json_default
+
+    loads = []
+    real_load = ev.WallTruth.load
+    monkeypatch.setattr(ev.WallTruth, "load", classmethod(lambda cls, *a, **k: loads.append(1) or real_load(*a, **k)))
 
     session, result = small_paper_run
     assert result.config.workers >= 2
@@ -37,5 +42,6 @@ def test_parallel_accuracy_equals_the_serial_one(small_paper_run):
     forked = accuracy(result, truth)
     serial = accuracy(result.__class__(**{**result.__dict__, "config": result.config.model_copy(update={"workers": 1})}),
                       truth)
+    assert len(loads) == 1  # serially the wall is loaded once for both methods (forked, each child loads its own)
     assert forked["posegraph_map"]["map"]["points"] > 0 and forked["paper_method"]["qr"]["codes_found"] > 0
     assert json.dumps(forked, default=json_default, sort_keys=True) == json.dumps(serial, default=json_default, sort_keys=True)

@@ -109,6 +109,7 @@ class _MethodScore:
 
     result: object  # pipeline.RunResult
     truth: Truth
+    wall: object = None  # evaluation.WallTruth loaded once when both methods are scored in this process (else each loads it)
 
     def __call__(self, key: str) -> dict:
         from posegraph_map import evaluation as ev
@@ -125,7 +126,8 @@ class _MethodScore:
             codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
             T, X = paper.T_world_camera, s.T_hand_camera
             pts = merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
-        wall = ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None  # once for the method's maps
+        # once for the method's maps (a forked task builds its own Open3D scene)
+        wall = self.wall if self.wall is not None else _load_wall(truth)
         # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
         held = ev.HeldHandEye.from_graph(g)
         return {
@@ -135,6 +137,12 @@ class _MethodScore:
             "map": ev.map_accuracy(pts, wall) if wall is not None else {},
             **ev.identifiable_accuracy(s, truth, codes, T, X, pts, wall, held),
         }
+
+
+def _load_wall(truth: Truth):
+    from posegraph_map import evaluation as ev
+
+    return ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None
 
 
 def _mapped_codes(graph) -> list:
@@ -153,7 +161,9 @@ def accuracy(result, truth: Truth) -> dict:
     ours_codes = _mapped_codes(g)
     # not forked beside a Ray driver (its client threads are no state to copy into a child)
     executor = default_local_executor(min(len(METHODS), result.config.workers), min_parallel=len(METHODS))
-    out = dict(zip(METHODS, executor.map(_MethodScore(result, truth), METHODS, chunksize=1)))
+    # serially (workers 1, or beside Ray) the wall is loaded once for both methods, as before they were two tasks
+    wall = _load_wall(truth) if executor.workers <= 1 else None
+    out = dict(zip(METHODS, executor.map(_MethodScore(result, truth, wall), METHODS, chunksize=1)))
     # the held directions removed in both methods' identifiable frames, to rebuild them from the run (None: none)
     held = ev.HeldHandEye.from_graph(g)
     out["posegraph_map"]["held_hand_eye_frame"] = held.as_json() if held is not None else None
