@@ -99,12 +99,41 @@ class WallTruth:
 
     @classmethod
     def load(cls, wall_ply: str | Path, samples: int = 100_000, seed: int = 0) -> "WallTruth":
+        return WallMesh.read(wall_ply, samples, seed).truth()
+
+    @classmethod
+    def of(cls, mesh, samples: np.ndarray) -> "WallTruth":
+        """A mesh already read and sampled, with its ray-casting scene built here."""
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+        return cls(mesh, scene, samples)
+
+
+@dataclass
+class WallMesh:
+    """The true wall mesh read and sampled by area, without its ray-casting scene: read once before forking (the
+    children share it copy-on-write), each process then builds the scene once (``truth``; a scene is not forked)."""
+
+    mesh: object  # open3d.geometry.TriangleMesh
+    samples: np.ndarray  # Nx3 metres, uniform by area (seeded)
+    _built: tuple | None = None  # (pid, WallTruth) of the process that built it
+
+    @classmethod
+    def read(cls, wall_ply: str | Path, samples: int = 100_000, seed: int = 0) -> "WallMesh":
         import open3d as o3d
 
         mesh = o3d.io.read_triangle_mesh(str(wall_ply))
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-        return cls(mesh, scene, _wall_samples(mesh, samples, seed))
+        return cls(mesh, _wall_samples(mesh, samples, seed))
+
+    def truth(self) -> WallTruth:
+        """The ``WallTruth`` of this process (built on its first call here)."""
+        import os
+
+        if self._built is None or self._built[0] != os.getpid():
+            self._built = (os.getpid(), WallTruth.of(self.mesh, self.samples))
+        return self._built[1]
 
 
 def map_accuracy(points_world: np.ndarray, wall_ply: "Path | WallTruth", max_points: int = 200_000, seed: int = 0) -> dict:

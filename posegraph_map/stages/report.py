@@ -105,11 +105,12 @@ METHODS = ("posegraph_map", "paper_method")
 @dataclass(frozen=True)
 class _MethodScore:
     """One method's figures against the truth (the paper's method computed here too): a task of its own, as the two
-    methods' scores do not depend on each other (each loads the wall: a forked task does not share Open3D's scene)."""
+    methods' scores do not depend on each other (the wall read once by the caller; each process builds its own Open3D
+    scene of it: a forked task does not share the scene)."""
 
     result: object  # pipeline.RunResult
     truth: Truth
-    wall: object = None  # evaluation.WallTruth loaded once when both methods are scored in this process (else each loads it)
+    wall: object = None  # evaluation.WallMesh read once by the caller (None: no wall truth)
 
     def __call__(self, key: str) -> dict:
         from posegraph_map import evaluation as ev
@@ -126,8 +127,7 @@ class _MethodScore:
             codes = [ev.MappedCode(text, p) for text, p in paper.qr_centres.items()]
             T, X = paper.T_world_camera, s.T_hand_camera
             pts = merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
-        # once for the method's maps (a forked task builds its own Open3D scene)
-        wall = self.wall if self.wall is not None else _load_wall(truth)
+        wall = self.wall.truth() if self.wall is not None else None  # the scene: once per process
         # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
         held = ev.HeldHandEye.from_graph(g)
         return {
@@ -139,10 +139,10 @@ class _MethodScore:
         }
 
 
-def _load_wall(truth: Truth):
+def _read_wall(truth: Truth):
     from posegraph_map import evaluation as ev
 
-    return ev.WallTruth.load(truth.wall_ply) if truth.wall_ply.is_file() else None
+    return ev.WallMesh.read(truth.wall_ply) if truth.wall_ply.is_file() else None
 
 
 def _mapped_codes(graph) -> list:
@@ -161,8 +161,9 @@ def accuracy(result, truth: Truth) -> dict:
     ours_codes = _mapped_codes(g)
     # not forked beside a Ray driver (its client threads are no state to copy into a child)
     executor = default_local_executor(min(len(METHODS), result.config.workers), min_parallel=len(METHODS))
-    # serially (workers 1, or beside Ray) the wall is loaded once for both methods, as before they were two tasks
-    wall = _load_wall(truth) if executor.workers <= 1 else None
+    # the wall PLY read and sampled once, here (the forked tasks share it copy-on-write); its scene built once per
+    # process: once serially (workers 1, or beside Ray), once in each of the two forked tasks
+    wall = _read_wall(truth)
     out = dict(zip(METHODS, executor.map(_MethodScore(result, truth, wall), METHODS, chunksize=1)))
     # the held directions removed in both methods' identifiable frames, to rebuild them from the run (None: none)
     held = ev.HeldHandEye.from_graph(g)
