@@ -28,7 +28,7 @@ import numpy as np
 from posegraph_map.config import PipelineConfig
 from posegraph_map.datatypes import QRObservation
 from posegraph_map.errors import InputError
-from posegraph_map.executors import Executor, LocalExecutor
+from posegraph_map.executors import Executor, default_local_executor
 from posegraph_map.front_end_cache import FrontEndCache, code_version
 from posegraph_map.progress import Progress
 from posegraph_map.session import Session
@@ -123,10 +123,11 @@ class FrontEndWorker:
 def run_front_end(
     session: Session, config: PipelineConfig, progress: Progress, executor: Executor | None = None, alongside=None,
 ) -> FrontEnd:
-    """Every capture through a ``FrontEndWorker``, on ``executor`` (default: ``config.workers`` forked processes);
+    """Every capture through a ``FrontEndWorker``, on ``executor`` (default: ``config.workers`` forked processes, this
+    process alone beside a running Ray driver: ``executors.default_local_executor``, as the graph stage and the report);
     ``alongside()`` runs in this process meanwhile (``Executor.map``: the later stages' imports)."""
     n = len(session.captures)
-    executor = executor or LocalExecutor(config.workers)
+    executor = executor or default_local_executor(config.workers)
     cache = front_end_cache(config)
     worker = FrontEndWorker(session, config, cache_context(session, config) if cache is not None else None)
     with progress.stage("front-end: QR codes and clouds", total=n) as advance:

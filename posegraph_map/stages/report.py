@@ -111,6 +111,7 @@ class _MethodScore:
     result: object  # pipeline.RunResult
     truth: Truth
     wall: object = None  # evaluation.WallMesh read once by the caller (None: no wall truth)
+    held: object = None  # evaluation.HeldHandEye: the hand-eye directions the graph held (None: none), from the caller
 
     def __call__(self, key: str) -> dict:
         from posegraph_map import evaluation as ev
@@ -128,8 +129,7 @@ class _MethodScore:
             T, X = paper.T_world_camera, s.T_hand_camera
             pts = merged_cloud(result.front_end, paper.T_world_camera, 200_000)[0]
         wall = self.wall.truth() if self.wall is not None else None  # the scene: once per process
-        # the hand-eye directions this motion cannot determine (the graph held them): removed for both methods alike
-        held = ev.HeldHandEye.from_graph(g)
+        held = self.held  # the hand-eye directions this motion cannot determine: removed for both methods alike
         return {
             "qr": ev.qr_accuracy(codes, truth.qr_codes),
             "hand_eye": ev.pose_accuracy(X, truth.T_hand_camera),
@@ -164,9 +164,10 @@ def accuracy(result, truth: Truth) -> dict:
     # the wall PLY read and sampled once, here (the forked tasks share it copy-on-write); its scene built once per
     # process: once serially (workers 1, or beside Ray), once in each of the two forked tasks
     wall = _read_wall(truth)
-    out = dict(zip(METHODS, executor.map(_MethodScore(result, truth, wall), METHODS, chunksize=1)))
-    # the held directions removed in both methods' identifiable frames, to rebuild them from the run (None: none)
+    # the hand-eye directions the graph held, once for both methods' identifiable frames (None: none)
     held = ev.HeldHandEye.from_graph(g)
+    out = dict(zip(METHODS, executor.map(_MethodScore(result, truth, wall, held), METHODS, chunksize=1)))
+    # and in report.json, to rebuild that frame from the run
     out["posegraph_map"]["held_hand_eye_frame"] = held.as_json() if held is not None else None
     out["posegraph_map"]["sigma_consistency"] = graph_sigma_consistency(s, truth, ours_codes, g)
     stations_T = {"posegraph_map": (g.T_world_base, g.cov_world_base),
