@@ -36,7 +36,8 @@ def planted_consider_values(sensor_errors: dict) -> dict[str, float]:
     Depth scale: the stated depth unit reads ``1 / (1 + e)`` of the truth, i.e. ``(1 - e)`` to first
     order (``e``: ``depth_scale_error_percent`` / 100), the consider model's convention; the
     registration: ``T_camera_depth = Exp(omega, t)``, rotation vector and translation (first order).
-    The colour intrinsics are left out (the camera model estimates them).
+    The colour intrinsics the camera model estimates are left out; the focal lengths' half-difference it leaves
+    (``focal_aspect_error``, ``(f_x - f_y) / 2`` of ``focal_error_percent``) is given.
     """
     from posegraph_map.geometry import rotvec_from_matrix
 
@@ -44,6 +45,9 @@ def planted_consider_values(sensor_errors: dict) -> dict[str, float]:
     omega = rotvec_from_matrix(np.asarray(T["rotation"], float))
     t = np.asarray(T["translation"], float)
     out = {"depth_scale_error": float(sensor_errors["depth_scale_error_percent"]) / 100.0}
+    if "focal_error_percent" in sensor_errors:
+        fx, fy = (float(v) / 100.0 for v in sensor_errors["focal_error_percent"])
+        out["focal_aspect_error"] = (fx - fy) / 2.0
     for i, axis in enumerate("xyz"):
         out[f"registration_rotation_{axis}_rad"] = float(omega[i])
         out[f"registration_translation_{axis}_m"] = float(t[i])

@@ -26,3 +26,11 @@ def test_prediction_sums_response_times_planted_value_and_ignores_unplanted():
                 "radial_k1": [1.0] * 6}
     planted = {"depth_scale_error": 0.003, "registration_translation_z_m": 4e-4}
     np.testing.assert_allclose(predicted_error(per_unit, planted), [0, 0, 0, 0, 0, 0.135 * 0.003 - 0.92 * 4e-4])
+
+
+def test_planted_focal_aspect_is_the_half_difference_of_the_focal_errors():
+    sensor = {"depth_scale_error_percent": -0.2, "focal_error_percent": [0.46, -0.45],
+              "T_camera_depth": {"rotation": np.eye(3).tolist(), "translation": [0.0, 0.0, 0.0]}}
+    got = planted_consider_values(sensor)
+    assert got["focal_aspect_error"] == pytest.approx((0.0046 + 0.0045) / 2)
+    assert "focal_aspect_error" in consider.PARAMETERS

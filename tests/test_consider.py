@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 
 import gtsam
 import numpy as np
+import pytest
 
 from posegraph_map.backend import consider
 from posegraph_map.backend import variance as vce
@@ -61,7 +63,7 @@ def test_measurement_columns_are_the_first_order_sensor_models():
     # registration: clouds seen from Exp(xi) make an edge measure Exp(-xi) T Exp(xi)
     x = np.array([1e-5, -2e-5, 3e-5, 1e-5, 2e-5, -1e-5])
     conj = gtsam.Pose3.Expmap(-x).compose(gtsam.Pose3(T)).compose(gtsam.Pose3.Expmap(x))
-    np.testing.assert_allclose(gtsam.Pose3.Logmap(gtsam.Pose3(T).between(conj)), icp[:, 6:] @ x, atol=1e-9)
+    np.testing.assert_allclose(gtsam.Pose3.Logmap(gtsam.Pose3(T).between(conj)), icp[:, 6:12] @ x, atol=1e-9)
 
 
 def test_a_planted_depth_scale_error_moves_the_landmarks_as_the_sensitivity_predicts_and_the_sigma_covers_it():
@@ -117,3 +119,51 @@ def test_qr_point_columns_cut_with_an_oblique_surface_both_ways():
     # the depth scale is never cut; a code facing the camera keeps the same-depth columns
     np.testing.assert_allclose(cols[:, 0], -p)
     np.testing.assert_allclose(consider.qr_point_columns(p, np.array([0.0, 0.0, -1.0])), consider.qr_point_columns(p), atol=1e-15)
+
+
+def test_focal_aspect_column_is_the_focal_lengths_half_difference():
+    """True f_x = (1 + d) and f_y = (1 - d) times the stated one, the pixel read back through the stated focal length:
+    the point moves by d (x, -y, 0), i.e. the f_x column minus the f_y column; cut with an oblique surface as they are."""
+    p = np.array([0.12, -0.07, 0.7])
+    d, f = 3e-3, 918.0
+    u, v = (1 + d) * f * p[0] / p[2], (1 - d) * f * p[1] / p[2]  # pixels about the principal point
+    measured = np.array([u / f * p[2], v / f * p[2], p[2]])
+    k = consider.PARAMETERS.index("focal_aspect_error")
+    cols = consider.qr_point_columns(p)
+    np.testing.assert_allclose(p + d * cols[:, k], measured, atol=1e-15)
+    n = -np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    oblique = consider.qr_point_columns(p, n)
+    np.testing.assert_allclose(oblique[:, k], oblique[:, 1] - oblique[:, 2], atol=1e-15)
+    assert abs(n @ oblique[:, k]) < 1e-12  # along the surface
+    assert np.all(consider.icp_columns(make_T(np.eye(3), [0.1, 0.0, 0.0]))[:, k] == 0)  # depth clouds do not see it
+
+
+def test_the_focal_aspect_is_considered_where_the_camera_model_estimates_one_focal_scale():
+    with_common = consider.considered_names(("focal_scale_error", "radial_k1", "registration_roll_rad"))
+    assert "focal_aspect_error" in with_common
+    assert not {"focal_x_scale_error", "focal_y_scale_error", "radial_k1"} & set(with_common)
+    # without a camera model (or one without the focal scale) f_x and f_y are considered themselves, the aspect not
+    for names in ((), ("radial_k1",)):
+        got = consider.considered_names(names)
+        assert {"focal_x_scale_error", "focal_y_scale_error"} <= set(got) and "focal_aspect_error" not in got
+    assert "depth_scale_error" not in consider.considered_names((), depth_scale_estimated=True)
+    sig = consider.ConsiderSigmas(0.004, 0.004, 0.0025, 0.01, 0.001, 0.0005)
+    assert sig.of("focal_aspect_error") == pytest.approx(0.004 / np.sqrt(2))  # (f_x - f_y) / 2, each of sigma 0.004
+    assert sig.of("focal_x_scale_error") == 0.004
+
+
+def test_a_planted_focal_aspect_error_moves_the_hand_eye_as_the_sensitivity_predicts():
+    """The camera model's one focal scale cannot take f_x != f_y: what that leaves is considered, and the reported
+    response per unit (sensor_consider.hand_eye_error_per_unit) predicts what a planted one does to the hand-eye."""
+    scene = _scene()
+    d = 0.004
+    qr_bad = [dataclasses.replace(o, p_camera=np.asarray(o.p_camera) * np.array([1 + d, 1 - d, 1.0]))
+              if o.p_camera is not None else o for o in scene.qr]
+    cfg = dict(camera_model=True, consider_sensor_errors=True)
+    clean = _solve(scene, scene.qr, scene.edges, **cfg)
+    bad = _solve(scene, qr_bad, scene.edges, **cfg)
+    assert "focal_aspect_error" in clean.sensor_consider["parameters"]
+    per_unit = np.asarray(clean.sensor_consider["hand_eye_error_per_unit"]["focal_aspect_error"])
+    moved = gtsam.Pose3.Logmap(gtsam.Pose3(bad.T_hand_camera).between(gtsam.Pose3(clean.T_hand_camera)))
+    assert np.linalg.norm(moved) > 1e-4  # it matters (0.1 mrad / mm) ...
+    np.testing.assert_allclose(moved, per_unit * d, atol=0.1 * np.linalg.norm(moved))  # ... as predicted, first order

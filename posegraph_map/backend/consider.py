@@ -22,7 +22,10 @@ error would cause). The measurement models, to first order, for a camera-frame p
 
 * depth scale ``s`` (the depth image reads ``(1 - s)`` times the truth): QR point ``-p``; an
   ICP edge's translation shrinks by the same factor (``T = (R, t)``: right tangent ``(0, -R^T t)``);
-* focal lengths ``f_x``, ``f_y`` (true = (1 + f) stated): QR point ``(x, 0, 0)``, ``(0, y, 0)``;
+* focal lengths ``f_x``, ``f_y`` (true = (1 + f) stated): QR point ``(x, 0, 0)``, ``(0, y, 0)``; where the
+  camera model estimates one focal scale ``c`` for both (``f_x = c + d``, ``f_y = c - d``), what it
+  leaves is their half-difference ``d`` (``focal_aspect_error``): QR point ``(x, -y, 0)``, sigma
+  ``sigma_f / sqrt(2)`` (``f_x``, ``f_y`` drawn apart, each ``sigma_f``);
 * principal point ``c_x``, ``c_y`` (as an angle, pixels / focal length): QR point ``(z, 0, 0)``, ``(0, z, 0)``;
 * radial ``k1``: QR point ``r^2 (x, y, 0)``;
 * colour-depth registration ``xi = (omega, t)`` (depth seen from ``T_camera_depth = Exp(xi)``):
@@ -50,6 +53,7 @@ PARAMETERS = (
     "depth_scale_error", "focal_x_scale_error", "focal_y_scale_error", "principal_point_x_rad", "principal_point_y_rad",
     "radial_k1", "registration_rotation_x_rad", "registration_rotation_y_rad", "registration_rotation_z_rad",
     "registration_translation_x_m", "registration_translation_y_m", "registration_translation_z_m",
+    "focal_aspect_error",
 )
 ESTIMATED_BY_CAMERA_MODEL = {"depth_scale_error", "focal_x_scale_error", "focal_y_scale_error", "radial_k1"}
 
@@ -60,6 +64,19 @@ def estimated_by_camera_model(names) -> set[str]:
     for n in names:
         out |= {"focal_x_scale_error", "focal_y_scale_error"} if n == "focal_scale_error" else {n}
     return out
+
+
+def considered_names(camera_model_names=(), depth_scale_estimated: bool = False) -> tuple[str, ...]:
+    """The sensor errors to consider: ``PARAMETERS`` less what the camera model (over ``camera_model_names``) or the
+    depth-scale variable estimates. ``focal_aspect_error`` only where the camera model estimates one focal scale for
+    both axes: it is the part of ``f_x``, ``f_y`` that scale leaves (without a camera model they are considered
+    themselves, and the aspect would count twice)."""
+    estimated = estimated_by_camera_model(camera_model_names)
+    common_focal = "focal_scale_error" in camera_model_names
+    return tuple(n for n in PARAMETERS
+                 if n not in estimated
+                 and not (depth_scale_estimated and n == "depth_scale_error")
+                 and (n != "focal_aspect_error" or common_focal))
 
 
 @dataclass(frozen=True)
@@ -76,6 +93,8 @@ class ConsiderSigmas:
     def of(self, name: str) -> float:
         if name == "depth_scale_error":
             return self.depth_scale
+        if name == "focal_aspect_error":  # (f_x - f_y) / 2 of two independent errors of sigma focal_scale
+            return self.focal_scale / np.sqrt(2.0)
         if name.startswith("focal"):
             return self.focal_scale
         if name.startswith("principal_point"):
@@ -107,12 +126,14 @@ def qr_point_columns(p_camera: np.ndarray, normal_camera: np.ndarray | None = No
     cols[0, 3] = z
     cols[1, 4] = z
     cols[:, 5] = (r2 * x, r2 * y, 0.0)
+    cols[:, 12] = (x, -y, 0.0)
     if normal_camera is None:
         cols[:, 6] = -(y / z) * p
         cols[:, 7] = (x / z) * p
         cols[:, 11] = -p / z
         return cols
     cols[:, 1:6] = surface_cut(p, normal_camera) @ cols[:, 1:6]
+    cols[:, 12] = surface_cut(p, normal_camera) @ cols[:, 12]
     n, n_p = cut_plane(p, normal_camera)
     for k, e in enumerate(np.eye(3)):
         cols[:, 6 + k] = -p * float(n @ np.cross(e, p)) / n_p

@@ -1244,10 +1244,8 @@ def _consider_sensor_errors(system: _Linearised, values, records, qr, edges, con
 
     if not config.consider_sensor_errors:
         return None
-    estimated = consider.estimated_by_camera_model(camera_model_names(config, depth_scale_estimated)) if values.exists(K) else set()
-    names = tuple(n for n in consider.PARAMETERS
-                  if n not in estimated
-                  and not (depth_scale_estimated and n == "depth_scale_error"))
+    names = consider.considered_names(camera_model_names(config, depth_scale_estimated) if values.exists(K) else (),
+                                      depth_scale_estimated)
     rows_qr, rows_icp = [], []
     offsets = vce.factor_row_offsets(system.graph)
     for rec in records:
