@@ -23,6 +23,8 @@ what the seeds' draws explain (honest axes: under 5 % of the time; sigmas twice 
 ``k >= 1``, ``chance <= chance_k1`` wherever ``chance_k1`` is small (a mean far from 1; near 1 either can be the
 larger), so that verdict is ``chance_k1``'s alone: ``chance`` says how much less likely such a mean is if a seed's
 items were more independent draws, never whether the axis is called off.
+``band_k1`` is the central 90 % interval of ``chi2_N / N`` (N seeds, one draw each): where an honest axis's mean
+falls nine times in ten, whatever the band 0.5-2 says (four seeds: 0.18-2.37; twelve: 0.44-1.75).
 The tails are one-sided, with no allowance for many axes tested at once (about 30 at 0.05: one or two called
 off by chance alone), the axes are not independent (one depth-scale draw moves QR and cameras), and the figures'
 tails are heavier than chi-square (one bad seed, e.g. 8.31, moves a mean of eight by one).
@@ -97,7 +99,16 @@ def chance(values: list[float], items_per_seed: float | None = None) -> dict:
         dof = n * kk
         return float(chi2.cdf(m * dof, dof) if m < 1.0 else chi2.sf(m * dof, dof))
 
-    return {"seeds": n, "mean": m, "k_per_seed": k, "chance": tail(k), "chance_k1": tail(1.0)}
+    return {"seeds": n, "mean": m, "k_per_seed": k, "chance": tail(k), "chance_k1": tail(1.0), "band_k1": band(n, 1.0)}
+
+
+def band(seeds: int, k: float = 1.0, level: float = 0.90) -> tuple[float, float]:
+    """Central ``level`` interval of ``chi2_{seeds k} / (seeds k)``: where the mean of ``seeds`` honest per-seed
+    figures of ``k`` draws each falls ``level`` of the time (k = 1: four seeds 0.18-2.37, twelve 0.44-1.75)."""
+    from scipy.stats import chi2
+
+    dof = seeds * k
+    return float(chi2.ppf((1 - level) / 2, dof) / dof), float(chi2.ppf((1 + level) / 2, dof) / dof)
 
 
 def _items_per_seed(points: dict[int, dict], what: str) -> float | None:
@@ -159,12 +170,13 @@ def main(argv: list[str] | None = None) -> int:
         rows = table(points, args.frame)
         result[name] = rows
         print(f"\n{args.scenario}, {args.frame} frame, seeds {list(points)} ({name})")
-        print(f"{'group':22s} axis  {'per seed':48s} mean   k/seed  chance  chance(k=1)")
+        print(f"{'group':22s} axis  {'per seed':48s} mean   k/seed  chance  chance(k=1)  90 % band (k=1)")
         for r in rows:
             per = " ".join(f"{v:.2f}" for v in r["per_seed"].values())
             flag = "  <-- outside 0.5-2" if not 0.5 <= r["mean"] <= 2.0 else ""
+            lo, hi = r["band_k1"]
             print(f"{r['group']:22s} {r['axis']:4s}  {per:48s} {r['mean']:.2f}  {r['k_per_seed']:6.1f}  "
-                  f"{r['chance']:.3f}   {r['chance_k1']:.3f}{flag}")
+                  f"{r['chance']:.3f}   {r['chance_k1']:.3f}        {lo:.2f}-{hi:.2f}{flag}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
     return 0

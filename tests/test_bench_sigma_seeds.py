@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from benchmarks.sigma_seeds import chance, load_points, main, parse_seeds, table
+from benchmarks.sigma_seeds import band, chance, load_points, main, parse_seeds, table
 
 
 def _seed_figures(rng, seeds: int, items: int, sigma_ratio: float, common: float) -> list[float]:
@@ -68,3 +68,14 @@ def test_k_per_seed_is_capped_by_the_codes_and_cameras_a_seed_has(tmp_path):
         c = chance(list(rng.choice([0.2, 0.4, 3.0, 5.0]) * rng.uniform(0.5, 1.5, 8)), 25)
         if c["chance_k1"] < 0.05:
             assert c["chance"] <= c["chance_k1"]
+
+
+def test_the_band_holds_nine_in_ten_honest_means_of_one_draw_per_seed():
+    lo, hi = band(4)
+    assert (round(lo, 2), round(hi, 2)) == (0.18, 2.37)
+    assert band(12)[0] > lo and band(12)[1] < hi  # more seeds, a narrower band
+    rng = np.random.default_rng(7)
+    means = np.mean(rng.chisquare(1, size=(4000, 4)), axis=1)
+    inside = np.mean((means >= lo) & (means <= hi))
+    assert abs(inside - 0.90) < 0.02
+    assert chance([0.1] * 4, 1)["band_k1"] == band(4)

@@ -139,7 +139,9 @@ class BackendConfig(_Section):
         "of what issue 15 states a real D435 does (0.2-0.5 % depth scale, 0.3-0.5 % focal, 1-3 px principal point, "
         "k1 0.005-0.015, 0.5-1 mm / 0.1 deg colour-depth registration), rounded up; not fitted on any session."
     )
-    consider_sigma_focal_scale: float = Field(0.004, gt=0, description="1-sigma of each colour focal-length error (fraction).")
+    consider_sigma_focal_scale: float = Field(
+        0.004, gt=0, description="1-sigma of each colour focal-length error (fraction); where the camera model estimates "
+        "one focal scale for both axes, the half-difference (f_x - f_y) / 2 it leaves is considered at this / sqrt(2).")
     consider_sigma_principal_point_rad: float = Field(
         0.0025, gt=0, description="1-sigma of each principal-point error as an angle (pixels / focal length): 2.3 px at "
         "1280x720's 918 px."
