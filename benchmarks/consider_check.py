@@ -11,7 +11,8 @@ X_identifiable)``, as ``report.json``'s sigma consistency scores it):
   response per unit of each considered error (``report.json`` ``sensor_consider.
   hand_eye_error_per_unit``) times the value the simulator planted (``truth/sensor_errors.yaml``:
   the depth-scale error, the colour-depth registration ``T_camera_depth``);
-* what is left (error minus prediction), the part the graph's own marginal covariance is about.
+* what is left (error minus prediction), the part the graph's own marginal covariance is about, and that
+  marginal (the sigma less its considered share, ``marginal_sigma``): ``mean (left / marginal)^2`` judges it.
 
 A diagnosis of the consider model, not a figure of merit: where the prediction follows the error,
 the considered share of the sigma is the right size even when (error / sigma)^2 over a few seeds
@@ -78,7 +79,19 @@ def check(session_dir: Path, out_dir: Path) -> dict:
     planted = planted_consider_values(yaml.safe_load((session_dir / "truth" / "sensor_errors.yaml").read_text()))
     error = se3_log(invert(X) @ X_id)
     pred = predicted_error(per_unit, planted)
-    return {"error": error, "predicted": pred, "sigma": np.sqrt(np.clip(np.diag(np.asarray(he["covariance"], float)), 0, None))}
+    sigma = np.sqrt(np.clip(np.diag(np.asarray(he["covariance"], float)), 0, None))
+    sigmas = (report.get("sensor_consider") or {}).get("parameters") or {}
+    return {"error": error, "predicted": pred, "sigma": sigma, "marginal": marginal_sigma(sigma, per_unit, sigmas)}
+
+
+def marginal_sigma(sigma: np.ndarray, per_unit: dict[str, list[float]], consider_sigmas: dict[str, float]) -> np.ndarray:
+    """The reported sigma less its considered share, per axis: ``sqrt(sigma^2 - sum_k (response_k sigma_k)^2)`` (the
+    considered errors are independent, so their shares add), i.e. what the graph's own marginal gives, against which
+    the error the planted values do not explain (``left``) is judged."""
+    added = np.zeros(6)
+    for name, col in per_unit.items():
+        added += (np.asarray(col, float) * float(consider_sigmas.get(name, 0.0))) ** 2
+    return np.sqrt(np.clip(np.asarray(sigma, float) ** 2 - added, 0.0, None))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,12 +108,16 @@ def main(argv: list[str] | None = None) -> int:
         r = check(Path(s), Path(o))
         rows.append(r)
         print(f"{s}\n  error      {fmt(r['error'])}\n  predicted  {fmt(r['predicted'])}"
-              f"\n  left       {fmt(r['error'] - r['predicted'])}\n  sigma      {fmt(r['sigma'])}")
+              f"\n  left       {fmt(r['error'] - r['predicted'])}\n  sigma      {fmt(r['sigma'])}"
+              f"\n  marginal   {fmt(r['marginal'])}")
     z2 = np.mean([(r["error"] / r["sigma"]) ** 2 for r in rows], axis=0)
     p2 = np.mean([(r["predicted"] / r["sigma"]) ** 2 for r in rows], axis=0)
     both = lambda v: " / ".join(f"{x:.2f}" for x in v[3:]) + ";  " + " / ".join(f"{x:.2f}" for x in v[:3])  # noqa: E731
     print("mean (error / sigma)^2      " + both(z2))
     print("mean (predicted / sigma)^2  " + both(p2))
+    left = np.mean([((r["error"] - r["predicted"]) / np.where(r["marginal"] > 0, r["marginal"], np.nan)) ** 2
+                    for r in rows], axis=0)
+    print("mean (left / marginal)^2    " + both(left))
     return 0
 
 

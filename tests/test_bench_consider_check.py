@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.consider_check import planted_consider_values, predicted_error
+from benchmarks.consider_check import marginal_sigma, planted_consider_values, predicted_error
 from posegraph_map.backend import consider
 from posegraph_map.geometry import matrix_from_rotvec
 
@@ -34,3 +34,13 @@ def test_planted_focal_aspect_is_the_half_difference_of_the_focal_errors():
     got = planted_consider_values(sensor)
     assert got["focal_aspect_error"] == pytest.approx((0.0046 + 0.0045) / 2)
     assert "focal_aspect_error" in consider.PARAMETERS
+
+
+def test_the_marginal_is_the_sigma_less_the_considered_shares():
+    per_unit = {"depth_scale_error": [0, 0, 0, 0, 0, 0.135], "focal_aspect_error": [0, 0, 0.5, 0, 0, 0]}
+    sigma = np.array([1e-3, 1e-3, 2e-3, 5e-4, 5e-4, 8e-4])
+    got = marginal_sigma(sigma, per_unit, {"depth_scale_error": 0.004, "focal_aspect_error": 0.0028})
+    np.testing.assert_allclose(got[[0, 1, 3, 4]], sigma[[0, 1, 3, 4]])  # nothing considered there
+    np.testing.assert_allclose(got[2], np.sqrt(2e-3**2 - (0.5 * 0.0028) ** 2))
+    np.testing.assert_allclose(got[5], np.sqrt(8e-4**2 - (0.135 * 0.004) ** 2))
+    assert marginal_sigma(np.full(6, 1e-4), per_unit, {"focal_aspect_error": 1.0})[2] == 0.0  # never imaginary
