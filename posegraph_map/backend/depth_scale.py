@@ -31,6 +31,7 @@ priors and its posterior sigma says so (``report.json`` ``depth_scale``).
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -162,3 +163,110 @@ def arm_scale_functional(arm_model, station_of: dict[int, int]) -> tuple[np.ndar
     if denom <= 0:
         return np.zeros(k), fit
     return P_inv_u / denom, fit
+
+
+# --------------------------------------------------------------------------- the common scale no scan separates
+
+PRIOR_FACTOR_TYPES = frozenset({"hand_eye", "station", "arm_model", "camera_model", "landmark_prior", "odometry_frame",
+                                "arm_scale"})
+"""The graph's prior factors (``graph._Record.type``): what the session or the configuration states a priori. Every other
+factor (QR points and bearings, their ties, ICP edges, station pairs, shared-code ties, and the arm factors, which
+carry the encoder readings through the arm model) is a measurement."""
+
+
+@dataclass
+class ArmScale:
+    """How the arm model reproduces a uniform scale of every hand pose (``arm_scale_reproduction``)."""
+
+    u: np.ndarray  # change of the arm-model correction per unit of log scale (the arm's own entries, not the depth scale)
+    n_hand_eye: np.ndarray  # 6: the share left to the hand-eye (left perturbation of T_hand_camera: d6, the tool length)
+    n_base: np.ndarray  # 6: the share left to every station's base (left perturbation in the base frame: d1, its height)
+    fit: float  # relative residual of the reproduction (0: exact)
+
+
+def arm_scale_reproduction(arm_model) -> ArmScale:
+    """The arm-model change ``u`` that scales every capture's hand pose by ``1 + eps`` per ``eps``, modulo one hand-eye
+    change and one base change shared by every station (the lengths the model leaves out a priori: joint 1's ``d``,
+    the base height, and joint 6's ``d``, the tool length, ``arm_model.a_priori_dropped``).
+
+    Per capture ``J_i u + n_h + Ad(M_i^-1) n_b = (0, R_i^T t_i)`` (the scale column, ``translation_column``), solved
+    in least squares with the least prior-weighted norm (``arm_scale_functional``'s metric). The stations share
+    ``n_b``: they are one arm, and their relative poses (the station-pair factors) then stay as they were.
+    """
+    from posegraph_map.geometry import adjoint, invert
+
+    ids = sorted(arm_model.jacobian)
+    k = len(arm_model.names) - (1 if arm_model.names and arm_model.names[-1] == NAME else 0)
+    rows, rhs = [], []
+    for i in ids:
+        M = np.asarray(arm_model.T_base_hand[i], float)
+        rows.append(np.hstack([np.asarray(arm_model.jacobian[i], float)[:, :k], np.eye(6), adjoint(invert(M))]))
+        rhs.append(translation_column(M))
+    Mx, b = np.vstack(rows), np.concatenate(rhs)
+    D = np.concatenate([np.asarray(arm_model.prior_sigma, float)[:k], np.ones(12)])
+    sol, *_ = np.linalg.lstsq(Mx * D, b, rcond=None)
+    sol = sol * D
+    fit = float(np.linalg.norm(Mx @ sol - b) / max(np.linalg.norm(b), 1e-300))
+    return ArmScale(sol[:k], sol[k:k + 6], sol[k + 6:], fit)
+
+
+def common_scale_generator(values, columns: dict[int, slice], arm_model, T_world_base_fixed: np.ndarray) -> np.ndarray:
+    """The graph's tangent (every variable, ``consider.key_columns``' order) per unit of log scale along the symmetry:
+    the arm (its model's lengths, ``arm_scale_reproduction``) and with it the metric world scaled by ``1 + eps``, the
+    depth camera's scale by ``1 - eps``, so the sensor world the graph is solved in stays as it is.
+
+    In the sensor world that is: the arm-model correction by ``u`` and the depth-scale entry by ``-1`` (the hand
+    poses ``M Exp(J x)`` keep their sensor-world translation), the hand-eye by the share ``n_h`` the model leaves to
+    it, every moving station by the shared base share ``n_b``, and, as the fixed station cannot move, the whole map
+    (cameras, codes, stations) by the fixed base's opposite ``-n_b`` (a small lift). QR points (in their camera),
+    the camera model and the ICP edges' and pair factors' relative poses are untouched: to first order no
+    measurement's error changes (``tests/test_scale_symmetry.py``), only the priors' do.
+    """
+    import gtsam
+
+    from posegraph_map.geometry import adjoint, invert
+
+    fitted = arm_scale_reproduction(arm_model)
+    T0 = np.asarray(T_world_base_fixed, float)
+    w = -adjoint(T0) @ fitted.n_base  # the map's world twist: T0 Exp(-n_b) T0^-1 = Exp(w)
+    v = np.zeros(max((s.stop for s in columns.values()), default=0))
+    for key, cols in columns.items():
+        kind = chr(gtsam.Symbol(key).chr())
+        if kind == "a":
+            v[cols] = np.append(fitted.u, -1.0)
+        elif kind == "h":
+            v[cols] = adjoint(invert(values.atPose3(key).matrix())) @ fitted.n_hand_eye
+        elif kind == "c":
+            v[cols] = adjoint(invert(values.atPose3(key).matrix())) @ w
+        elif kind in ("s", "o"):
+            v[cols] = adjoint(invert(values.atPose3(key).matrix())) @ w + fitted.n_base
+        elif kind == "l":
+            p = np.asarray(values.atPoint3(key), float)
+            v[cols] = np.cross(w[:3], p) + w[3:]
+    return v
+
+
+def common_scale_ratio(A, v: np.ndarray, prior_rows: np.ndarray, normal, row_groups: dict[str, np.ndarray]) -> dict:
+    """The common scale's posterior / prior sigma in the solved graph, as the held hand-eye directions' is computed.
+
+    ``A``: the whitened, linearised graph (rows per factor), ``v``: the scale direction (``common_scale_generator``),
+    ``prior_rows``: which rows are prior factors, ``normal``: ``A``'s ``normal.NormalSystem``. The priors' information
+    along ``v`` is ``P = |A_p v|^2`` (the depth-scale prior, the arm lengths', the stations' odometry, the hand-eye's
+    together); the scale's functional in the priors' metric is ``c = A_p^T A_p v / P`` (``c . v = 1``: the hand-eye's
+    ``P^-1/2 z`` for a direction ``z``), its prior sigma ``1 / sqrt(P)`` and its posterior sigma ``sqrt(c^T N^-1 c)``.
+    Their ratio is 1 where the measurements carry no information along ``v`` (``A_d v = 0``) and falls as they do
+    (at least to ``1 / sqrt(1 + D / P)``, ``D = |A_d v|^2``). ``row_groups``: rows by factor type, each one's share
+    of ``|A v|^2`` relative to ``P`` (which priors hold the scale, and that the measurements do not).
+    """
+    e = np.asarray(A @ v, float)
+    prior_rows = np.asarray(prior_rows, bool)
+    P = float(e[prior_rows] @ e[prior_rows])
+    D = float(e[~prior_rows] @ e[~prior_rows])
+    if P <= 0:
+        return {"ratio": float("nan"), "prior_sigma": float("inf"), "posterior_sigma": float("nan"),
+                "data_over_prior_information": float("inf"), "by_factor": {}}
+    c = np.asarray(A.T @ np.where(prior_rows, e, 0.0), float) / P
+    post = float(c @ normal.solve(c))
+    return {"ratio": float(np.sqrt(max(post, 0.0) * P)), "prior_sigma": float(1.0 / np.sqrt(P)),
+            "posterior_sigma": float(np.sqrt(max(post, 0.0))), "data_over_prior_information": D / P,
+            "by_factor": {name: float(e[rows] @ e[rows]) / P for name, rows in row_groups.items()}}

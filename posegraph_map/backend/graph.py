@@ -1016,11 +1016,16 @@ def refine_graph(
     T_world_base = {st.id: (st.T_world_base.copy() if st.fixed else values.atPose3(S(st.id)).matrix()) for st in stations}
     T_hand_camera = values.atPose3(H).matrix()
     depth_scale_result: dict = {}
+    common_scale = None
+    if scale_origin is not None and map_marginals is not None and fixed_station is not None:
+        common_scale = _common_scale(system, values, records, graph_arm_model, fixed_station.T_world_base)
     if scale_origin is not None:  # (the identifiable frame above stays in the sensor world: 0.2-0.5 % off in scale)
         depth_scale_result, cov_hand_eye = _to_metric(
             system, values, map_marginals, cov_a, scale_origin, config, T_world_camera, T_world_base, T_hand_camera,
             cov_hand_eye, cov_world_camera, cov_world_base, landmarks, stations, warnings,
         )
+        if common_scale is not None:
+            depth_scale_result["common_scale"] = common_scale
     T_depth_colour, cov_depth_colour = np.eye(4), np.zeros((3, 3))
     if colour is not None:  # the graph's hand-eye is the depth camera's (colour_frame.py)
         colour_he, extra = colour
@@ -1142,6 +1147,25 @@ class _Linearised:
 
             self._normal = NormalSystem(self.A)
         return self._normal
+
+
+def _common_scale(system: _Linearised, values, records, graph_arm_model, T_world_base_fixed) -> dict:
+    """The common length scale's posterior / prior sigma in the sensor-world graph (``depth_scale.common_scale_ratio``
+    along ``depth_scale.common_scale_generator``), with each factor type's share of the information along it."""
+    from posegraph_map.backend import depth_scale as ds
+
+    v = ds.common_scale_generator(values, system.columns, graph_arm_model, T_world_base_fixed)
+    offsets = vce.factor_row_offsets(system.graph)
+    kinds = np.full(int(offsets[-1]), "qr_tie", dtype=object)  # the QR points' ties carry no record
+    for rec in records:
+        kinds[offsets[rec.index]:offsets[rec.index + 1]] = rec.type
+        if rec.type == "arm_model":  # its last entry is the depth scale's own prior (depth_scale.augmented_arm_model)
+            kinds[offsets[rec.index + 1] - 1] = "depth_scale_prior"
+    prior = np.array([k in ds.PRIOR_FACTOR_TYPES or k == "depth_scale_prior" for k in kinds])
+    groups = {str(k): np.flatnonzero(kinds == k) for k in dict.fromkeys(kinds)}
+    out = ds.common_scale_ratio(system.A, v, prior, system.normal, groups)
+    out["arm_fit"] = ds.arm_scale_reproduction(graph_arm_model).fit
+    return out
 
 
 def _to_metric(system: _Linearised, values, marginals, cov_a, origin, config: BackendConfig, T_world_camera, T_world_base,

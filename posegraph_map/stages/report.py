@@ -305,7 +305,9 @@ def _depth_scale(ds: dict | None, stated_m: float) -> dict | None:
         return None
     return {"depth_scale_error": ds["depth_scale_error"], "sigma": ds["sigma"], "prior_sigma": ds["prior_sigma"],
             "determined_by_data": ds["determined"], "stated_m_per_unit": stated_m,
-            "estimated_m_per_unit": stated_m / ds["lambda"], "scaled_about_m": ds["origin_m"]}
+            "estimated_m_per_unit": stated_m / ds["lambda"], "scaled_about_m": ds["origin_m"],
+            # the common length scale (depth camera and arm together) no scan separates: its posterior / prior sigma
+            "common_scale": ds.get("common_scale")}
 
 
 def _camera_model(cm: dict) -> dict | None:
