@@ -23,6 +23,18 @@ Both fits are the library's (``posegraph_map.evaluation``), the same report.json
 ``without_unobservable_base_z`` and ``without_unobservable_scale``: this reads a finished run's CSVs,
 so it needs no re-run. It separates what joins the stations (left after the scale) from what fixes
 the map's length reference (the scale itself).
+
+Whether the scan determines that scale, by the graph's own covariance (a run with
+``--set backend.depth_scale=true``, whose report.json has ``depth_scale.common_scale``): the common
+scale's posterior / prior sigma (``backend.depth_scale.common_scale_ratio``: along the direction that
+scales the arm model's lengths and the world and the depth camera's scale the other way, the priors'
+functional, as the held hand-eye directions' ratio is computed), and whether it is held by the same
+a-priori rule (``evaluation.HELD_RATIO_MIN``, 0.95); the measurements' information along it relative to
+the priors', and which priors hold it (the depth scale's own 0.4 %, the arm model's length priors, the
+stations' odometry, the hand-eye's). Beside it, from the truth: the planted depth-scale error and the
+as-built arm's own effective scale (``arm_effective_scale``: one similarity fitted between the true and
+the nominal arm's hand positions, and camera positions with each one's hand-eye, at the session's
+encoder angles).
 """
 
 from __future__ import annotations
@@ -67,7 +79,41 @@ def diagnose(session_dir: Path, out_dir: Path) -> dict:
         import yaml
 
         out["planted_depth_scale_error_percent"] = yaml.safe_load(planted.read_text()).get("depth_scale_error_percent")
+    if truth.arm_yaml is not None and Path(truth.arm_yaml).is_file():
+        from posegraph_map.kinematics import load_arm
+
+        q = [c.joints_rad for c in session.captures if c.joints_rad is not None]  # the encoder angles, both arms
+        out["arm_effective_scale_percent"] = arm_effective_scale(session.load_arm(), load_arm(truth.arm_yaml), q,
+                                                                 session.T_hand_camera, truth.T_hand_camera)
+    if report.is_file():
+        ds = json.loads(report.read_text()).get("depth_scale")
+        if ds and ds.get("common_scale"):
+            cs = ds["common_scale"]
+            out["common_scale"] = {**cs, "held": bool(cs["ratio"] >= ev.HELD_RATIO_MIN),
+                                   "depth_scale_error_percent": 100 * ds["depth_scale_error"],
+                                   "depth_scale_sigma_percent": 100 * ds["sigma"]}
     return out
+
+
+def _similarity_scale(p_model: np.ndarray, p_true: np.ndarray) -> float:
+    """``s`` of the least-squares similarity ``p_true ~ s R p_model + t`` (Umeyama 1991)."""
+    a, b = p_model - p_model.mean(axis=0), p_true - p_true.mean(axis=0)
+    U, S, Vt = np.linalg.svd(b.T @ a / len(a))
+    d = np.ones(3)
+    d[-1] = np.sign(np.linalg.det(U @ Vt))
+    return float((S * d).sum() / (a * a).sum() * len(a))
+
+
+def arm_effective_scale(nominal, true, q_rad: list[np.ndarray], T_hand_camera_nominal: np.ndarray,
+                        T_hand_camera_true: np.ndarray) -> dict:
+    """How much larger the as-built arm (``kinematics.DHArm``) is than the nominal one (percent), over these joint
+    angles: one similarity (rotation, shift, scale: the base's gauge and height absorbed) fitted between the nominal
+    and the true arm's hand positions, and between their camera positions (each arm with its own hand-eye)."""
+    M_nom, M_true = [nominal.forward(qi) for qi in q_rad], [true.forward(qi) for qi in q_rad]
+    hand = _similarity_scale(np.array([M[:3, 3] for M in M_nom]), np.array([M[:3, 3] for M in M_true]))
+    cam = _similarity_scale(np.array([(M @ T_hand_camera_nominal)[:3, 3] for M in M_nom]),
+                            np.array([(M @ T_hand_camera_true)[:3, 3] for M in M_true]))
+    return {"hand": 100 * (hand - 1), "camera": 100 * (cam - 1), "captures": len(q_rad)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,14 +122,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("outs", type=Path, nargs="+", help="run output folders of that session")
     args = ap.parse_args(argv)
     print("run | codes | identifiable QR RMSE / camera median mm | + common scale removed: QR / camera mm | "
-          "map scale error % | planted depth-scale error %")
+          "map scale error % | planted depth-scale error % | arm effective scale %: hand / camera")
+    rows = []
     for out_dir in args.outs:
         d = diagnose(args.session, out_dir)
+        rows.append((out_dir, d))
         a, b = d["identifiable"], d["identifiable_and_scale"]
         planted = d.get("planted_depth_scale_error_percent")
+        arm = d.get("arm_effective_scale_percent")
+        arm_text = "-" if arm is None else f"{arm['hand']:+.3f} / {arm['camera']:+.3f}"
         print(f"{out_dir} | {d['codes']} | {a['qr_rmse_mm']:.2f} / {a['camera_position_median_mm']:.2f} | "
               f"{b['qr_rmse_mm']:.2f} / {b['camera_position_median_mm']:.2f} | {b['removed_scale_percent']:+.3f} | "
-              f"{'-' if planted is None else f'{planted:+.3f}'}")
+              f"{'-' if planted is None else f'{planted:+.3f}'} | "
+              f"{arm_text}")
+    scaled = [(o, d["common_scale"]) for o, d in rows if "common_scale" in d]
+    if scaled:
+        from posegraph_map.evaluation import HELD_RATIO_MIN
+
+        print(f"\ncommon scale in the depth-scale graph (held: posterior / prior sigma >= {HELD_RATIO_MIN}, "
+              "evaluation.HELD_RATIO_MIN)")
+        print("run | posterior / prior sigma | held | prior sigma % | posterior sigma % | measurements' information / "
+              "priors' | priors' shares: depth scale / arm lengths / stations / hand-eye | arm fit | depth-scale "
+              "estimate % (sigma)")
+        for out_dir, c in scaled:
+            f = c["by_factor"]
+            print(f"{out_dir} | {c['ratio']:.4f} | {'held' if c['held'] else 'determined'} | {100 * c['prior_sigma']:.3f} | "
+                  f"{100 * c['posterior_sigma']:.3f} | {c['data_over_prior_information']:.1e} | "
+                  f"{f.get('depth_scale_prior', 0):.2f} / {f.get('arm_model', 0):.2f} / {f.get('station', 0):.2f} / "
+                  f"{f.get('hand_eye', 0):.2f} | {c['arm_fit']:.1e} | {c['depth_scale_error_percent']:+.3f} "
+                  f"({c['depth_scale_sigma_percent']:.3f})")
     return 0
 
 
