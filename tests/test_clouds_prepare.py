@@ -96,6 +96,52 @@ def test_block_downsample_image_equals_the_per_pixel_path(block_px, stride):
     assert valid_depth_median(depth[::stride, ::stride], cam.depth_scale, 0.2, 3.0) == float(np.median(points[:, 2]))
 
 
+def _exact_blocks(depth, intrinsics, b, gate_m, lo_m, hi_m, stride, color):
+    """``block_downsample_image`` block by block in Python integers (the sums its vectorised code must give exactly)."""
+    d = depth[::stride, ::stride].astype(np.int64)
+    c = None if color is None else color[::stride, ::stride].astype(np.int64)
+    s = intrinsics.depth_scale
+    points, colors = [], []
+    for i in range(-(-d.shape[0] // b)):
+        for j in range(-(-d.shape[1] // b)):
+            blk = d[i * b : (i + 1) * b, j * b : (j + 1) * b]
+            v, u = np.nonzero((blk > 0) & (blk * s >= lo_m) & (blk * s <= hi_m))
+            if len(v) == 0:
+                continue
+            codes = blk[v, u]
+            mean_z = int(codes.sum()) * s / len(codes)
+            kept = np.abs(codes * s - mean_z) <= gate_m
+            v, u, codes = v[kept], u[kept], codes[kept]
+            n = len(codes)
+            if n < max(1.0, 0.25 * b * b):
+                continue
+            rows, cols = (v + i * b) * stride, (u + j * b) * stride
+            sz = int(codes.sum()) * s
+            sud, svd = int((codes * cols).sum()), int((codes * rows).sum())
+            points.append([(sud * s - intrinsics.cx * sz) / intrinsics.fx / n,
+                           (svd * s - intrinsics.cy * sz) / intrinsics.fy / n, sz / n])
+            if c is not None:
+                rgb = c[i * b : (i + 1) * b, j * b : (j + 1) * b][v, u].sum(axis=0)
+                colors.append(np.clip(np.round(rgb / n), 0, 255))
+    return np.array(points).reshape(-1, 3), None if c is None else np.array(colors, np.uint8).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("block_px,stride,base_code", [(5, 1, 900), (13, 1, 900), (4, 2, 900), (9, 1, 60000), (40, 1, 2000)])
+def test_block_downsample_image_sums_are_exact(block_px, stride, base_code):
+    # bit for bit the per-block integer sums (int32 rows, int64 running sums across): codes near 65535 and wide blocks too
+    rng = np.random.default_rng(block_px + base_code)
+    cam = CameraIntrinsics(97, 83, 60.0, 62.0, 48.3, 40.9, depth_scale=0.001 if base_code < 10000 else 0.00005)
+    depth = np.clip(base_code + rng.normal(0, 4, (83, 97)), 1, 65535).astype(np.uint16)
+    depth[:, 50:] = np.clip(depth[:, 50:].astype(int) + 80, 0, 65535).astype(np.uint16)  # a step: gated pixels
+    depth[rng.random(depth.shape) < 0.2] = 0
+    color = rng.integers(0, 256, (83, 97, 3), dtype=np.uint8)
+    ref_p, ref_c = _exact_blocks(depth, cam, block_px, 0.03, 0.2, 3.5, stride, color)
+    p, c = block_downsample_image(depth, cam, block_px, 0.03, 0.2, 3.5, stride, color)
+    assert len(ref_p) >= 2
+    np.testing.assert_array_equal(p, ref_p)
+    np.testing.assert_array_equal(c, ref_c)
+
+
 def test_block_downsample_image_of_an_empty_depth_image():
     p, c = block_downsample_image(np.zeros((6, 8), np.uint16), SMALL, 2, 0.03, color=np.zeros((6, 8, 3), np.uint8))
     assert p.shape == (0, 3) and c.shape == (0, 3)

@@ -193,10 +193,17 @@ def block_downsample_image(
         return empty
     dp = cv2.copyMakeBorder(d, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=0)
     dv = cv2.bitwise_and(dp, dp, mask=cv2.inRange(dp, lo, hi))  # valid depth codes, 0 elsewhere
+    # Every sum below is an exact integer: a block's rows first (contiguous, int32: b rows of codes
+    # <= 65535 fit), then its columns as differences of a running sum along the block row (int64).
+    acc = np.int32 if b < 2**15 else np.int64
 
-    def block_sum(image: np.ndarray) -> np.ndarray:  # (H, W) -> (bh, bw), exact in int64
-        # a block's rows first (contiguous), then its columns: 3x faster than one sum over axes (1, 3)
-        return image.reshape(bh, b, W).sum(axis=1, dtype=np.int64).reshape(bh, bw, b).sum(axis=2)
+    def across(rows_summed: np.ndarray) -> np.ndarray:  # (bh, W, ...) -> (bh, bw, ...): each block's columns summed
+        run = np.cumsum(rows_summed, axis=1, dtype=np.int64)[:, b - 1 :: b]
+        run[:, 1:] -= run[:, :-1].copy()
+        return run
+
+    def block_sum(image: np.ndarray) -> np.ndarray:  # (H, W, ...) -> (bh, bw, ...), exact
+        return across(image.reshape(bh, b, *image.shape[1:]).sum(axis=1, dtype=acc))
 
     count = block_sum(dv > 0).astype(np.float64)
     mean_z = block_sum(dv) * scale / np.maximum(count, 1.0)
@@ -209,19 +216,19 @@ def block_downsample_image(
     glo = np.clip(glo, 1, 65536).astype(np.int32)
     ghi = np.clip(ghi, 0, 65535).astype(np.int32)
     dv4 = dv.reshape(bh, b, bw, b)
-    keep = (dv4 >= glo[:, None, :, None]) & (dv4 <= ghi[:, None, :, None])
-    n = block_sum(keep.reshape(H, W)).astype(np.float64)
+    keep = ((dv4 >= glo[:, None, :, None]) & (dv4 <= ghi[:, None, :, None])).reshape(H, W)
+    n = block_sum(keep).astype(np.float64)
     occupied = n >= max(1.0, 0.25 * b * b)
     if not occupied.any():
         return empty
-    dk = (dv4 * keep).reshape(H, W)
-    col_sums = dk.reshape(bh, b, W).sum(axis=1, dtype=np.int64)  # (bh, W): each block row summed over its rows
-    row_sums = dk.reshape(H, bw, b).sum(axis=2, dtype=np.int64)  # (H, bw)
+    keep_mask = keep.view(np.uint8)  # 1 where kept: OpenCV's masked copies below zero the rest
+    dk = cv2.bitwise_and(dv, dv, mask=keep_mask)
     cols = np.arange(W, dtype=np.int64) * stride
-    rows = np.arange(H, dtype=np.int64)[:, None] * stride
-    sd = col_sums.reshape(bh, bw, b).sum(axis=2)
-    sud = (col_sums * cols).reshape(bh, bw, b).sum(axis=2)
-    svd = (row_sums * rows).reshape(bh, b, bw).sum(axis=1)
+    rows = np.arange(H, dtype=np.int32 if H * stride * 65535 < 2**31 else np.int64)[:, None] * stride  # row * code fits
+    col_sums = dk.reshape(bh, b, W).sum(axis=1, dtype=np.int64)  # (bh, W): each block row summed over its rows
+    sd = across(col_sums)
+    sud = across(col_sums * cols)
+    svd = across((dk * rows).reshape(bh, b, W).sum(axis=1, dtype=np.int64))
     cnt = n[occupied]
     sz = sd[occupied] * scale
     centroids = np.stack(
@@ -236,8 +243,8 @@ def block_downsample_image(
         c = c[::stride, ::stride]
         c = np.ascontiguousarray(c[..., :3] if c.ndim == 3 else np.repeat(c[..., None], 3, axis=2))
         cp = cv2.copyMakeBorder(c, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=0)
-        ck = cp * keep.reshape(H, W)[..., None]
-        sums = ck.reshape(bh, b, W * 3).sum(axis=1, dtype=np.int64).reshape(bh, bw, b, 3).sum(axis=2)[occupied]
+        ck = cv2.bitwise_and(cp, cp, mask=keep_mask)
+        sums = block_sum(ck)[occupied]
         mean_colors = np.clip(np.round(sums / cnt[:, None]), 0, 255).astype(np.uint8)
     return centroids, mean_colors
 
