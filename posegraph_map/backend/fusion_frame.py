@@ -59,10 +59,12 @@ def fusion_stride(depth: np.ndarray, intrinsics: CameraIntrinsics, config: Fusio
     return int(np.clip(s, 1, min(intrinsics.width, intrinsics.height)))
 
 
-def fusion_frame(color: np.ndarray | None, depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig) -> FusionFrame:
-    """The ``FusionFrame`` of a capture's decoded full-resolution images (colour RGB HxWx3, depth uint16 HxW)."""
+def fusion_frame(color: np.ndarray | None, depth: np.ndarray, intrinsics: CameraIntrinsics, config: FusionConfig,
+                 depth_histogram: np.ndarray | None = None) -> FusionFrame:
+    """The ``FusionFrame`` of a capture's decoded full-resolution images (colour RGB HxWx3, depth uint16 HxW);
+    ``depth_histogram``: ``depth_code_histogram(depth)`` when the caller has it."""
     codes = as_depth_codes(depth)
-    hist = depth_code_histogram(codes)  # one pass for both depths below
+    hist = depth_code_histogram(codes) if depth_histogram is None else depth_histogram  # one pass for both depths below
     median = valid_depth_median(codes, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, hist)
     far = valid_depth_quantile(codes, intrinsics.depth_scale, config.depth_min_m, config.depth_max_m, FOOTPRINT_QUANTILE, hist)
     s = fusion_stride(codes, intrinsics, config, far)

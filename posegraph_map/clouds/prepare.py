@@ -286,12 +286,17 @@ def prepare_cloud(
     intrinsics: CameraIntrinsics,
     color: np.ndarray | None = None,
     config: CloudConfig | PrepareConfig | None = None,
+    depth_histogram: np.ndarray | None = None,
 ) -> PreparedCloud:
-    """Back-project, voxel-downsample, fit normals (towards the camera), cap the size."""
+    """Back-project, voxel-downsample, fit normals (towards the camera), cap the size.
+
+    ``depth_histogram``: ``depth_codes.depth_code_histogram(depth_u16)`` when the caller has it
+    (the front-end shares one with the fusion frame), so the median depth needs no second pass.
+    """
     cfg = _prepare_section(config)
     color = None if color is None or not cfg.keep_colors else np.asarray(color)
     if cfg.downsample == "image-blocks":
-        points, colors, median_depth = _image_blocks(depth_u16, intrinsics, color, cfg)
+        points, colors, median_depth = _image_blocks(depth_u16, intrinsics, color, cfg, depth_histogram)
     else:
         points, (v, u) = _backproject_with_pixels(depth_u16, intrinsics, cfg.min_range_m, cfg.max_range_m, cfg.stride_px)
         median_depth = float(np.median(points[:, 2])) if len(points) else float("nan")
@@ -323,14 +328,16 @@ def _check_color(color: np.ndarray, intrinsics: CameraIntrinsics) -> None:
 
 
 def _image_blocks(
-    depth_u16: np.ndarray, intrinsics: CameraIntrinsics, color: np.ndarray | None, cfg: PrepareConfig
+    depth_u16: np.ndarray, intrinsics: CameraIntrinsics, color: np.ndarray | None, cfg: PrepareConfig,
+    depth_histogram: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, float]:
     """Block centroids (and mean colours) at a block size of about voxel_size_m at the median depth; the median depth."""
     depth = _checked_depth(depth_u16, intrinsics)
     if color is not None:
         _check_color(color, intrinsics)
     strided = depth[:: cfg.stride_px, :: cfg.stride_px]
-    median_depth = valid_depth_median(strided, intrinsics.depth_scale, cfg.min_range_m, cfg.max_range_m)
+    histogram = depth_histogram if cfg.stride_px == 1 else None  # the full image's: only for every pixel
+    median_depth = valid_depth_median(strided, intrinsics.depth_scale, cfg.min_range_m, cfg.max_range_m, histogram)
     if not np.isfinite(median_depth):
         return np.zeros((0, 3)), None if color is None else np.zeros((0, 3), np.uint8), median_depth
     f = 0.5 * (intrinsics.fx + intrinsics.fy)

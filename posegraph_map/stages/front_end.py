@@ -101,19 +101,23 @@ class FrontEndWorker:
         from posegraph_map.clouds.prepare import prepare_cloud
         from posegraph_map.qr.detect import detect_codes
 
+        from posegraph_map.depth_codes import as_depth_codes, depth_code_histogram
+
         session, cfg = self.session, self.config
         color, depth = session.decode_images(capture, color_bytes, depth_bytes)
         t_read = time.perf_counter() - t0
-        valid = float(np.count_nonzero(depth)) / depth.size
+        depth = as_depth_codes(depth)
+        histogram = depth_code_histogram(depth)  # one pass for the cloud's and the fusion frame's median depths
+        valid = float(depth.size - histogram[0]) / depth.size
         detection = detect_codes(color, session.camera, depth if valid > 0 else None, capture.id, cfg.qr)
         t1 = time.perf_counter()
         cloud = None
         if valid > 0:
-            cloud = prepare_cloud(depth, session.camera, color, cfg.clouds)
+            cloud = prepare_cloud(depth, session.camera, color, cfg.clouds, histogram)
             if len(cloud) == 0:
                 cloud = None
         t2 = time.perf_counter()
-        frame = fusion_frame(color, depth, session.camera, cfg.fusion)  # fusion integrates it: no second decode
+        frame = fusion_frame(color, depth, session.camera, cfg.fusion, histogram)  # fusion integrates it: no second decode
         timings = {"read_s": t_read, "qr_s": detection.timings.get("total", 0.0), "cloud_s": t2 - t1,
                    "fusion_frame_s": time.perf_counter() - t2}
         rejected = [f"{r.text!r} ({r.reason})" for r in detection.rejected]
