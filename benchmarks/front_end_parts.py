@@ -4,8 +4,8 @@
 
 For every capture (or every ``--every``-th) the parts ``stages.front_end.FrontEndWorker`` runs are
 timed as a whole (``worker``) and one by one on the same decoded images: decoding the colour and depth images, the QR cascade
-(``qr.detect.detect_codes``), the cloud (``clouds.prepare.prepare_cloud``: its image blocks and its
-normals also on their own) and the fusion frame (``backend.fusion_frame.fusion_frame``). Each part's
+(``qr.detect.detect_codes``), the cloud (``clouds.prepare.prepare_cloud``: its image blocks also on
+their own, and the rest, the normals, as the difference) and the fusion frame (``backend.fusion_frame.fusion_frame``). Each part's
 time for a capture is the least CPU time (``time.process_time``) of ``--repeat`` runs: on a shared
 machine the least is the figure that moves least with the others' load. Run it with two commits'
 code on PYTHONPATH, one after the other, to compare them; the load average is printed.
@@ -30,7 +30,7 @@ def _least_cpu_s(fn, repeat: int):
 
 def measure(session_dir: Path, repeat: int = 3, every: int = 1) -> dict:
     from posegraph_map.backend.fusion_frame import fusion_frame
-    from posegraph_map.clouds.prepare import _image_blocks, _prepare_section, estimate_normals, prepare_cloud
+    from posegraph_map.clouds.prepare import _image_blocks, _prepare_section, prepare_cloud
     from posegraph_map.config import PipelineConfig
     from posegraph_map.qr.detect import detect_codes
     from posegraph_map.session import load_session
@@ -50,11 +50,9 @@ def measure(session_dir: Path, repeat: int = 3, every: int = 1) -> dict:
         parts["decode"] += s
         parts["qr"] += _least_cpu_s(lambda: detect_codes(color, session.camera, depth, capture.id, cfg.qr), repeat)[0]
         parts["cloud"] += _least_cpu_s(lambda: prepare_cloud(depth, session.camera, color, cfg.clouds), repeat)[0]
-        s, (points, _, _) = _least_cpu_s(lambda: _image_blocks(depth, session.camera, color, prep), repeat)
-        parts["cloud_blocks"] += s
-        parts["cloud_normals"] += _least_cpu_s(
-            lambda: estimate_normals(points, prep.normal_neighbours, prep.normal_radius_m), repeat)[0]
+        parts["cloud_blocks"] += _least_cpu_s(lambda: _image_blocks(depth, session.camera, color, prep), repeat)[0]
         parts["fusion_frame"] += _least_cpu_s(lambda: fusion_frame(color, depth, session.camera, cfg.fusion), repeat)[0]
+    parts["cloud_normals"] = parts["cloud"] - parts["cloud_blocks"]  # the normals (and the cap), as the difference
     return {"session": str(session_dir), "captures": len(captures), "repeat": repeat, "cpu_s": parts}
 
 
@@ -72,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, s in out["cpu_s"].items():
         print(f"{name:<18} {s:8.2f}")
     print("(worker: a whole capture as the front-end runs it, reading the files included; the parts below it on their own:\n"
-          " cloud = cloud_blocks + cloud_normals + its median depth; cloud and fusion_frame each with their own depth histogram)")
+          " cloud_normals = cloud - cloud_blocks; cloud and fusion_frame each with their own depth histogram)")
     return 0
 
 
