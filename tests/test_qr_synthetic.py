@@ -196,3 +196,22 @@ def test_intrinsics_scaling_keeps_results_consistent() -> None:
     view = render_view("SCALED", 0.05, look_at_code(0.25, 0.2, 0.0), small, rng)
     obs = detect_codes(view.color_rgb, small, view.depth).observations[0]
     assert np.linalg.norm(obs.p_camera - view.center_camera) < 0.002
+
+
+def test_quadric_location_skips_the_plane_covariance_it_replaces(monkeypatch) -> None:
+    # the plane's centre covariance is computed only when the quadric fails (it is discarded otherwise):
+    # one correlated-noise factor a code with the quadric, one with the plane alone
+    import posegraph_map.qr.locate as locate
+
+    rng = np.random.default_rng(9)
+    view = render_view("QUADRIC", 0.06, look_at_code(0.4, 0.3, 0.1), K, rng)
+    calls = []
+    real = locate.correlated_variance_factor
+    monkeypatch.setattr(locate, "correlated_variance_factor", lambda *a: calls.append(len(a[0])) or real(*a))
+    quadric = locate_code(view.corners_px, quad_center(view.corners_px), K, view.depth, QRConfig().locate)
+    assert len(calls) == 1 and quadric.p_camera is not None
+    plane_cfg = QRConfig().locate.model_copy(update={"surface": "plane"})
+    plane = locate_code(view.corners_px, quad_center(view.corners_px), K, view.depth, plane_cfg)
+    assert len(calls) == 2
+    assert np.linalg.norm(quadric.p_camera - plane.p_camera) < 0.002
+    assert quadric.depth_residual_m == plane.depth_residual_m  # the plane fit's residual, kept in both

@@ -206,33 +206,34 @@ def locate_code(
     # --- covariance of the centre
     resid = (xy @ theta[:2] + theta[2] - w)[inliers] * z_med**2  # metres, roughly
     resid_sigma = float(1.4826 * np.median(np.abs(resid - np.median(resid))))
-    A = np.column_stack([xy[inliers], np.ones(n_in)])
-    g = np.array([ray_h[0], ray_h[1], 1.0])
-    h = A @ np.linalg.solve(A.T @ A, g)  # the centre's depth is sum_i h_i z_i (linearised)
     # the stereo noise: a share rho correlated over L pixels, the rest and the depth unit's
     # quantisation white; residuals larger than the model scale both up
     var_model = float(depth_sigma_m(z_med, cfg)) ** 2
     var_quant = intrinsics.depth_scale**2 / 12.0
-    inflate = max(1.0, resid_sigma**2 / (var_model + var_quant))
     rho = cfg.depth_correlated_fraction
-    var_corr = rho * var_model * correlated_variance_factor(u_px[inliers], v_px[inliers], h, cfg.depth_correlation_px)
-    var_white = ((1.0 - rho) * var_model + var_quant) * float(h @ h)
-    var_z_fit = inflate * (var_corr + var_white)
-    var_z = var_z_fit + cfg.depth_sigma_floor_m**2
-    # Z_c's variance along the (unnormalised) centre ray; depth error moves p along the ray
-    J_z = ray_h
-    cov = var_z * np.outer(J_z, J_z)
-    # centre pixel noise: p(u, v) = ray_h(u, v) / (theta . ray_h(u, v))
-    for axis, f in ((0, intrinsics.fx), (1, intrinsics.fy)):
-        d_ray = np.zeros(3)
-        d_ray[axis] = 1.0 / f
-        dp = d_ray * z_c - ray_h * z_c**2 * (theta @ d_ray)
-        cov += cfg.center_sigma_px**2 * np.outer(dp, dp)
-
+    quadric = None
     if cfg.surface == "quadric":
         quadric = _quadric_location(corners_px, intrinsics, depth, cfg, n_away, z_med, var_model, var_quant, rho)
-        if quadric is not None:
-            p, cov, normal, R, size, corners_cam, n_in = quadric
+    if quadric is not None:  # its centre, covariance and frame replace the plane's (not computed then)
+        p, cov, normal, R, size, corners_cam, n_in = quadric
+    else:
+        A = np.column_stack([xy[inliers], np.ones(n_in)])
+        g = np.array([ray_h[0], ray_h[1], 1.0])
+        h = A @ np.linalg.solve(A.T @ A, g)  # the centre's depth is sum_i h_i z_i (linearised)
+        inflate = max(1.0, resid_sigma**2 / (var_model + var_quant))
+        var_corr = rho * var_model * correlated_variance_factor(u_px[inliers], v_px[inliers], h, cfg.depth_correlation_px)
+        var_white = ((1.0 - rho) * var_model + var_quant) * float(h @ h)
+        var_z_fit = inflate * (var_corr + var_white)
+        var_z = var_z_fit + cfg.depth_sigma_floor_m**2
+        # Z_c's variance along the (unnormalised) centre ray; depth error moves p along the ray
+        J_z = ray_h
+        cov = var_z * np.outer(J_z, J_z)
+        # centre pixel noise: p(u, v) = ray_h(u, v) / (theta . ray_h(u, v))
+        for axis, f in ((0, intrinsics.fx), (1, intrinsics.fy)):
+            d_ray = np.zeros(3)
+            d_ray[axis] = 1.0 / f
+            dp = d_ray * z_c - ray_h * z_c**2 * (theta @ d_ray)
+            cov += cfg.center_sigma_px**2 * np.outer(dp, dp)
 
     # where the printed code's centre really is, beyond what the pixels tell (print, paper, bending)
     cov = cov + cfg.center_sigma_m**2 * (np.eye(3) - np.outer(normal, normal))
