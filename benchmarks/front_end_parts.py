@@ -14,6 +14,7 @@ code on PYTHONPATH, one after the other, to compare them; the load average is pr
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 from pathlib import Path
@@ -28,9 +29,22 @@ def _least_cpu_s(fn, repeat: int):
     return best, out
 
 
+def _cloud_blocks(depth, color, camera, prep):
+    """The cloud's median depth and image blocks, as ``prepare_cloud`` computes them before the normals."""
+    from posegraph_map.clouds.prepare import block_downsample_image
+    from posegraph_map.depth_codes import valid_depth_median
+
+    median = valid_depth_median(depth[:: prep.stride_px, :: prep.stride_px], camera.depth_scale, prep.min_range_m, prep.max_range_m)
+    if math.isnan(median):  # no depth in range
+        return None
+    block_px = max(1, int(round(prep.voxel_size_m * 0.5 * (camera.fx + camera.fy) / median / prep.stride_px)))
+    return block_downsample_image(depth, camera, block_px, prep.block_depth_gate_m, prep.min_range_m, prep.max_range_m,
+                                  prep.stride_px, color)
+
+
 def measure(session_dir: Path, repeat: int = 3, every: int = 1) -> dict:
     from posegraph_map.backend.fusion_frame import fusion_frame
-    from posegraph_map.clouds.prepare import _image_blocks, _prepare_section, prepare_cloud
+    from posegraph_map.clouds.prepare import prepare_cloud
     from posegraph_map.config import PipelineConfig
     from posegraph_map.qr.detect import detect_codes
     from posegraph_map.session import load_session
@@ -38,7 +52,7 @@ def measure(session_dir: Path, repeat: int = 3, every: int = 1) -> dict:
 
     session = load_session(session_dir)
     cfg = PipelineConfig()
-    prep = _prepare_section(cfg.clouds)
+    prep = cfg.clouds.prepare
     worker = FrontEndWorker(session, cfg)  # no cache
     parts = dict.fromkeys(("worker", "decode", "qr", "cloud", "cloud_blocks", "cloud_normals", "fusion_frame"), 0.0)
     captures = session.captures[:: max(1, every)]
@@ -50,7 +64,7 @@ def measure(session_dir: Path, repeat: int = 3, every: int = 1) -> dict:
         parts["decode"] += s
         parts["qr"] += _least_cpu_s(lambda: detect_codes(color, session.camera, depth, capture.id, cfg.qr), repeat)[0]
         parts["cloud"] += _least_cpu_s(lambda: prepare_cloud(depth, session.camera, color, cfg.clouds), repeat)[0]
-        parts["cloud_blocks"] += _least_cpu_s(lambda: _image_blocks(depth, session.camera, color, prep), repeat)[0]
+        parts["cloud_blocks"] += _least_cpu_s(lambda: _cloud_blocks(depth, color, session.camera, prep), repeat)[0]
         parts["fusion_frame"] += _least_cpu_s(lambda: fusion_frame(color, depth, session.camera, cfg.fusion), repeat)[0]
     parts["cloud_normals"] = parts["cloud"] - parts["cloud_blocks"]  # the normals (and the cap), as the difference
     return {"session": str(session_dir), "captures": len(captures), "repeat": repeat, "cpu_s": parts}
