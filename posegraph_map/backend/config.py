@@ -77,7 +77,9 @@ class BackendConfig(_Section):
         "length, 1-3 px in principal point and about 0.1 deg in its colour-depth registration)."
     )
     camera_model_sigma_depth_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the depth-scale error (fraction).")
-    camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction).")
+    camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction): "
+                                                  "the common scale (f_x + f_y) / 2 of two errors of consider_sigma_focal_scale (0.004) has "
+                                                  "0.28 %; 0.005 is looser (conservative).")
     camera_model_sigma_k1: float = Field(0.02, gt=0, description="Prior 1-sigma of the radial distortion k1 (unitless, r in normalised coordinates).")
     camera_model_parameters: tuple[
         Literal["depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad",

@@ -55,6 +55,10 @@ PARAMETERS = (
     "registration_translation_x_m", "registration_translation_y_m", "registration_translation_z_m",
     "focal_aspect_error",
 )
+PIXEL_SIDE = [PARAMETERS.index(n) for n in (
+    "focal_x_scale_error", "focal_y_scale_error", "principal_point_x_rad", "principal_point_y_rad", "radial_k1",
+    "focal_aspect_error",  # last: qr_point_columns multiplies it apart
+)]  # the colour ray's errors: cut with the code's surface (factors.surface_cut)
 ESTIMATED_BY_CAMERA_MODEL = {"depth_scale_error", "focal_x_scale_error", "focal_y_scale_error", "radial_k1"}
 
 
@@ -126,14 +130,17 @@ def qr_point_columns(p_camera: np.ndarray, normal_camera: np.ndarray | None = No
     cols[0, 3] = z
     cols[1, 4] = z
     cols[:, 5] = (r2 * x, r2 * y, 0.0)
-    cols[:, 12] = (x, -y, 0.0)
+    cols[:, PARAMETERS.index("focal_aspect_error")] = (x, -y, 0.0)
     if normal_camera is None:
         cols[:, 6] = -(y / z) * p
         cols[:, 7] = (x / z) * p
         cols[:, 11] = -p / z
         return cols
-    cols[:, 1:6] = surface_cut(p, normal_camera) @ cols[:, 1:6]
-    cols[:, 12] = surface_cut(p, normal_camera) @ cols[:, 12]
+    # one cut for the pixel side; the aspect column is multiplied as a vector, as it was before PIXEL_SIDE (one 3 x 6
+    # product rounds it differently in the last bit, and the covariances were to stay bit-for-bit)
+    cut = surface_cut(p, normal_camera)
+    cols[:, PIXEL_SIDE[:-1]] = cut @ cols[:, PIXEL_SIDE[:-1]]
+    cols[:, PIXEL_SIDE[-1]] = cut @ cols[:, PIXEL_SIDE[-1]]
     n, n_p = cut_plane(p, normal_camera)
     for k, e in enumerate(np.eye(3)):
         cols[:, 6 + k] = -p * float(n @ np.cross(e, p)) / n_p
