@@ -10,7 +10,9 @@ X_identifiable)``, as ``report.json``'s sigma consistency scores it):
 * the error the considered sensor errors predict (``backend/consider.py``), to first order: the
   response per unit of each considered error (``report.json`` ``sensor_consider.
   hand_eye_error_per_unit``) times the value the simulator planted (``truth/sensor_errors.yaml``:
-  the depth-scale error, the colour-depth registration ``T_camera_depth``);
+  the depth-scale error, the colour-depth registration ``T_camera_depth``, the colour focal lengths'
+  half-difference ``(f_x - f_y) / 2`` (``focal_aspect_error``) and, where the run considers them
+  (no camera model), ``f_x`` and ``f_y`` themselves);
 * what is left (error minus prediction), the part the graph's own marginal covariance is about, and that
   marginal (the sigma less its considered share, ``marginal_sigma``): ``mean (left / marginal)^2`` judges it.
 
@@ -37,8 +39,9 @@ def planted_consider_values(sensor_errors: dict) -> dict[str, float]:
     Depth scale: the stated depth unit reads ``1 / (1 + e)`` of the truth, i.e. ``(1 - e)`` to first
     order (``e``: ``depth_scale_error_percent`` / 100), the consider model's convention; the
     registration: ``T_camera_depth = Exp(omega, t)``, rotation vector and translation (first order).
-    The colour intrinsics the camera model estimates are left out; the focal lengths' half-difference it leaves
-    (``focal_aspect_error``, ``(f_x - f_y) / 2`` of ``focal_error_percent``) is given.
+    The focal lengths: ``f_x``, ``f_y`` (``focal_error_percent`` / 100) and their half-difference
+    (``focal_aspect_error``, ``(f_x - f_y) / 2``, what a camera model's one focal scale leaves); a run that
+    considers only some of them multiplies only those (``predicted_error`` uses the names its responses give).
     """
     from posegraph_map.geometry import rotvec_from_matrix
 
@@ -48,6 +51,7 @@ def planted_consider_values(sensor_errors: dict) -> dict[str, float]:
     out = {"depth_scale_error": float(sensor_errors["depth_scale_error_percent"]) / 100.0}
     if "focal_error_percent" in sensor_errors:
         fx, fy = (float(v) / 100.0 for v in sensor_errors["focal_error_percent"])
+        out["focal_x_scale_error"], out["focal_y_scale_error"] = fx, fy
         out["focal_aspect_error"] = (fx - fy) / 2.0
     for i, axis in enumerate("xyz"):
         out[f"registration_rotation_{axis}_rad"] = float(omega[i])
@@ -115,10 +119,24 @@ def main(argv: list[str] | None = None) -> int:
     both = lambda v: " / ".join(f"{x:.2f}" for x in v[3:]) + ";  " + " / ".join(f"{x:.2f}" for x in v[:3])  # noqa: E731
     print("mean (error / sigma)^2      " + both(z2))
     print("mean (predicted / sigma)^2  " + both(p2))
-    left = np.mean([((r["error"] - r["predicted"]) / np.where(r["marginal"] > 0, r["marginal"], np.nan)) ** 2
-                    for r in rows], axis=0)
+    left, dropped = mean_left_over_marginal(rows)
     print("mean (left / marginal)^2    " + both(left))
+    if dropped.any():
+        print("  runs left out (marginal clipped to zero): " + " / ".join(str(int(n)) for n in dropped[3:]) + ";  "
+              + " / ".join(str(int(n)) for n in dropped[:3]))
     return 0
+
+
+def mean_left_over_marginal(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Per axis the mean ``((error - predicted) / marginal)^2`` over the runs whose marginal is not clipped to zero,
+    and how many runs each axis leaves out (NaN where all are)."""
+    import warnings
+
+    z = np.array([((r["error"] - r["predicted"]) / np.where(r["marginal"] > 0, r["marginal"], np.nan)) ** 2
+                  for r in rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an axis every run leaves out: NaN, said by the count
+        return np.nanmean(z, axis=0), np.isnan(z).sum(axis=0)
 
 
 if __name__ == "__main__":

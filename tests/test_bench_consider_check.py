@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.consider_check import marginal_sigma, planted_consider_values, predicted_error
+from benchmarks.consider_check import main, marginal_sigma, mean_left_over_marginal, planted_consider_values, predicted_error
 from posegraph_map.backend import consider
 from posegraph_map.geometry import matrix_from_rotvec
 
@@ -33,6 +33,12 @@ def test_planted_focal_aspect_is_the_half_difference_of_the_focal_errors():
               "T_camera_depth": {"rotation": np.eye(3).tolist(), "translation": [0.0, 0.0, 0.0]}}
     got = planted_consider_values(sensor)
     assert got["focal_aspect_error"] == pytest.approx((0.0046 + 0.0045) / 2)
+    assert got["focal_x_scale_error"] == pytest.approx(0.0046) and got["focal_y_scale_error"] == pytest.approx(-0.0045)
+    assert set(got) <= set(consider.PARAMETERS)
+    # a run that considers f_x, f_y (no camera model) gets them predicted; one with the aspect only, the aspect
+    resp = [0, 0, 1.0, 0, 0, 0]
+    assert predicted_error({"focal_x_scale_error": resp, "focal_y_scale_error": resp}, got)[2] == pytest.approx(1e-4)
+    assert predicted_error({"focal_aspect_error": resp}, got)[2] == pytest.approx(0.00455)
     assert "focal_aspect_error" in consider.PARAMETERS
 
 
@@ -44,3 +50,22 @@ def test_the_marginal_is_the_sigma_less_the_considered_shares():
     np.testing.assert_allclose(got[2], np.sqrt(2e-3**2 - (0.5 * 0.0028) ** 2))
     np.testing.assert_allclose(got[5], np.sqrt(8e-4**2 - (0.135 * 0.004) ** 2))
     assert marginal_sigma(np.full(6, 1e-4), per_unit, {"focal_aspect_error": 1.0})[2] == 0.0  # never imaginary
+
+
+def test_a_clipped_marginal_leaves_that_run_out_of_its_axis_and_is_counted(monkeypatch, capsys):
+    ones = np.ones(6)
+    rows = [{"error": 2 * ones, "predicted": ones, "marginal": ones},  # (left / marginal)^2 = 1 everywhere
+            {"error": 4 * ones, "predicted": ones, "marginal": np.r_[0.0, 0.0, 1.0, 1.0, 1.0, 1.0]}]  # 9; two axes clipped
+    rows[1]["marginal"][5] = 0.0
+    left, dropped = mean_left_over_marginal(rows)
+    np.testing.assert_allclose(left, [1.0, 1.0, 5.0, 5.0, 5.0, 1.0])  # not NaN: the clipped run left out
+    np.testing.assert_array_equal(dropped, [1, 1, 0, 0, 0, 1])
+    all_clipped = mean_left_over_marginal([{"error": ones, "predicted": 0 * ones, "marginal": 0 * ones}])
+    assert np.all(np.isnan(all_clipped[0])) and np.all(all_clipped[1] == 1)
+    import benchmarks.consider_check as cc
+    it = iter(rows)
+    monkeypatch.setattr(cc, "check", lambda s, o: dict(next(it), sigma=ones))
+    assert main(["s0", "o0", "s1", "o1"]) == 0
+    out = capsys.readouterr().out
+    assert "mean (left / marginal)^2    5.00 / 5.00 / 1.00;  1.00 / 1.00 / 5.00" in out  # translation first
+    assert "runs left out (marginal clipped to zero): 0 / 0 / 1;  1 / 1 / 0" in out
