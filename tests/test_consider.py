@@ -167,3 +167,37 @@ def test_a_planted_focal_aspect_error_moves_the_hand_eye_as_the_sensitivity_pred
     moved = gtsam.Pose3.Logmap(gtsam.Pose3(bad.T_hand_camera).between(gtsam.Pose3(clean.T_hand_camera)))
     assert np.linalg.norm(moved) > 1e-4  # it matters (0.1 mrad / mm) ...
     np.testing.assert_allclose(moved, per_unit * d, atol=0.1 * np.linalg.norm(moved))  # ... as predicted, first order
+
+
+def _oblique(p, degrees=50.0):
+    """A unit normal towards the camera, ``degrees`` from the ray through ``p``."""
+    r = p / np.linalg.norm(p)
+    u = np.cross(r, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    return -(np.cos(np.radians(degrees)) * r + np.sin(np.radians(degrees)) * u)
+
+
+def test_a_planted_focal_aspect_error_cut_with_oblique_codes_moves_the_hand_eye_as_predicted():
+    """As above with codes seen obliquely (50 degrees): the strained colour ray is cut with the code's plane exactly, so
+    the point moves along the surface, which the consider columns predict only through factors.surface_cut (the
+    same-depth columns miss it by more than the tolerance)."""
+    scene = _scene()
+    d = 0.004
+    qr_oblique, qr_bad = [], []
+    for o in scene.qr:
+        if o.p_camera is None:
+            qr_oblique.append(o)
+            qr_bad.append(o)
+            continue
+        p = np.asarray(o.p_camera, float)
+        n = _oblique(p)
+        ray = np.array([(1 + d) * p[0] / p[2], (1 - d) * p[1] / p[2], 1.0])  # the pixel read through the stated focals
+        qr_oblique.append(dataclasses.replace(o, normal_camera=n))
+        qr_bad.append(dataclasses.replace(o, normal_camera=n, p_camera=ray * (n @ p) / (n @ ray)))
+    cfg = dict(camera_model=True, consider_sensor_errors=True)
+    clean = _solve(scene, qr_oblique, scene.edges, **cfg)
+    bad = _solve(scene, qr_bad, scene.edges, **cfg)
+    per_unit = np.asarray(clean.sensor_consider["hand_eye_error_per_unit"]["focal_aspect_error"])
+    moved = gtsam.Pose3.Logmap(gtsam.Pose3(bad.T_hand_camera).between(gtsam.Pose3(clean.T_hand_camera)))
+    assert np.linalg.norm(moved) > 1e-4
+    np.testing.assert_allclose(moved, per_unit * d, atol=0.1 * np.linalg.norm(moved))
