@@ -201,3 +201,25 @@ def test_a_planted_focal_aspect_error_cut_with_oblique_codes_moves_the_hand_eye_
     moved = gtsam.Pose3.Logmap(gtsam.Pose3(bad.T_hand_camera).between(gtsam.Pose3(clean.T_hand_camera)))
     assert np.linalg.norm(moved) > 1e-4
     np.testing.assert_allclose(moved, per_unit * d, atol=0.1 * np.linalg.norm(moved))
+
+
+def test_the_colour_depth_roll_the_camera_model_estimates_is_not_considered_again():
+    """The camera model's registration_roll_rad and the considered registration_rotation_z_rad are one angle (the colour
+    camera's turn about its optical axis against the depth camera, from either side): estimated, it is not considered;
+    without it (no camera model, or the roll dropped as undetermined) it is, and the turns about x and y always are."""
+    default = BackendConfig().camera_model_parameters
+    assert "registration_roll_rad" in default  # the default camera model estimates it
+    names = consider.considered_names(default)
+    assert "registration_rotation_z_rad" not in names
+    assert {"registration_rotation_x_rad", "registration_rotation_y_rad"} <= set(names)
+    without = consider.considered_names(tuple(n for n in default if n != "registration_roll_rad"))
+    assert "registration_rotation_z_rad" in without
+    assert "registration_rotation_z_rad" in consider.considered_names(())
+    # the camera model's roll column is the colour ray turned by Rz(rho)^T (T_depth_colour = Rz(rho)): the point in the
+    # graph's depth camera read from the colour camera, i.e. T_colour_depth = Exp(-rho e_z), the consider model's
+    # registration with omega_z = -rho
+    from posegraph_map.backend.factors import camera_model_columns
+
+    p, rho = np.array([0.12, -0.07, 0.7]), 1e-7
+    k_rho = camera_model_columns(p, ("registration_roll_rad",))[:, 0]
+    np.testing.assert_allclose(p + rho * k_rho, gtsam.Rot3.Rz(-rho).matrix() @ p, atol=1e-15)

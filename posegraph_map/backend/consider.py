@@ -63,10 +63,20 @@ ESTIMATED_BY_CAMERA_MODEL = {"depth_scale_error", "focal_x_scale_error", "focal_
 
 
 def estimated_by_camera_model(names) -> set[str]:
-    """The considered parameters a camera model over ``names`` (factors.CAMERA_MODEL_CHOICES) estimates instead."""
+    """The considered parameters a camera model over ``names`` (factors.CAMERA_MODEL_CHOICES) estimates instead.
+
+    ``registration_roll_rad`` is ``registration_rotation_z_rad`` seen from the other side: the camera model turns the
+    colour rays against the graph's (depth) camera by ``rho`` (``T_depth_colour = Rz(rho)``), the consider model turns
+    the depth clouds against the colour camera by ``omega_z`` (``T_camera_depth = Exp(omega)``); one colour-depth angle,
+    ``rho = -omega_z``, so once the camera model estimates it, it is not considered again."""
     out = set()
     for n in names:
-        out |= {"focal_x_scale_error", "focal_y_scale_error"} if n == "focal_scale_error" else {n}
+        if n == "focal_scale_error":
+            out |= {"focal_x_scale_error", "focal_y_scale_error"}
+        elif n == "registration_roll_rad":
+            out.add("registration_rotation_z_rad")
+        else:
+            out.add(n)
     return out
 
 
