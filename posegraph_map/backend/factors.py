@@ -34,6 +34,14 @@ def _fill(H, index: int, J: np.ndarray) -> None:
     H[index] = np.asfortranarray(J)
 
 
+# The arm priors and the camera-model points are the graph's Python factors, called back from every linearize and
+# error (on 211 captures ~50 000 times a stage). Their callbacks take the keys bound when the factor is made (not
+# ``this.keys()``, a new KeyVector each call) and hand over constant Jacobians made once; the arithmetic is unchanged,
+# so the errors and Jacobians are the same bits (tests/test_factors_fast.py).
+_EYE3_F = np.asfortranarray(np.eye(3))
+_EYE3_F.flags.writeable = False
+
+
 def _arm_error_fixed(T_hand_world: gtsam.Pose3, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
     """Arm prior at a fixed station: keys (W, Y); ``T_hand_world = (S M)^-1`` bound first."""
     W = values.atPose3(this.keys()[0])
@@ -127,7 +135,7 @@ def icp_noise(information: np.ndarray, epsilon: float) -> gtsam.noiseModel.Gauss
 
 
 def _arm_model_error(
-    M_inv: gtsam.Pose3, J_model: np.ndarray, S_fixed_inv: gtsam.Pose3 | None,
+    M_inv: gtsam.Pose3, J_model: np.ndarray, S_fixed_inv: gtsam.Pose3 | None, keys: tuple[int, ...],
     this: gtsam.CustomFactor, values: gtsam.Values, H,
 ) -> np.ndarray:
     """Arm prior through the shared arm-model correction ``x``: keys (W, Y, [S,] A).
@@ -140,7 +148,6 @@ def _arm_model_error(
     (``Exp(v + dv) = Exp(v) Exp(Jr(v) dv)`` and ``Exp(u) E = E Exp(Ad(E^-1) u)``); the pose
     Jacobians are those of ``arm_prior_factor``.
     """
-    keys = this.keys()
     W = values.atPose3(keys[0])
     Y = values.atPose3(keys[1])
     moving = S_fixed_inv is None
@@ -181,7 +188,7 @@ def arm_model_prior_factor(
     else:
         S_inv = None
         keys = [camera_key, hand_eye_key, station_key, model_key]
-    return gtsam.CustomFactor(noise, keys, partial(_arm_model_error, M_inv, J_model, S_inv))
+    return gtsam.CustomFactor(noise, keys, partial(_arm_model_error, M_inv, J_model, S_inv, tuple(keys)))
 
 
 # --------------------------------------------------------------------------- camera-model correction of QR points
@@ -267,13 +274,15 @@ def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_M
     return K
 
 
-def _camera_model_point_error(p_measured: np.ndarray, K: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-    """keys (q, k): e = q + K k - p_measured (q the true camera-frame point, k the sensor-error vector)."""
-    q = values.atPoint3(this.keys()[0])
-    k = values.atVector(this.keys()[1])
+def _camera_model_point_error(p_measured: np.ndarray, K: np.ndarray, K_fortran: np.ndarray, q_key: int, k_key: int,
+                              this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+    """keys (q, k): e = q + K k - p_measured (q the true camera-frame point, k the sensor-error vector);
+    ``K_fortran`` is ``K`` in Fortran order (the Jacobian handed over as it is, never written)."""
+    q = values.atPoint3(q_key)
+    k = values.atVector(k_key)
     if H is not None:
-        _fill(H, 0, np.eye(3))
-        _fill(H, 1, K)
+        H[0] = _EYE3_F
+        H[1] = K_fortran
     return np.asarray(q, dtype=float) + K @ k - p_measured
 
 
@@ -287,7 +296,10 @@ def camera_model_point_factor(
     (``camera_model_columns``)."""
     p = np.asarray(p_camera, dtype=float)
     K = camera_model_columns(p, names, normal_camera)
-    return gtsam.CustomFactor(noise, [aux_key, model_key], partial(_camera_model_point_error, p, K))
+    K_fortran = np.asfortranarray(K).copy(order="F")
+    K_fortran.flags.writeable = False
+    return gtsam.CustomFactor(noise, [aux_key, model_key],
+                              partial(_camera_model_point_error, p, K, K_fortran, int(aux_key), int(model_key)))
 
 
 # --------------------------------------------------------------------------- station prior in the sensor world (depth_scale.py)
