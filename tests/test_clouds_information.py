@@ -185,6 +185,32 @@ def test_normal_noise_information_is_what_noisy_normals_add():
     np.testing.assert_allclose(ratio, 1.0, atol=0.1)
 
 
+def test_normal_noise_information_equals_its_einsum_definition():
+    """The batched products give the four-operand einsum of the docstring's sum (weights and a covariance too)."""
+    from posegraph_map.clouds.information import normal_noise_information
+
+    rng = np.random.default_rng(7)
+    P, N, _, _ = _junction(rng, 1.0, arc=True, step_m=0.02)
+    T = se3_exp(np.array([0.02, -0.01, 0.03, 0.05, -0.02, 0.01]))
+    w = rng.uniform(0.2, 1.0, len(P))
+    A = rng.normal(size=(3, 3))
+    C_i = A @ A.T * 1e-4
+    got = normal_noise_information(T, P, N, w, C_i)
+    R = T[:3, :3]
+    m = N @ R
+    C = R.T @ C_i @ R
+    px = np.zeros((len(P), 3, 3))
+    px[:, 0, 1], px[:, 0, 2], px[:, 1, 2] = -P[:, 2], P[:, 1], -P[:, 0]
+    px[:, 1, 0], px[:, 2, 0], px[:, 2, 1] = P[:, 2], -P[:, 1], P[:, 0]
+    B = np.concatenate([px, np.broadcast_to(np.eye(3), px.shape)], axis=1)
+    Pm = np.eye(3)[None] - m[:, :, None] * m[:, None, :]
+    S = np.einsum("kab,bc,kcd->kad", Pm, C, Pm)
+    want = np.einsum("k,kia,kab,kjb->ij", w, B, S, B)
+    want = 0.5 * (want + want.T)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert not np.allclose(got, normal_noise_information(T, P, N, None, C_i))  # the weights count
+
+
 @pytest.mark.parametrize("arc, expected_rank", [(False, 3), (True, 5)])
 def test_debiased_information_keeps_a_junctions_slide_that_the_noise_threshold_drops(arc, expected_rank):
     from posegraph_map.clouds.information import debiased_edge_information, edge_information
