@@ -223,3 +223,25 @@ def test_the_colour_depth_roll_the_camera_model_estimates_is_not_considered_agai
     p, rho = np.array([0.12, -0.07, 0.7]), 1e-7
     k_rho = camera_model_columns(p, ("registration_roll_rad",))[:, 0]
     np.testing.assert_allclose(p + rho * k_rho, gtsam.Rot3.Rz(-rho).matrix() @ p, atol=1e-15)
+
+
+def test_dense_block_is_scipys_slice_bit_for_bit():
+    """consider.dense_block reads A[r0:r0 + h, cols].toarray() from the CSR arrays: the same numbers, exactly,
+    also where a row repeats a column (summed, as toarray sums them) and where a block is empty."""
+    import scipy.sparse as sp
+
+    from posegraph_map.backend.consider import dense_block
+
+    rng = np.random.default_rng(12)
+    m, n, nnz = 60, 40, 700
+    rows, cols = rng.integers(0, m, nnz), rng.integers(0, n, nnz)
+    A = sp.csr_matrix((rng.normal(size=nnz), (rows, cols)), shape=(m, n))
+    at = A.indptr[11]  # the end of row 10: two more entries there, both in column 3
+    dup = sp.csr_matrix((np.insert(A.data, at, [0.25, -1.5]), np.insert(A.indices, at, [3, 3]),
+                         np.r_[A.indptr[:11], A.indptr[11:] + 2]), shape=(m, n))
+    assert dup[10, 3] == A[10, 3] - 1.25  # the repeats are there and summed
+    for M in (A, dup):
+        for r0, h, c in [(0, 3, slice(0, 6)), (8, 6, slice(2, 8)), (57, 3, slice(34, 40)), (20, 6, slice(39, 40))]:
+            np.testing.assert_array_equal(dense_block(M, r0, h, c), M[r0:r0 + h, c].toarray())
+    empty = sp.csr_matrix((m, n))
+    np.testing.assert_array_equal(dense_block(empty, 5, 3, slice(0, 6)), np.zeros((3, 6)))

@@ -207,16 +207,29 @@ def sensitivities(
     A = A.tocsr()
     for row in rows_qr:
         r0, key, p = row[:3]
-        B = A[r0:r0 + 3, columns[key]].toarray()
+        B = dense_block(A, r0, 3, columns[key])
         D[r0:r0 + 3] = -B @ qr_point_columns(p, row[3] if len(row) > 3 else None)[:, idx]
     for r0, key, T in rows_icp:
-        B = A[r0:r0 + 6, columns[key]].toarray()
+        B = dense_block(A, r0, 6, columns[key])
         D[r0:r0 + 6] = -B @ icp_columns(T)[:, idx]
     rhs = np.asarray(A.T @ D)
     if extra_rhs is None:
         return solve_normal(A, rhs, normal)
     X = solve_normal(A, np.hstack([rhs, np.asarray(extra_rhs, float)]), normal)
     return X[:, :rhs.shape[1]], X[:, rhs.shape[1]:]
+
+
+def dense_block(A: sp.csr_matrix, r0: int, height: int, cols: slice) -> np.ndarray:
+    """``A[r0:r0 + height, cols].toarray()`` read straight from the CSR arrays: the same numbers (entries of a row
+    that repeat a column are summed, as ``toarray`` does), without scipy's sparse slicing (0.3 ms a block: a
+    second per 3000 QR points and ICP edges)."""
+    out = np.zeros((height, cols.stop - cols.start))
+    lo, hi = A.indptr[r0], A.indptr[r0 + height]
+    c = A.indices[lo:hi]
+    inside = (c >= cols.start) & (c < cols.stop)
+    rows = np.repeat(np.arange(height), np.diff(A.indptr[r0:r0 + height + 1]))
+    np.add.at(out, (rows[inside], c[inside] - cols.start), A.data[lo:hi][inside])
+    return out
 
 
 def solve_normal(A: sp.csr_matrix, rhs: np.ndarray, normal: NormalSystem | None = None) -> np.ndarray:
