@@ -117,12 +117,24 @@ def run_accuracy(session_dir: Path, workers: int = 2, methods: tuple[str, ...] |
         "arm_calibration": {"identified": calib.get("identified", {}), "dropped": calib.get("dropped", {}),
                             "variance_scales": calib.get("variance_scales", {})},
         "sensor_consider": {k: v for k, v in g.sensor_consider.items() if k != "hand_eye_added"},
+        "camera_model": _camera_model_estimate(g.camera_model),  # as report.json's camera_model
         "session": str(session_dir), "name": session.name, "captures": len(session.captures),
         "stations": len(session.stations), "codes_true": len(truth.qr_codes),
         "qr_observations": sum(len(fe.observations) for fe in full.front_end.values()),
         "icp_edges": len(full.edges), "refine_timings_s": {k: float(v) for k, v in full.timings.items() if k.endswith("_s")},
         "warnings": list(full.warnings), "rows": rows,
     }
+
+
+def _camera_model_estimate(cm: dict) -> dict | None:
+    """Value, posterior and prior sigma of each camera-model parameter (report.json's camera_model without its flag)."""
+    if not cm:
+        return None
+    import numpy as np
+
+    sig = np.sqrt(np.clip(np.diag(cm["cov"]), 0, None))
+    return {n: {"value": float(v), "sigma": float(s_), "prior_sigma": float(p)}
+            for n, v, s_, p in zip(cm["names"], cm["values"], sig, cm["prior_sigma"])}
 
 
 # --------------------------------------------------------------------------- subprocesses

@@ -269,3 +269,45 @@ def test_a_colour_pixel_error_moves_a_code_seen_obliquely_along_its_surface_as_t
     grazing = np.cross(p_true, [0.0, 1.0, 0.0])
     grazing /= np.linalg.norm(grazing)
     assert np.linalg.norm(surface_cut(p_true, grazing), 2) < 1.5 / 0.2
+
+
+def test_the_focal_aspect_column_is_the_half_difference_of_two_focal_errors_with_jacobians_checked_numerically():
+    """focal_aspect_error d = (f_x - f_y) / 2 beside the common scale f: a pixel read through f_x = (1 + f + d) and
+    f_y = (1 + f - d) x stated moves the point by f (x, y, 0) + d (x, -y, 0) to first order; the factor's Jacobians
+    are the numerical ones; cut with an oblique surface it is the consider model's column (one model of one error)."""
+    from posegraph_map.backend import consider
+    from posegraph_map.backend.factors import CAMERA_MODEL_CHOICES, camera_model_columns, camera_model_point_factor
+
+    assert "focal_aspect_error" in CAMERA_MODEL_CHOICES
+    names = ("focal_scale_error", "focal_aspect_error")
+    p_true = np.array([0.21, -0.13, 0.6])
+    f, d = 0.003, -0.0025  # f_x = +0.05 %, f_y = +0.55 %
+    x, y, z = p_true
+    p_measured = np.array([(1 + f + d) * x, (1 + f - d) * y, z])
+    K = camera_model_columns(p_measured, names)
+    np.testing.assert_allclose(p_true + K @ np.array([f, d]), p_measured, atol=1e-5)  # second order: ~3 um
+    # without the aspect the common scale alone leaves d (x, -y, 0)
+    left = p_measured - (p_true + camera_model_columns(p_measured, names[:1]) @ np.array([f]))
+    np.testing.assert_allclose(left, d * np.array([x, -y, 0.0]), atol=1e-5)
+    assert np.linalg.norm(left) > 5e-4
+    rng = np.random.default_rng(15)
+    n = np.array([0.5, -0.3, -0.81])
+    factor = camera_model_point_factor(gtsam.noiseModel.Unit.Create(3), 1, 2, p_measured, names, normal_camera=n)
+    values = gtsam.Values()
+    values.insert(1, p_true + rng.normal(0, 1e-3, 3))
+    values.insert(2, np.array([f, d]) + rng.normal(0, 1e-3, 2))
+    A, _ = factor.linearize(values).jacobian()
+
+    def error(q: np.ndarray, k: np.ndarray) -> np.ndarray:
+        v = gtsam.Values()
+        v.insert(1, q), v.insert(2, k)
+        return factor.unwhitenedError(v)
+
+    numerical = np.hstack([numericalDerivative21(error, values.atPoint3(1), values.atVector(2)),
+                           numericalDerivative22(error, values.atPoint3(1), values.atVector(2))])
+    np.testing.assert_allclose(A, numerical, atol=1e-6)
+    assert np.linalg.norm(A[:, 4]) > 0.1  # the aspect column is there, not zero
+    cut = camera_model_columns(p_measured, names, normal_camera=n)
+    theirs = consider.qr_point_columns(p_measured, n)[:, consider.PARAMETERS.index("focal_aspect_error")]
+    np.testing.assert_allclose(cut[:, 1], theirs, atol=1e-15)
+    assert np.linalg.norm(cut[:, 1] - camera_model_columns(p_measured, names)[:, 1]) > 1e-3  # the cut matters here

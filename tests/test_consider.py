@@ -152,6 +152,10 @@ def test_the_focal_aspect_is_considered_where_the_camera_model_estimates_one_foc
     assert sig.of("focal_x_scale_error") == 0.004
 
 
+# the camera model with one focal scale and no aspect column: the aspect is then considered
+_WITHOUT_ASPECT = ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
+
+
 def test_a_planted_focal_aspect_error_moves_the_hand_eye_as_the_sensitivity_predicts():
     """The camera model's one focal scale cannot take f_x != f_y: what that leaves is considered, and the reported
     response per unit (sensor_consider.hand_eye_error_per_unit) predicts what a planted one does to the hand-eye."""
@@ -159,7 +163,7 @@ def test_a_planted_focal_aspect_error_moves_the_hand_eye_as_the_sensitivity_pred
     d = 0.004
     qr_bad = [dataclasses.replace(o, p_camera=np.asarray(o.p_camera) * np.array([1 + d, 1 - d, 1.0]))
               if o.p_camera is not None else o for o in scene.qr]
-    cfg = dict(camera_model=True, consider_sensor_errors=True)
+    cfg = dict(camera_model=True, consider_sensor_errors=True, camera_model_parameters=_WITHOUT_ASPECT)
     clean = _solve(scene, scene.qr, scene.edges, **cfg)
     bad = _solve(scene, qr_bad, scene.edges, **cfg)
     assert "focal_aspect_error" in clean.sensor_consider["parameters"]
@@ -194,7 +198,7 @@ def test_a_planted_focal_aspect_error_cut_with_oblique_codes_moves_the_hand_eye_
         ray = np.array([(1 + d) * p[0] / p[2], (1 - d) * p[1] / p[2], 1.0])  # the pixel read through the stated focals
         qr_oblique.append(dataclasses.replace(o, normal_camera=n))
         qr_bad.append(dataclasses.replace(o, normal_camera=n, p_camera=ray * (n @ p) / (n @ ray)))
-    cfg = dict(camera_model=True, consider_sensor_errors=True)
+    cfg = dict(camera_model=True, consider_sensor_errors=True, camera_model_parameters=_WITHOUT_ASPECT)
     clean = _solve(scene, qr_oblique, scene.edges, **cfg)
     bad = _solve(scene, qr_bad, scene.edges, **cfg)
     per_unit = np.asarray(clean.sensor_consider["hand_eye_error_per_unit"]["focal_aspect_error"])
@@ -245,3 +249,48 @@ def test_dense_block_is_scipys_slice_bit_for_bit():
             np.testing.assert_array_equal(dense_block(M, r0, h, c), M[r0:r0 + h, c].toarray())
     empty = sp.csr_matrix((m, n))
     np.testing.assert_array_equal(dense_block(empty, 5, 3, slice(0, 6)), np.zeros((3, 6)))
+
+
+def test_the_focal_aspect_the_camera_model_estimates_is_not_considered_again():
+    """focal_aspect_error estimated by the camera model (its a-priori sigma the consider model's, consider_sigma_focal_scale
+    / sqrt 2) leaves the considered set; without it in the camera model it is considered (with the common focal scale)."""
+    from posegraph_map.backend.graph import camera_model_prior_sigmas
+
+    with_aspect = ("focal_scale_error", "radial_k1", "focal_aspect_error")
+    assert "focal_aspect_error" in consider.estimated_by_camera_model(with_aspect)
+    assert "focal_aspect_error" not in consider.considered_names(with_aspect)
+    assert "focal_aspect_error" in consider.considered_names(with_aspect[:2])
+    assert "focal_aspect_error" not in consider.considered_names(())  # f_x, f_y themselves are
+    cfg = BackendConfig()
+    sig = camera_model_prior_sigmas(cfg, with_aspect)
+    assert sig[2] == pytest.approx(consider.ConsiderSigmas(0, cfg.consider_sigma_focal_scale, 0, 0, 0, 0).of("focal_aspect_error"))
+    assert sig[2] == pytest.approx(cfg.consider_sigma_focal_scale / np.sqrt(2.0))
+    looser = BackendConfig(camera_model_sigma_focal_aspect=0.01)
+    assert camera_model_prior_sigmas(looser, with_aspect)[2] == 0.01
+
+
+def test_a_planted_focal_aspect_error_is_estimated_by_the_camera_model_with_its_column():
+    """With focal_aspect_error among camera_model_parameters, a planted d = 0.4 % on the synthetic scene is found (within
+    3 sigma of it, its sigma about half the prior) and moves the hand-eye far less than it does
+    when only considered."""
+    scene = _scene()
+    d = 0.004
+    qr_bad = [dataclasses.replace(o, p_camera=np.asarray(o.p_camera) * np.array([1 + d, 1 - d, 1.0]))
+              if o.p_camera is not None else o for o in scene.qr]
+    names = _WITHOUT_ASPECT + ("focal_aspect_error",)
+    on = dict(camera_model=True, consider_sensor_errors=True, camera_model_parameters=names)
+    off = dict(camera_model=True, consider_sensor_errors=True, camera_model_parameters=_WITHOUT_ASPECT)
+    bad = _solve(scene, qr_bad, scene.edges, **on)
+    cm = bad.camera_model
+    j = list(cm["names"]).index("focal_aspect_error")
+    value, sigma = cm["values"][j], np.sqrt(cm["cov"][j, j])
+    assert sigma < 0.7 * cm["prior_sigma"][j]  # 0.53 of it on this small scene
+    assert abs(value - d) < 3 * sigma, (value, sigma)
+    assert "focal_aspect_error" not in bad.sensor_consider["parameters"]
+
+    def moved(cfg):
+        clean = _solve(scene, scene.qr, scene.edges, **cfg)
+        b = bad if cfg is on else _solve(scene, qr_bad, scene.edges, **cfg)
+        return np.linalg.norm(gtsam.Pose3.Logmap(gtsam.Pose3(b.T_hand_camera).between(gtsam.Pose3(clean.T_hand_camera))))
+
+    assert moved(on) < 0.5 * moved(off)

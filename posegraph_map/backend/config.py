@@ -80,12 +80,17 @@ class BackendConfig(_Section):
     camera_model_sigma_focal_scale: float = Field(0.005, gt=0, description="Prior 1-sigma of the focal-length error (fraction): "
                                                   "the common scale (f_x + f_y) / 2 of two errors of consider_sigma_focal_scale (0.004) has "
                                                   "0.28 %; 0.005 is looser (conservative).")
+    camera_model_sigma_focal_aspect: float | None = Field(
+        None, gt=0, description="Prior 1-sigma of the focal lengths' half-difference (f_x - f_y) / 2 (fraction; "
+        "camera_model_parameters 'focal_aspect_error'). None: consider_sigma_focal_scale / sqrt 2 (0.28 %), the a-priori "
+        "figure the consider model gives it when it is not estimated (never fitted on seeds).")
     camera_model_sigma_k1: float = Field(0.02, gt=0, description="Prior 1-sigma of the radial distortion k1 (unitless, r in normalised coordinates).")
     camera_model_parameters: tuple[
         Literal["depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad",
-                "registration_roll_rad"], ...
+                "registration_roll_rad", "focal_aspect_error"], ...
     ] = Field(
-        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad"),
+        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad",
+         "focal_aspect_error"),
         min_length=1,
         description="What the camera model estimates (factors.camera_model_columns). 'depth_scale_error' on the QR "
         "points alone disagrees with the ICP edges, which carry the same scale (measured wrong on the as-built "

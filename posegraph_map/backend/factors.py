@@ -194,7 +194,8 @@ def arm_model_prior_factor(
 # --------------------------------------------------------------------------- camera-model correction of QR points
 
 CAMERA_MODEL_PARAMETERS = ("depth_scale_error", "focal_scale_error", "radial_k1")
-CAMERA_MODEL_CHOICES = CAMERA_MODEL_PARAMETERS + ("principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad")
+CAMERA_MODEL_CHOICES = CAMERA_MODEL_PARAMETERS + ("principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad",
+                                                  "focal_aspect_error")
 
 
 # a surface seen more obliquely than this (angle between the code's normal and the ray, cos) is cut as at this
@@ -245,6 +246,11 @@ def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_M
 
         p_m = p + s (-x, -y, -z) + f (x, y, 0) + k1 r^2 (x, y, 0).
 
+    The two focal lengths' half-difference ``d = (f_x - f_y) / 2`` (``focal_aspect_error``; true
+    ``f_x = (1 + f + d)`` and ``f_y = (1 + f - d)`` x stated) moves it by ``d (x, -y, 0)``: the part of
+    two independent focal errors that the common ``f`` leaves (``consider.py`` considers it where the
+    camera model does not estimate it).
+
     A principal-point error (as an angle: pixels / focal length, true = stated + c) turns the
     colour rays against the depth the point is cut from: ``c_x (z, 0, 0) + c_y (0, z, 0)``. Were
     QR points the only data it would be a rotation of the camera (the hand-eye); the capture ICP
@@ -266,7 +272,7 @@ def camera_model_columns(p_camera: np.ndarray, names: tuple[str, ...] = CAMERA_M
     r2 = (x * x + y * y) / (z * z)
     cols = {"depth_scale_error": (-x, -y, -z), "focal_scale_error": (x, y, 0.0), "radial_k1": (r2 * x, r2 * y, 0.0),
             "principal_point_x_rad": (z, 0.0, 0.0), "principal_point_y_rad": (0.0, z, 0.0),
-            "registration_roll_rad": (y, -x, 0.0)}
+            "registration_roll_rad": (y, -x, 0.0), "focal_aspect_error": (x, -y, 0.0)}
     K = np.array([cols[n] for n in names], dtype=float).T
     if normal_camera is not None:
         pixel_side = [k for k, n in enumerate(names) if n != "depth_scale_error"]

@@ -198,7 +198,9 @@ def camera_model_prior_sigmas(config: BackendConfig, names) -> np.ndarray:
     by = {"depth_scale_error": config.camera_model_sigma_depth_scale, "focal_scale_error": config.camera_model_sigma_focal_scale,
           "radial_k1": config.camera_model_sigma_k1, "principal_point_x_rad": config.camera_model_sigma_principal_point_rad,
           "principal_point_y_rad": config.camera_model_sigma_principal_point_rad,
-          "registration_roll_rad": config.camera_model_sigma_registration_roll_rad}
+          "registration_roll_rad": config.camera_model_sigma_registration_roll_rad,
+          "focal_aspect_error": (config.camera_model_sigma_focal_aspect if config.camera_model_sigma_focal_aspect is not None
+                                 else config.consider_sigma_focal_scale / np.sqrt(2.0))}
     return np.array([by[n] for n in names], dtype=float)
 
 
