@@ -89,12 +89,14 @@ class BackendConfig(_Section):
         Literal["depth_scale_error", "focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad",
                 "registration_roll_rad", "focal_aspect_error"], ...
     ] = Field(
-        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad",
-         "focal_aspect_error"),
+        ("focal_scale_error", "radial_k1", "principal_point_x_rad", "principal_point_y_rad", "registration_roll_rad"),
         min_length=1,
         description="What the camera model estimates (factors.camera_model_columns). 'depth_scale_error' on the QR "
         "points alone disagrees with the ICP edges, which carry the same scale (measured wrong on the as-built "
-        "simulator); backend.depth_scale estimates it for every depth measurement instead, and then it is left out here."
+        "simulator); backend.depth_scale estimates it for every depth measurement instead, and then it is left out here. "
+        "'focal_aspect_error' (the focal lengths' half-difference, selectable, not in the default: tried on paper/faults/"
+        "degenerate seeds 0-3 it cost the hand-eye on a same-sign seed beyond noise; README 'Estimating the focal "
+        "half-difference') is then no longer considered."
     )
     camera_model_surface_cut: bool = Field(
         True, description="A QR point is its colour ray cut with the depth surface: the camera model's pixel-side "

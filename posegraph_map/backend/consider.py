@@ -68,7 +68,8 @@ def estimated_by_camera_model(names) -> set[str]:
     ``registration_roll_rad`` is ``registration_rotation_z_rad`` seen from the other side: the camera model turns the
     colour rays against the graph's (depth) camera by ``rho`` (``T_depth_colour = Rz(rho)``), the consider model turns
     the depth clouds against the colour camera by ``omega_z`` (``T_camera_depth = Exp(omega)``); one colour-depth angle,
-    ``rho = -omega_z``, so once the camera model estimates it, it is not considered again."""
+    ``rho = -omega_z``, so once the camera model estimates it, it is not considered again. ``focal_aspect_error`` (the
+    camera model's column of the same name, selectable: ``d (x, -y, 0)``, this module's column) maps to itself."""
     out = set()
     for n in names:
         if n == "focal_scale_error":
