@@ -5,3 +5,5 @@ folder, runs every method side by side on the same data in one process, runs the
 points in subprocesses (so their memory peaks are separate), and writes BENCHMARKS.md with
 its plots under docs/benchmarks/.
 """
+
+import posegraph_map  # noqa: F401,E402  (first, before any benchmark module imports numpy: the one-BLAS-thread default)

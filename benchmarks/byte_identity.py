@@ -95,6 +95,11 @@ def _leaves(tree, path: str = ""):
         yield path, tree
 
 
+def _segment(path: str, name: str) -> bool:
+    """Whether ``name`` is one whole key of a leaf's path (``/a/b[3]/c``), not part of a longer key."""
+    return name in re.split(r"[/\[\]]", path)
+
+
 def report_differences(a: Path, b: Path) -> list[tuple[str, str]]:
     """Per top-level section of two report.json files (timings left out): ``identical`` or its largest relative
     difference of a number (|x - y| / max(|x|, |y|)) with where, or what else differs."""
@@ -106,7 +111,7 @@ def report_differences(a: Path, b: Path) -> list[tuple[str, str]]:
         if key not in ra or key not in rb:
             rows.append((key, "only in " + ("after" if key in rb else "before")))
             continue
-        la, lb = ({path: v for path, v in _leaves(r[key]) if not any(f"/{t}" in path for t in TIMING_KEYS)} for r in (ra, rb))
+        la, lb = ({path: v for path, v in _leaves(r[key]) if not any(_segment(path, t) for t in TIMING_KEYS)} for r in (ra, rb))
         if la.keys() != lb.keys():
             rows.append((key, "another layout"))
             continue
@@ -115,6 +120,9 @@ def report_differences(a: Path, b: Path) -> list[tuple[str, str]]:
             v = lb[path]
             if isinstance(u, (int, float)) and isinstance(v, (int, float)) and not isinstance(u, bool):
                 if u == v or (isinstance(u, float) and isinstance(v, float) and math.isnan(u) and math.isnan(v)):
+                    continue
+                if not (math.isfinite(u) and math.isfinite(v)):  # a NaN or an infinity on one side: no ratio says it
+                    other.append(path)
                     continue
                 rel = abs(u - v) / max(abs(u), abs(v))
                 if rel > worst:

@@ -19,6 +19,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import posegraph_map  # noqa: F401  (before numpy: its one-BLAS-thread default, posegraph_map/__init__)
+
 import numpy as np
 import pytest
 

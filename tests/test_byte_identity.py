@@ -62,3 +62,20 @@ def test_report_differences_per_section_leave_the_clocks_out(tmp_path):
     assert rows["accuracy"] == "identical" and rows["station_links"] == "identical" and "timings_s" not in rows
     assert rows["hand_eye"].startswith("largest relative difference 1e-06 at /sigma[1]")
     assert rows["warnings"].startswith("1 non-numbers differ")
+
+
+def test_report_differences_see_a_number_turned_nan_and_keep_keys_that_only_contain_a_clock_name(tmp_path):
+    import json
+
+    from benchmarks.byte_identity import report_differences
+
+    base = {"accuracy": {"qr": {"rmse_mm": 3.0}}, "front_end": {"cached_codes": 4, "cache": {"hits": 1}}}
+    other = json.loads(json.dumps(base))
+    other["accuracy"]["qr"]["rmse_mm"] = float("nan")
+    other["front_end"]["cached_codes"] = 5  # contains "cache" but is not the clock key "cache"
+    other["front_end"]["cache"]["hits"] = 9  # under the "cache" key: left out
+    (tmp_path / "a.json").write_text(json.dumps(base))
+    (tmp_path / "b.json").write_text(json.dumps(other))
+    rows = dict(report_differences(tmp_path / "a.json", tmp_path / "b.json"))
+    assert rows["accuracy"] != "identical" and "/qr/rmse_mm" in rows["accuracy"]
+    assert rows["front_end"].startswith("largest relative difference") and "/cached_codes" in rows["front_end"]
