@@ -170,8 +170,8 @@ def table(results: list[dict]) -> str:
             f"{f' (scale-free {nees_sf:.2f})' if nees_sf is not None else ''} | "
             f"{chi} | {st_err} | {advice} |"
         )
-    lines += target_lines(results, "gauge_free", "gauge-free frame: the base-z gauge and the held hand-eye directions removed, the common scale kept")
-    lines += target_lines(results, "scale_free", "identifiable frame: the common length scale removed too, held by the same rule as the hand-eye directions (posterior / prior sigma >= 0.95; README 'The scale-free frame')")
+    lines += target_lines(results, "gauge_free", "identifiable frame, as report.json names it: the base-z gauge and the held hand-eye directions removed, the common scale kept")
+    lines += target_lines(results, "scale_free", "scale-free frame: the common length scale removed too, which no scan separates: held by the same rule as the hand-eye directions, posterior / prior sigma >= 0.95; README 'The scale-free frame'")
     lines += ["", "The other targets of issue 14 (five_station was the held-out check; the pair-registration changes of 2026-12-18 were diagnosed on it too, see README):", "",
               "| session | every moving station determined beyond its prior | undetermined directions named, with advice "
               "| QR RMSE identifiable vs the paper's method | QR RMSE scale-free vs the paper's method |", "|---|---|---|---|---|"]

@@ -127,15 +127,15 @@ def test_station_diagnosis_can_take_the_true_depth_scale(tiny_session):
     assert true.camera.fx == session.camera.fx and true.captures == session.captures
 
 
-def test_targets_are_scored_in_the_gauge_free_and_the_identifiable_scale_free_frame():
+def test_targets_are_scored_in_the_identifiable_and_the_scale_free_frame():
     run = _result("large")
     ours, paper = run["rows"]
     ours.update(scale_free_qr_rmse_mm=2.0, scale_free_camera_median_mm=1.5, scale_free_map_p95_mm=9.0,
                 scale_free_wall_within_10mm=0.95)
     paper.update(scale_free_qr_rmse_mm=8.0)
     text = table([run, _result("large_flat")])
-    gauge_free, scale_free = text.split("Targets of issue 14 on `large` (identifiable frame: the common length scale removed too")
-    assert "Targets of issue 14 on `large` (gauge-free frame" in gauge_free
+    gauge_free, scale_free = text.split("Targets of issue 14 on `large` (scale-free frame: the common length scale removed too")
+    assert "Targets of issue 14 on `large` (identifiable frame, as report.json names it" in gauge_free
     assert "| `large` seed 0 | 3.60 mm met | 7.5x met |" in gauge_free
     # scale-free: 2.00 mm met, 8 / 2 = 4.0x not met, p95 9 mm not met
     (row,) = [line for line in scale_free.splitlines() if line.startswith("| `large` seed 0 |")]
