@@ -133,7 +133,31 @@ def default_local_executor(workers: int, min_parallel: int = 4) -> LocalExecutor
     return LocalExecutor(1 if ray_driver_running() else workers, min_parallel=min_parallel)
 
 
-def _ray_chunk(fn: Callable, chunk: list) -> list:
+_RAY_FUNCTIONS: dict[str, Callable] = {}  # in each Ray worker process: the functions of recent maps, by object id
+_RAY_FUNCTIONS_KEPT = 4
+
+
+def _ray_function(box: list) -> Callable:
+    """The map's function, fetched and unpickled once per worker process, not once per task.
+
+    A top-level ObjectRef argument is resolved (fetched and unpickled) by Ray for every task; the function of a
+    stage carries the stage's whole state (the session's captures, the configuration, the ICP and fusion stages'
+    inputs), so with one capture per task its unpickling grew with the session and ran once per capture. ``box`` is
+    ``[ref]``: Ray leaves a reference inside a list unresolved, and the worker keeps what it resolved."""
+    import ray
+
+    (ref,) = box
+    key = ref.hex()
+    fn = _RAY_FUNCTIONS.get(key)
+    if fn is None:
+        while len(_RAY_FUNCTIONS) >= _RAY_FUNCTIONS_KEPT:
+            _RAY_FUNCTIONS.pop(next(iter(_RAY_FUNCTIONS)))
+        fn = _RAY_FUNCTIONS[key] = ray.get(ref)
+    return fn
+
+
+def _ray_chunk(box: list, chunk: list) -> list:
+    fn = _ray_function(box)
     return [fn(item) for item in chunk]
 
 
@@ -167,7 +191,7 @@ class RayExecutor:
         self._task = ray.remote(num_cpus=1, max_retries=0)(_ray_chunk)
 
     def _submit(self, fn_ref, chunks: list[list]) -> list:
-        return [self._task.remote(fn_ref, chunk) for chunk in chunks]
+        return [self._task.remote([fn_ref], chunk) for chunk in chunks]  # boxed: see _ray_function
 
     def _get(self, ref):
         import ray

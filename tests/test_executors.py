@@ -98,6 +98,37 @@ def test_ray_map_and_imap_keep_order(local_ray):
     assert local_ray.is_initialized()
 
 
+class _Unpickled:
+    """A map function that says which unpickled copy of itself ran an item (a new token per unpickling)."""
+
+    def __init__(self):
+        self.token = "parent"
+
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state):
+        import uuid
+
+        self.token = uuid.uuid4().hex
+
+    def __call__(self, x):
+        import os
+
+        return os.getpid(), self.token, -x
+
+
+@ray_only
+def test_ray_unpickles_a_maps_function_once_per_worker_not_once_per_task(local_ray):
+    ex = make_executor("ray")
+    out = ex.map(_Unpickled(), range(24), chunksize=1)  # 24 tasks on 2 workers
+    assert [r[2] for r in out] == [-x for x in range(24)]
+    pids, tokens = {r[0] for r in out}, {r[1] for r in out}
+    assert len(tokens) == len(pids) < 24  # one copy per worker process (was one per task: 24)
+    again = ex.map(_Unpickled(), range(6), chunksize=1)  # a new map's function is fetched anew
+    assert not tokens & {r[1] for r in again}
+
+
 @ray_only
 def test_ray_worker_error_reaches_the_caller_as_the_same_one_line_input_error(local_ray):
     with pytest.raises(InputError) as err:
