@@ -21,6 +21,7 @@ the local executor runs it in this process, as the stages always did.
 from __future__ import annotations
 
 import contextlib
+import functools
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -133,31 +134,22 @@ def default_local_executor(workers: int, min_parallel: int = 4) -> LocalExecutor
     return LocalExecutor(1 if ray_driver_running() else workers, min_parallel=min_parallel)
 
 
-_RAY_FUNCTIONS: dict[str, Callable] = {}  # in each Ray worker process: the functions of recent maps, by object id
-_RAY_FUNCTIONS_KEPT = 4
-
-
-def _ray_function(box: list) -> Callable:
-    """The map's function, fetched and unpickled once per worker process, not once per task.
+@functools.lru_cache(maxsize=4)
+def _ray_function(ref) -> Callable:
+    """The map's function, fetched and unpickled once per Ray worker process, not once per task.
 
     A top-level ObjectRef argument is resolved (fetched and unpickled) by Ray for every task; the function of a
     stage carries the stage's whole state (the session's captures, the configuration, the ICP and fusion stages'
-    inputs), so with one capture per task its unpickling grew with the session and ran once per capture. ``box`` is
-    ``[ref]``: Ray leaves a reference inside a list unresolved, and the worker keeps what it resolved."""
+    inputs), so with one capture per task its unpickling grew with the session and ran once per capture. The task
+    gets the reference boxed in a list (Ray leaves a reference inside a list unresolved) and resolves it here: a
+    memo of an immutable object (what a reference names in Ray's store never changes), the last four maps' kept."""
     import ray
 
-    (ref,) = box
-    key = ref.hex()
-    fn = _RAY_FUNCTIONS.get(key)
-    if fn is None:
-        while len(_RAY_FUNCTIONS) >= _RAY_FUNCTIONS_KEPT:
-            _RAY_FUNCTIONS.pop(next(iter(_RAY_FUNCTIONS)))
-        fn = _RAY_FUNCTIONS[key] = ray.get(ref)
-    return fn
+    return ray.get(ref)
 
 
 def _ray_chunk(box: list, chunk: list) -> list:
-    fn = _ray_function(box)
+    fn = _ray_function(box[0])
     return [fn(item) for item in chunk]
 
 

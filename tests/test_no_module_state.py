@@ -21,6 +21,7 @@ CACHE_DECORATORS = {"cache", "lru_cache", "functools.cache", "functools.lru_cach
 # Module-level memo caches kept on purpose (each is a pure function of what never changes in a run):
 CACHES_ALLOWED = {
     "front_end_cache.py:code_version": "a hash of the installed source files and library versions, memoised",
+    "executors.py:_ray_function": "a Ray worker's map function by its object reference (immutable in Ray's store), resolved once",
 }
 
 
