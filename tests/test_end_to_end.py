@@ -13,23 +13,13 @@ import pytest
 import yaml
 
 from posegraph_map import cli
+from small_scenes import write_small_scenario
 
 pytestmark = pytest.mark.slow
 
 
 def _small(base: str, folder, name: str, **faults) -> object:
-    from posegraph_map.simulator.config import load_scenario
-
-    data = load_scenario(base).model_dump(mode="json")
-    data["name"] = name
-    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 40]
-    data["captures"]["far_per_station"] = 8
-    data["imaging"]["resolution"] = "640x480"
-    if faults:
-        data["faults"] = {**data.get("faults", {}), **faults}
-    path = folder / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+    return write_small_scenario(folder / f"{name}.yaml", name, 8, base, **faults)
 
 
 @pytest.fixture(scope="module")

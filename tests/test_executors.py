@@ -14,6 +14,7 @@ import pytest
 from posegraph_map import cli
 from posegraph_map.errors import InputError
 from posegraph_map.executors import LocalExecutor, make_executor, ray_available
+from small_scenes import write_small_scenario
 
 
 def _square_or_fail(x: int) -> int:
@@ -154,19 +155,10 @@ def test_ray_cli_run_reports_a_bad_image_as_the_local_executor_does(local_ray, t
 @pytest.fixture(scope="module")
 def small_scan(tmp_path_factory):
     """The paper wall cut down (codes >= 40 mm, 4 far captures a station, 640x480), simulated once."""
-    import yaml
-
     from posegraph_map.simulator import simulate
-    from posegraph_map.simulator.config import load_scenario
 
     base = tmp_path_factory.mktemp("ray-scan")
-    data = load_scenario("paper").model_dump(mode="json")
-    data["name"] = "paper-ray"
-    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 40]
-    data["captures"]["far_per_station"] = 4
-    data["imaging"]["resolution"] = "640x480"
-    path = base / "paper-ray.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    path = write_small_scenario(base / "paper-ray.yaml", "paper-ray", 4)
     session = base / "wall_a"
     simulate(path, session, seed=5)
     out = base / "local"

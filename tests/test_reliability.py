@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from posegraph_map import cli
+from small_scenes import write_small_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -115,16 +115,7 @@ def test_after_sigkill_the_next_run_removes_the_dead_runs_temporary_and_succeeds
 
 
 def _small_scene(folder: Path) -> Path:
-    from posegraph_map.simulator.config import load_scenario
-
-    data = load_scenario("paper").model_dump(mode="json")
-    data["name"] = "paper-determinism"
-    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 40]
-    data["captures"]["far_per_station"] = 6
-    data["imaging"]["resolution"] = "640x480"
-    path = folder / "scene.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+    return write_small_scenario(folder / "scene.yaml", "paper-determinism", 6)
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-import yaml
+from small_scenes import write_small_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -14,16 +14,9 @@ pytestmark = pytest.mark.slow
 def small_paper_run(tmp_path_factory):
     from posegraph_map.pipeline import run
     from posegraph_map.simulator import simulate
-    from posegraph_map.simulator.config import load_scenario
 
     base = tmp_path_factory.mktemp("report-parallel")
-    data = load_scenario("paper").model_dump(mode="json")
-    data["name"] = "paper-small"
-    data["codes"] = [c for c in data["codes"] if c["size_mm"] >= 40]
-    data["captures"]["far_per_station"] = 6
-    data["imaging"]["resolution"] = "640x480"
-    (base / "paper-small.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    simulate(base / "paper-small.yaml", base / "session", seed=5)
+    simulate(write_small_scenario(base / "paper-small.yaml", "paper-small", 6), base / "session", seed=5)
     return base / "session", run(base / "session", base / "out")
 
 
