@@ -14,7 +14,6 @@ code on PYTHONPATH, one after the other, to compare them; the load average is pr
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import time
 from pathlib import Path
@@ -31,15 +30,9 @@ def _least_cpu_s(fn, repeat: int):
 
 def _cloud_blocks(depth, color, camera, prep):
     """The cloud's median depth and image blocks, as ``prepare_cloud`` computes them before the normals."""
-    from posegraph_map.clouds.prepare import block_downsample_image
-    from posegraph_map.depth_codes import valid_depth_median
+    from posegraph_map.clouds.prepare import image_blocks
 
-    median = valid_depth_median(depth[:: prep.stride_px, :: prep.stride_px], camera.depth_scale, prep.min_range_m, prep.max_range_m)
-    if math.isnan(median):  # no depth in range
-        return None
-    block_px = max(1, int(round(prep.voxel_size_m * 0.5 * (camera.fx + camera.fy) / median / prep.stride_px)))
-    return block_downsample_image(depth, camera, block_px, prep.block_depth_gate_m, prep.min_range_m, prep.max_range_m,
-                                  prep.stride_px, color)
+    return image_blocks(depth, camera, color, prep)
 
 
 def measure(session_dir: Path, repeat: int = 3, every: int = 1) -> dict:

@@ -296,7 +296,7 @@ def prepare_cloud(
     cfg = _prepare_section(config)
     color = None if color is None or not cfg.keep_colors else np.asarray(color)
     if cfg.downsample == "image-blocks":
-        points, colors, median_depth = _image_blocks(depth_u16, intrinsics, color, cfg, depth_histogram)
+        points, colors, median_depth = image_blocks(depth_u16, intrinsics, color, cfg, depth_histogram)
     else:
         points, (v, u) = _backproject_with_pixels(depth_u16, intrinsics, cfg.min_range_m, cfg.max_range_m, cfg.stride_px)
         median_depth = float(np.median(points[:, 2])) if len(points) else float("nan")
@@ -327,7 +327,7 @@ def _check_color(color: np.ndarray, intrinsics: CameraIntrinsics) -> None:
         raise ValueError(f"colour image shape {color.shape} does not match the camera {intrinsics.width}x{intrinsics.height}")
 
 
-def _image_blocks(
+def image_blocks(
     depth_u16: np.ndarray, intrinsics: CameraIntrinsics, color: np.ndarray | None, cfg: PrepareConfig,
     depth_histogram: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, float]:
